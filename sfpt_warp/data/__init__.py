@@ -1,0 +1,1 @@
+"""Training and evaluation data: anny pairs, character groups, splits, samplers."""

@@ -1,0 +1,1 @@
+"""Meshes in and out: reading without reordering, welding, normalising, decimating, topology."""

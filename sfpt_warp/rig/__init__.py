@@ -1,0 +1,1 @@
+"""Rigs: skinned glTF characters, BVH motion capture, retargeting onto anny."""
