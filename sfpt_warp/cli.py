@@ -1,0 +1,158 @@
+"""The ``sfpt`` command line: argument parsing only; every sub-command calls one library function.
+
+Exit codes: 0 success, 1 internal error (a bug: please report it), 2 bad input or usage.
+"""
+
+from __future__ import annotations
+
+import argparse
+import sys
+
+from .errors import InputError
+
+EXIT_OK, EXIT_BUG, EXIT_INPUT = 0, 1, 2
+
+EPILOG_MAIN = """\
+examples:
+  sfpt demo                                   # bundled characters and weights, offline, on CPU
+  sfpt transfer --source-rest s_rest.obj --source-posed s_pose.obj --target t.glb --out t_posed.glb
+  sfpt eval --datasets anny-test --out results/
+  sfpt train --config configs/train.json
+
+exit codes: 0 ok, 1 internal error, 2 bad input or usage
+"""
+
+
+def _add_demo(sub) -> None:
+    p = sub.add_parser(
+        "demo",
+        help="pose bundled characters with bundled weights (offline, CPU)",
+        formatter_class=argparse.RawDescriptionHelpFormatter,
+        epilog="example:\n  sfpt demo --out demo_out\n",
+    )
+    p.add_argument("--out", default="sfpt_demo", help="output folder (default: ./sfpt_demo)")
+    p.add_argument("--device", default="cpu", help="cpu or cuda (default: cpu)")
+    p.add_argument("--refine", action="store_true", help="also run test-time refinement")
+    p.set_defaults(func=_run_demo)
+
+
+def _run_demo(args) -> int:
+    from .demo import run_demo
+
+    run_demo(out_dir=args.out, device=args.device, refine=args.refine)
+    return EXIT_OK
+
+
+def _add_transfer(sub) -> None:
+    p = sub.add_parser(
+        "transfer",
+        help="transfer a pose (or an animation) from a source character onto a target",
+        formatter_class=argparse.RawDescriptionHelpFormatter,
+        epilog="""\
+examples:
+  # one pose, result as a mesh with exactly the target's vertices and faces
+  sfpt transfer --source-rest src_rest.obj --source-posed src_pose.obj --target tgt.obj --out tgt_posed.obj
+  # several frames -> an animated, skinned glTF of the target
+  sfpt transfer --source-rest r.obj --source-posed f001.obj f002.obj f003.obj --target t.glb --out anim.glb
+  # a folder of frames, refined, on the GPU
+  sfpt transfer --source-rest r.obj --source-posed frames/ --target t.ply --out out.glb --refine --device cuda
+
+The output format follows the extension of --out: .obj, .ply (one file per frame when several
+frames are given: name_0000.obj, ...) or .glb (a skinned, animated glTF 2.0 asset).
+""",
+    )
+    p.add_argument("--source-rest", required=True, help="source character at rest (mesh file)")
+    p.add_argument(
+        "--source-posed", required=True, nargs="+",
+        help="source in the pose(s) to transfer: mesh file(s), a folder of frames, or an animated glTF",
+    )
+    p.add_argument("--target", required=True, help="target character at rest (mesh file)")
+    p.add_argument("--out", required=True, help="output file (.obj, .ply, .glb)")
+    p.add_argument("--refine", action="store_true", help="test-time refinement of the part transforms")
+    p.add_argument("--device", default=None, help="cpu or cuda (default: cuda if available)")
+    p.add_argument("--weights", default=None, help="model weights (.safetensors); default: bundled")
+    p.add_argument("--smooth", type=float, default=None, help="temporal smoothing strength for animations")
+    p.add_argument("--up", default="+y", help="up axis of the input files (default +y)")
+    p.add_argument("--front", default="+z", help="front axis of the input files (default +z)")
+    p.set_defaults(func=_run_transfer)
+
+
+def _run_transfer(args) -> int:
+    from .transfer import transfer_cli
+
+    transfer_cli(args)
+    return EXIT_OK
+
+
+def _add_eval(sub) -> None:
+    p = sub.add_parser("eval", help="score methods on the test sets (metrics, baselines, tables, plots)", add_help=False)
+    p.set_defaults(func=None, passthrough="eval")
+
+
+def _add_train(sub) -> None:
+    p = sub.add_parser(
+        "train",
+        help="train the network from a config (checkpoints and resumes)",
+        formatter_class=argparse.RawDescriptionHelpFormatter,
+        epilog="example:\n  sfpt train --config configs/train.json --out runs/main\n",
+    )
+    p.add_argument("--config", required=True, help="training config (JSON)")
+    p.add_argument("--out", default=None, help="run folder (default: from the config)")
+    p.add_argument("--max-minutes", type=float, default=None, help="stop (after a checkpoint) after this long")
+    p.set_defaults(func=_run_train)
+
+
+def _run_train(args) -> int:
+    from .train import train_from_config
+
+    train_from_config(args.config, out_dir=args.out, max_minutes=args.max_minutes)
+    return EXIT_OK
+
+
+def build_parser() -> argparse.ArgumentParser:
+    p = argparse.ArgumentParser(
+        prog="sfpt",
+        description="Skeleton-free pose transfer between 3D characters (SFPT with NVIDIA Warp kernels).",
+        formatter_class=argparse.RawDescriptionHelpFormatter,
+        epilog=EPILOG_MAIN,
+    )
+    p.add_argument("--version", action="version", version=f"sfpt-warp {__import__('sfpt_warp').__version__}")
+    sub = p.add_subparsers(dest="command", metavar="COMMAND")
+    _add_demo(sub)
+    _add_transfer(sub)
+    _add_eval(sub)
+    _add_train(sub)
+    return p
+
+
+def main(argv: list[str] | None = None) -> int:
+    argv = list(sys.argv[1:] if argv is None else argv)
+    if argv and argv[0] == "eval":
+        try:
+            from .evaluate.harness import main_eval
+        except ImportError as e:  # pragma: no cover
+            print(f"sfpt eval: not available ({e})", file=sys.stderr)
+            return EXIT_BUG
+        return _guard(lambda: main_eval(argv[1:]))
+    parser = build_parser()
+    args = parser.parse_args(argv)
+    if args.command is None:
+        parser.print_help()
+        return EXIT_INPUT
+    return _guard(lambda: args.func(args))
+
+
+def _guard(fn) -> int:
+    try:
+        rc = fn()
+        return EXIT_OK if rc is None else int(rc)
+    except InputError as e:
+        print(f"sfpt: error: {e}", file=sys.stderr)
+        return EXIT_INPUT
+    except KeyboardInterrupt:
+        print("sfpt: interrupted", file=sys.stderr)
+        return 130
+
+
+if __name__ == "__main__":  # pragma: no cover
+    sys.exit(main())
