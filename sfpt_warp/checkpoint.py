@@ -1,0 +1,84 @@
+"""Atomic safetensors checkpoints: model + optimiser tensors in .safetensors, state in .json.
+
+No pickle anywhere: a checkpoint is a ``.safetensors`` file (tensors only) and a ``.json`` file
+(step counters, config, RNG seeds). Both are written to a temporary file in the same folder and
+moved into place with ``os.replace``, so a run killed at any moment leaves either the previous
+checkpoint or the new one, never a torn file.
+"""
+
+from __future__ import annotations
+
+import json
+import os
+import tempfile
+from pathlib import Path
+
+import torch
+from safetensors.torch import load_file, save_file
+
+from .errors import InputError
+
+
+def _atomic_write(path: Path, write) -> None:
+    path.parent.mkdir(parents=True, exist_ok=True)
+    fd, tmp = tempfile.mkstemp(dir=path.parent, prefix=f".{path.name}.", suffix=".tmp")
+    os.close(fd)
+    try:
+        write(tmp)
+        with open(tmp, "rb") as f:
+            os.fsync(f.fileno())
+        os.replace(tmp, path)
+    finally:
+        if os.path.exists(tmp):
+            os.remove(tmp)
+
+
+def save_tensors(path: str | os.PathLike, tensors: dict[str, torch.Tensor], metadata: dict | None = None) -> None:
+    """Write ``tensors`` to ``path`` (.safetensors) atomically; ``metadata`` values become strings."""
+    flat = {k: v.detach().to("cpu").contiguous() for k, v in tensors.items()}
+    meta = None if metadata is None else {k: str(v) for k, v in metadata.items()}
+    _atomic_write(Path(path), lambda tmp: save_file(flat, tmp, metadata=meta))
+
+
+def load_tensors(path: str | os.PathLike, device: str | torch.device = "cpu") -> dict[str, torch.Tensor]:
+    """Read a .safetensors file (never a pickle); raises InputError naming the file if it is bad."""
+    p = Path(path)
+    if not p.is_file():
+        raise InputError("weights file not found", path=p)
+    try:
+        return load_file(str(p), device=str(device))
+    except Exception as e:  # safetensors raises several types for corrupt files
+        raise InputError(f"not a readable .safetensors file ({type(e).__name__}: {e})", path=p) from None
+
+
+def save_json(path: str | os.PathLike, obj) -> None:
+    """Write ``obj`` as pretty JSON atomically."""
+    text = json.dumps(obj, indent=2, sort_keys=True)
+    _atomic_write(Path(path), lambda tmp: Path(tmp).write_text(text))
+
+
+def optimizer_tensors(opt: torch.optim.Optimizer) -> tuple[dict[str, torch.Tensor], dict]:
+    """Split an optimiser's state_dict into tensors (for safetensors) and plain JSON state."""
+    sd = opt.state_dict()
+    tensors, scalars = {}, {}
+    for pid, st in sd["state"].items():
+        for k, v in st.items():
+            if torch.is_tensor(v):
+                tensors[f"optim.{pid}.{k}"] = v
+            else:
+                scalars[f"{pid}.{k}"] = v
+    return tensors, {"param_groups": sd["param_groups"], "scalars": scalars}
+
+
+def load_optimizer(opt: torch.optim.Optimizer, tensors: dict[str, torch.Tensor], state: dict) -> None:
+    """Inverse of :func:`optimizer_tensors`."""
+    st: dict[int, dict] = {}
+    for name, v in tensors.items():
+        if not name.startswith("optim."):
+            continue
+        _, pid, k = name.split(".", 2)
+        st.setdefault(int(pid), {})[k] = v
+    for key, v in state["scalars"].items():
+        pid, k = key.split(".", 1)
+        st.setdefault(int(pid), {})[k] = v
+    opt.load_state_dict({"state": st, "param_groups": state["param_groups"]})
