@@ -1,0 +1,506 @@
+"""The SFPT network (Liao et al., ECCV 2022): skinning predictor, mesh encoder, transformation decoder.
+
+Everything works on padded batches (``sfpt_warp.batch.MeshBatch``): per-vertex tensors are
+(B, N, C) with a (B, N) validity mask, and every BatchNorm is *masked* (statistics over valid rows
+only), so padding never changes a result. The geometric steps (part centres, weighted Procrustes,
+LBS, edge lengths) go through :data:`OPS`, the one place that picks the Warp-backed torch ops of
+``sfpt_warp.ops`` (falling back to the plain-torch ``sfpt_warp.reference`` while an op is missing).
+
+Shapes: B meshes, N vertices, K = 40 parts. Quaternions are xyzw, rotations act on column vectors,
+part transforms act about part centres: ``v' = R_k (v − C_k) + C_k + t_k`` (docs/conventions.md).
+"""
+
+from __future__ import annotations
+
+import importlib
+import os
+from dataclasses import dataclass
+from typing import Callable
+
+import torch
+import torch.nn as nn
+import torch.nn.functional as F
+
+from sfpt_warp import NUM_PARTS
+from sfpt_warp.batch import MeshBatch, PairBatch
+
+__all__ = [
+    "OPS",
+    "set_ops_backend",
+    "ops_in_use",
+    "matrix_to_quaternion",
+    "quaternion_to_matrix",
+    "MaskedBatchNorm",
+    "MLP",
+    "EdgeConv",
+    "GCU",
+    "GCUStack",
+    "SkinningPredictor",
+    "MeshEncoder",
+    "TransformationDecoder",
+    "SFPTOutput",
+    "SFPT",
+    "count_parameters",
+]
+
+# ----------------------------------------------------------------------------------------------
+# The one indirection to the geometric ops
+
+OP_NAMES = ("part_centroids", "lbs", "weighted_procrustes", "edge_length_loss")
+_BACKENDS = {"auto": ("sfpt_warp.ops", "sfpt_warp.reference"), "ops": ("sfpt_warp.ops",),
+             "reference": ("sfpt_warp.reference",)}
+_backend = os.environ.get("SFPT_OPS_BACKEND", "auto")
+
+
+def set_ops_backend(name: str) -> None:
+    """Pick where :data:`OPS` takes the ops from: "auto" (Warp ops, else the torch reference),
+    "ops" (Warp only) or "reference" (plain torch only). Also settable by $SFPT_OPS_BACKEND."""
+    global _backend
+    if name not in _BACKENDS:
+        raise ValueError(f"unknown ops backend {name!r}; choose one of {sorted(_BACKENDS)}")
+    _backend = name
+
+
+def _resolve(name: str) -> tuple[Callable, str]:
+    for mod_name in _BACKENDS[_backend]:
+        try:
+            fn = getattr(importlib.import_module(mod_name), name)
+        except (ImportError, AttributeError):
+            continue
+        return fn, mod_name
+    if _backend == "auto" and name in _FALLBACKS:  # TEMPORARY until sfpt_warp.reference lands
+        return _FALLBACKS[name], "sfpt_warp.model (private fallback)"
+    raise RuntimeError(f"op {name!r} is available in none of {_BACKENDS[_backend]}")
+
+
+def ops_in_use() -> dict[str, str]:
+    """{op name: module it resolves to} under the current backend."""
+    return {n: _resolve(n)[1] for n in OP_NAMES}
+
+
+class _Ops:
+    """``OPS.lbs(...)`` etc.: resolves each op at call time under the current backend."""
+
+    def __getattr__(self, name: str) -> Callable:
+        if name not in OP_NAMES:
+            raise AttributeError(name)
+        return _resolve(name)[0]
+
+
+OPS = _Ops()
+
+
+# TEMPORARY private torch versions, used only while neither sfpt_warp.ops nor sfpt_warp.reference
+# provides the op. Same signatures as the ops (docs/conventions.md).
+def _masked(w, n_verts):
+    if n_verts is None:
+        return w
+    N = w.shape[-2]
+    m = torch.arange(N, device=w.device)[None, :] < n_verts.to(w.device).long()[:, None]
+    return w * m.unsqueeze(-1).to(w.dtype)
+
+
+def _fb_part_centroids(verts, weights, n_verts=None):
+    w = _masked(weights.expand(verts.shape[0], -1, -1), n_verts)
+    s = w.sum(1)  # (B, K)
+    c = torch.einsum("bnk,bnc->bkc", w, verts) / s.clamp_min(1e-12).unsqueeze(-1)
+    cnt = _masked(torch.ones_like(verts[..., :1]), n_verts)
+    mean = (verts * cnt).sum(1) / cnt.sum(1).clamp_min(1)
+    return torch.where(s.unsqueeze(-1) > 1e-8, c, mean.unsqueeze(1))
+
+
+def _fb_lbs(rest, weights, centres, rotations, translations, n_verts=None):
+    R = quaternion_to_matrix(rotations) if rotations.shape[-1] == 4 else rotations
+    local = rest.unsqueeze(2) - centres.unsqueeze(1)  # (B, N, K, 3)
+    moved = torch.einsum("bkij,bnkj->bnki", R, local) + (centres + translations).unsqueeze(1)
+    w = _masked(weights.expand(rest.shape[0], -1, -1), n_verts)
+    return (w.unsqueeze(-1) * moved).sum(2)
+
+
+def _fb_weighted_procrustes(X, Y, weights, n_verts=None, hard=False):
+    w = weights.expand(X.shape[0], -1, -1)
+    if hard:
+        w = F.one_hot(w.argmax(-1), w.shape[-1]).to(X.dtype)
+    w = _masked(w, n_verts)
+    cx, cy = _fb_part_centroids(X, w, n_verts), _fb_part_centroids(Y, w, n_verts)
+    H = torch.einsum("bnk,bnki,bnkj->bkij", w, X.unsqueeze(2) - cx.unsqueeze(1), Y.unsqueeze(2) - cy.unsqueeze(1))
+    U, S, Vh = torch.linalg.svd(H)
+    d = torch.sign(torch.linalg.det(Vh.transpose(-1, -2) @ U.transpose(-1, -2)))
+    D = torch.diag_embed(torch.stack([torch.ones_like(d), torch.ones_like(d), torch.where(d == 0, 1, d)], -1))
+    R = Vh.transpose(-1, -2) @ D @ U.transpose(-1, -2)
+    return R, cy - cx
+
+
+def _fb_edge_length_loss(pred, rest, edges, n_edges=None, squared=False, reduction="none"):
+    B = pred.shape[0]
+    e = edges.expand(B, -1, -1).long()
+    gi = lambda v, k: torch.gather(v, 1, e[..., k:k + 1].expand(-1, -1, 3))  # noqa: E731
+    lp = (gi(pred, 0) - gi(pred, 1)).norm(dim=-1)
+    lr = (gi(rest, 0) - gi(rest, 1)).norm(dim=-1)
+    d = (lp ** 2 - lr ** 2).abs() if squared else (lp - lr).abs()
+    if n_edges is not None:
+        d = d * (torch.arange(e.shape[1], device=d.device)[None] < n_edges.to(d.device).long()[:, None])
+    if reduction == "sum":
+        return d.sum()
+    if reduction == "mean":
+        cnt = d.numel() if n_edges is None else n_edges.sum()
+        return d.sum() / cnt
+    return d
+
+
+_FALLBACKS = {"part_centroids": _fb_part_centroids, "lbs": _fb_lbs,
+              "weighted_procrustes": _fb_weighted_procrustes, "edge_length_loss": _fb_edge_length_loss}
+
+
+# ----------------------------------------------------------------------------------------------
+# Rotation helpers
+
+
+def matrix_to_quaternion(R: torch.Tensor) -> torch.Tensor:
+    """Rotation matrices → unit quaternions xyzw with w ≥ 0, robust near 180° (Shepperd's method).
+
+    The four candidate formulas divide by 2·sqrt(t) where t ∈ {4w², 4x², 4y², 4z²} comes from the
+    trace and diagonal; the largest t (always ≥ 1 for a rotation) is used, so no branch is ill-posed.
+    Args:
+        R: (..., 3, 3) proper rotations.
+    Returns:
+        (..., 4) xyzw, unit length, w ≥ 0 (``q`` and ``-q`` are the same rotation).
+    """
+    m = R
+    r00, r01, r02 = m[..., 0, 0], m[..., 0, 1], m[..., 0, 2]
+    r10, r11, r12 = m[..., 1, 0], m[..., 1, 1], m[..., 1, 2]
+    r20, r21, r22 = m[..., 2, 0], m[..., 2, 1], m[..., 2, 2]
+    t = torch.stack([1 + r00 + r11 + r22, 1 + r00 - r11 - r22, 1 - r00 + r11 - r22, 1 - r00 - r11 + r22], -1)
+    cands = torch.stack([
+        torch.stack([r21 - r12, r02 - r20, r10 - r01, t[..., 0]], -1),  # from w
+        torch.stack([t[..., 1], r01 + r10, r02 + r20, r21 - r12], -1),  # from x
+        torch.stack([r01 + r10, t[..., 2], r12 + r21, r02 - r20], -1),  # from y
+        torch.stack([r02 + r20, r12 + r21, t[..., 3], r10 - r01], -1),  # from z
+    ], -2)  # (..., 4 candidates, 4)
+    cands = cands / (2 * torch.sqrt(t.clamp_min(1e-12))).unsqueeze(-1)
+    best = t.argmax(-1)
+    q = torch.gather(cands, -2, best[..., None, None].expand(*best.shape, 1, 4)).squeeze(-2)
+    q = F.normalize(q, dim=-1)
+    return torch.where(q[..., 3:4] < 0, -q, q)
+
+
+def quaternion_to_matrix(q: torch.Tensor) -> torch.Tensor:
+    """Quaternions xyzw (normalised here) → (..., 3, 3) rotation matrices acting on column vectors."""
+    x, y, z, w = F.normalize(q, dim=-1).unbind(-1)
+    return torch.stack([
+        1 - 2 * (y * y + z * z), 2 * (x * y - z * w), 2 * (x * z + y * w),
+        2 * (x * y + z * w), 1 - 2 * (x * x + z * z), 2 * (y * z - x * w),
+        2 * (x * z - y * w), 2 * (y * z + x * w), 1 - 2 * (x * x + y * y),
+    ], -1).reshape(q.shape[:-1] + (3, 3))
+
+
+# ----------------------------------------------------------------------------------------------
+# Layers
+
+
+class MaskedBatchNorm(nn.Module):
+    """BatchNorm over the last dimension whose statistics use valid rows only.
+
+    Train mode: mean and biased variance over rows with ``mask`` True (exactly BatchNorm1d on the
+    concatenated valid rows); running statistics updated with momentum and the unbiased variance,
+    as torch does. Eval mode: running statistics. Invalid rows of the output are zero.
+    """
+
+    def __init__(self, num_features: int, eps: float = 1e-5, momentum: float = 0.1):
+        super().__init__()
+        self.num_features, self.eps, self.momentum = num_features, eps, momentum
+        self.weight = nn.Parameter(torch.ones(num_features))
+        self.bias = nn.Parameter(torch.zeros(num_features))
+        self.register_buffer("running_mean", torch.zeros(num_features))
+        self.register_buffer("running_var", torch.ones(num_features))
+        self.register_buffer("num_batches_tracked", torch.tensor(0, dtype=torch.long))
+
+    def forward(self, x: torch.Tensor, mask: torch.Tensor | None = None) -> torch.Tensor:
+        """x: (..., C); mask: (...) bool or None (all valid). Returns (..., C)."""
+        C = x.shape[-1]
+        flat = x.reshape(-1, C)
+        m = None if mask is None else mask.reshape(-1, 1).to(x.dtype)
+        if self.training:
+            if m is None:
+                n = torch.tensor(float(flat.shape[0]), dtype=x.dtype, device=x.device)
+                mean = flat.mean(0)
+                var = ((flat - mean) ** 2).mean(0)
+            else:
+                n = m.sum()
+                mean = (flat * m).sum(0) / n.clamp_min(1)
+                var = (((flat - mean) ** 2) * m).sum(0) / n.clamp_min(1)
+            with torch.no_grad():
+                unbiased = var * (n / (n - 1).clamp_min(1))
+                self.running_mean.lerp_(mean.detach().to(self.running_mean.dtype), self.momentum)
+                self.running_var.lerp_(unbiased.detach().to(self.running_var.dtype), self.momentum)
+                self.num_batches_tracked += 1
+        else:
+            mean, var = self.running_mean.to(x.dtype), self.running_var.to(x.dtype)
+        y = (flat - mean) * torch.rsqrt(var + self.eps) * self.weight + self.bias
+        if m is not None:
+            y = y * m
+        return y.reshape(x.shape)
+
+
+class MLP(nn.Module):
+    """Stack of (Linear → ReLU → MaskedBatchNorm) layers; ``dims`` = [in, h1, ..., out]."""
+
+    def __init__(self, dims: list[int]):
+        super().__init__()
+        self.linears = nn.ModuleList(nn.Linear(a, b) for a, b in zip(dims[:-1], dims[1:]))
+        self.norms = nn.ModuleList(MaskedBatchNorm(b) for b in dims[1:])
+
+    def forward(self, x: torch.Tensor, mask: torch.Tensor | None = None) -> torch.Tensor:
+        """x: (..., in); mask: (...) bool or None. Returns (..., out), zero on invalid rows."""
+        for lin, bn in zip(self.linears, self.norms):
+            x = bn(F.relu(lin(x)), mask)
+        return x
+
+
+class EdgeConv(nn.Module):
+    """Static EdgeConv: ``x'_i = max_{j ∈ N(i) ∪ {i}} MLP([x_i, x_j − x_i])``.
+
+    Uses the batch's flattened directed graph (``nbr_dst``, ``nbr_src``: global indices b·N + i,
+    self-loops included); max aggregation by ``scatter_reduce(amax)``. Messages exist for valid
+    edges only, so the message MLP's BatchNorm sees no padding. Padded vertices get zero.
+    """
+
+    def __init__(self, c_in: int, c_out: int):
+        super().__init__()
+        self.mlp = MLP([2 * c_in, c_out, c_out])
+        self.c_out = c_out
+
+    def forward(self, x: torch.Tensor, mesh: MeshBatch) -> torch.Tensor:
+        """x: (B, N, C_in) → (B, N, C_out)."""
+        B, N, C = x.shape
+        flat = x.reshape(B * N, C)
+        xi, xj = flat[mesh.nbr_dst], flat[mesh.nbr_src]
+        msg = self.mlp(torch.cat([xi, xj - xi], dim=-1))  # (M, C_out)
+        out = flat.new_zeros(B * N, self.c_out)
+        idx = mesh.nbr_dst.unsqueeze(-1).expand(-1, self.c_out)
+        out = out.scatter_reduce(0, idx, msg, reduce="amax", include_self=False)
+        return out.reshape(B, N, self.c_out)
+
+
+class GCU(nn.Module):
+    """GCU(in → out): EdgeConv with message MLP [2·in, out, out], then a per-vertex MLP [out, out]."""
+
+    def __init__(self, c_in: int, c_out: int):
+        super().__init__()
+        self.conv = EdgeConv(c_in, c_out)
+        self.mlp = MLP([c_out, c_out])
+
+    def forward(self, x: torch.Tensor, mesh: MeshBatch) -> torch.Tensor:
+        """x: (B, N, in) → (B, N, out), zero on padding."""
+        return self.mlp(self.conv(x, mesh), mesh.mask)
+
+
+class GCUStack(nn.Module):
+    """GCU(6→64) → GCU(64→128) → GCU(128→256); returns the three outputs concatenated (B, N, 448)."""
+
+    def __init__(self, c_in: int = 6, widths: tuple[int, ...] = (64, 128, 256)):
+        super().__init__()
+        dims = (c_in,) + tuple(widths)
+        self.blocks = nn.ModuleList(GCU(a, b) for a, b in zip(dims[:-1], dims[1:]))
+        self.out_dim = sum(widths)
+
+    def forward(self, mesh: MeshBatch) -> torch.Tensor:
+        x, outs = mesh.features(), []
+        for blk in self.blocks:
+            x = blk(x, mesh)
+            outs.append(x)
+        return torch.cat(outs, dim=-1)
+
+
+def column_normalise(W: torch.Tensor, mask: torch.Tensor, eps: float = 1e-8) -> torch.Tensor:
+    """W̃_ik = w_ik / Σ_i w_ik over valid vertices. W: (B, N, K), mask: (B, N) → (B, N, K)."""
+    W = W * mask.unsqueeze(-1).to(W.dtype)
+    return W / (W.sum(1, keepdim=True) + eps)
+
+
+class SkinningPredictor(nn.Module):
+    """Per-vertex skinning weights from a rest mesh (no global feature).
+
+    GCU stack (448) → MLP [448, 256] → MLP [256, 256, 128] → Linear(128, K) → softmax over K.
+    """
+
+    def __init__(self, num_parts: int = NUM_PARTS):
+        super().__init__()
+        self.gcu = GCUStack()
+        self.mlp1 = MLP([448, 256])
+        self.mlp2 = MLP([256, 256, 128])
+        self.head = nn.Linear(128, num_parts)
+
+    def forward(self, mesh: MeshBatch) -> tuple[torch.Tensor, torch.Tensor, torch.Tensor]:
+        """Returns (logits (B, N, K), W (B, N, K) rows on the simplex, W̃ (B, N, K) columns summing
+        to 1 over valid vertices); all zero on padded rows."""
+        h = self.mlp2(self.mlp1(self.gcu(mesh), mesh.mask), mesh.mask)
+        mask = mesh.mask.unsqueeze(-1).to(h.dtype)
+        logits = self.head(h) * mask
+        W = torch.softmax(logits, dim=-1) * mask
+        return logits, W, column_normalise(W, mesh.mask)
+
+
+class MeshEncoder(nn.Module):
+    """Part latent codes Z (B, K, 128) of a (rest or posed) mesh, pooled with that character's weights.
+
+    GCU stack (448) → per-vertex MLP [448, 256] ‖ broadcast MLP [448, 256] of the masked global max
+    (512 per vertex) → ``Z_k = Σ_i w̃_ik x_i`` → Linear(512, 128) → ReLU → BatchNorm.
+    """
+
+    def __init__(self, latent: int = 128):
+        super().__init__()
+        self.gcu = GCUStack()
+        self.local = MLP([448, 256])
+        self.glob = MLP([448, 256])
+        self.proj = nn.Linear(512, latent)
+        self.norm = MaskedBatchNorm(latent)
+
+    def forward(self, mesh: MeshBatch, w_tilde: torch.Tensor) -> torch.Tensor:
+        """mesh: B meshes; w_tilde: (B, N, K) column-normalised weights → Z (B, K, 128)."""
+        h = self.gcu(mesh)
+        local = self.local(h, mesh.mask)
+        g = h.masked_fill(~mesh.mask.unsqueeze(-1), float("-inf")).amax(dim=1)  # (B, 448)
+        g = self.glob(g)  # BatchNorm over the B meshes
+        x = torch.cat([local, g.unsqueeze(1).expand(-1, h.shape[1], -1)], dim=-1)
+        x = x * mesh.mask.unsqueeze(-1).to(x.dtype)
+        Z = torch.einsum("bnk,bnc->bkc", w_tilde, x)
+        return self.norm(F.relu(self.proj(Z)))
+
+
+class TransformationDecoder(nn.Module):
+    """Per-part absolute target transform from ``[Z^s − Z̄^s, Z̄^t, T^s_k]`` (263).
+
+    Linear 256 → ReLU → 128 → ReLU → 128 → ReLU → 7 = translation (3) + quaternion xyzw (4,
+    normalised). The last bias starts at the identity transform (t = 0, q = (0, 0, 0, 1)).
+    """
+
+    def __init__(self, latent: int = 128):
+        super().__init__()
+        self.net = nn.Sequential(
+            nn.Linear(2 * latent + 7, 256), nn.ReLU(),
+            nn.Linear(256, 128), nn.ReLU(),
+            nn.Linear(128, 128), nn.ReLU(),
+            nn.Linear(128, 7),
+        )
+        with torch.no_grad():
+            self.net[-1].bias.copy_(torch.tensor([0, 0, 0, 0, 0, 0, 1.0]))
+
+    def forward(self, dz_src: torch.Tensor, z_tgt: torch.Tensor, t_src: torch.Tensor):
+        """(B, K, 128), (B, K, 128), (B, K, 7) → translations (B, K, 3), unit quaternions (B, K, 4)."""
+        out = self.net(torch.cat([dz_src, z_tgt, t_src], dim=-1))
+        return out[..., :3], F.normalize(out[..., 3:], dim=-1, eps=1e-8)
+
+
+# ----------------------------------------------------------------------------------------------
+# The full network
+
+
+@dataclass
+class SFPTOutput:
+    """What :class:`SFPT` returns (B samples, Ns / Nt vertices, K parts).
+
+    Attributes:
+        tgt_pred: (B, Nt, 3) predicted target in the source's pose, ``V̂^t``; padded rows zero.
+        src_logits, tgt_logits: (B, Ns, K) / (B, Nt, K) skinning logits (zero on padding).
+        src_weights, tgt_weights: (B, Ns, K) / (B, Nt, K) skinning weights W (rows on the simplex).
+        src_centres, tgt_centres: (B, K, 3) part centres ``C_k`` on the rest meshes.
+        src_rot, src_trans: (B, K, 3, 3) / (B, K, 3) source part transforms by weighted Procrustes
+            (proper rotations) between source rest and posed; ``src_quat`` (B, K, 4) the same, xyzw.
+        tgt_quat, tgt_trans: (B, K, 4) xyzw / (B, K, 3) decoded target part transforms.
+        cycle_src_pred: (B, Ns, 3) the source re-predicted from ``V̂^t`` (target → source), when the
+            cycle pass ran; else None.
+    """
+
+    tgt_pred: torch.Tensor
+    src_logits: torch.Tensor
+    tgt_logits: torch.Tensor
+    src_weights: torch.Tensor
+    tgt_weights: torch.Tensor
+    src_centres: torch.Tensor
+    tgt_centres: torch.Tensor
+    src_rot: torch.Tensor
+    src_trans: torch.Tensor
+    src_quat: torch.Tensor
+    tgt_quat: torch.Tensor
+    tgt_trans: torch.Tensor
+    cycle_src_pred: torch.Tensor | None = None
+
+
+class SFPT(nn.Module):
+    """Skeleton-free pose transfer: skinning predictor + mesh encoder + transformation decoder.
+
+    Args:
+        num_parts: K.
+        hard_source_parts: if True, ``T^s`` uses hard parts (argmax of W^s, the authors' code);
+            default False = soft weighted Procrustes on W^s (proper rotations in both cases).
+    """
+
+    def __init__(self, num_parts: int = NUM_PARTS, hard_source_parts: bool = False):
+        super().__init__()
+        self.num_parts = num_parts
+        self.hard_source_parts = hard_source_parts
+        self.skinning = SkinningPredictor(num_parts)
+        self.encoder = MeshEncoder()
+        self.decoder = TransformationDecoder()
+
+    def source_transforms(self, rest: MeshBatch, posed: MeshBatch, weights: torch.Tensor):
+        """Part transforms of the source from its rest and posed meshes (weights detached).
+
+        Returns (R (B, K, 3, 3), t (B, K, 3), q (B, K, 4) xyzw, T (B, K, 7) = [t, q] decoder input).
+        """
+        R, t = OPS.weighted_procrustes(rest.verts, posed.verts, weights.detach(), n_verts=rest.n_verts,
+                                       hard=self.hard_source_parts)
+        q = matrix_to_quaternion(R)
+        return R, t, q, torch.cat([t, q], dim=-1)
+
+    def transfer(self, src_rest: MeshBatch, src_posed: MeshBatch, tgt_rest: MeshBatch,
+                 src_skin=None, tgt_skin=None) -> SFPTOutput:
+        """Pose ``tgt_rest`` like ``src_posed``.
+
+        ``src_skin`` / ``tgt_skin`` = (logits, W, W̃) already predicted on that rest mesh (reused by
+        the cycle pass); predicted here when None.
+        """
+        src_skin = self.skinning(src_rest) if src_skin is None else src_skin
+        tgt_skin = self.skinning(tgt_rest) if tgt_skin is None else tgt_skin
+        (s_logits, Ws, Ws_t), (t_logits, Wt, Wt_t) = src_skin, tgt_skin
+        # Pooling uses the rest-mesh weights, detached (the paper's training recipe).
+        Ws_t, Wt_t = Ws_t.detach(), Wt_t.detach()
+        z_posed = self.encoder(src_posed, Ws_t)
+        z_rest = self.encoder(src_rest, Ws_t)
+        z_tgt = self.encoder(tgt_rest, Wt_t)
+        R, t, q, T = self.source_transforms(src_rest, src_posed, Ws)
+        tgt_t, tgt_q = self.decoder(z_posed - z_rest, z_tgt, T)
+        src_c = OPS.part_centroids(src_rest.verts, Ws, n_verts=src_rest.n_verts)
+        tgt_c = OPS.part_centroids(tgt_rest.verts, Wt, n_verts=tgt_rest.n_verts)
+        pred = OPS.lbs(tgt_rest.verts, Wt, tgt_c, tgt_q, tgt_t, n_verts=tgt_rest.n_verts)
+        return SFPTOutput(
+            tgt_pred=pred, src_logits=s_logits, tgt_logits=t_logits, src_weights=Ws, tgt_weights=Wt,
+            src_centres=src_c, tgt_centres=tgt_c, src_rot=R, src_trans=t, src_quat=q,
+            tgt_quat=tgt_q, tgt_trans=tgt_t,
+        )
+
+    def forward(self, batch: PairBatch, cycle: bool | None = None) -> SFPTOutput:
+        """Transfer each sample's source pose onto its target.
+
+        Args:
+            batch: collated pair samples (``sfpt_warp.batch.collate_pairs``).
+            cycle: also run target → source on the prediction (for the cycle loss). None = only
+                in training mode and only if the batch has an unpaired sample.
+        """
+        out = self.transfer(batch.src_rest, batch.src_posed, batch.tgt_rest)
+        if cycle is None:
+            cycle = self.training and not bool(batch.paired.all())
+        if cycle:
+            back = self.transfer(
+                batch.tgt_rest, batch.tgt_rest.with_verts(out.tgt_pred), batch.src_rest,
+                src_skin=(out.tgt_logits, out.tgt_weights, column_normalise(out.tgt_weights, batch.tgt_rest.mask)),
+                tgt_skin=(out.src_logits, out.src_weights, column_normalise(out.src_weights, batch.src_rest.mask)),
+            )
+            out.cycle_src_pred = back.tgt_pred
+        return out
+
+
+def count_parameters(module: nn.Module) -> int:
+    """Number of trainable parameters."""
+    return sum(p.numel() for p in module.parameters() if p.requires_grad)
