@@ -1,0 +1,314 @@
+"""Skinned, animated GLB export: round trip against float64 part-LBS, hierarchy, skin, validator."""
+
+from __future__ import annotations
+
+import json
+import os
+import shutil
+import subprocess
+from pathlib import Path
+
+import numpy as np
+import pytest
+import trimesh
+from scipy.spatial.transform import Rotation
+
+from sfpt_warp.errors import InputError
+from sfpt_warp.export import (
+    export_rigged_glb,
+    glb_joint_world_matrices,
+    load_rigged_glb,
+    part_hierarchy,
+    skin_glb,
+    top_k_weights,
+)
+
+
+def reference_lbs(rest, weights, centres, rots, trans):
+    """(T, N, 3) float64 v' = Σ_k w_k (R_k (v − C_k) + C_k + t_k) with the full weights."""
+    w = weights / weights.sum(axis=1, keepdims=True)
+    local = rest[None, :, None, :] - centres[None, None]  # (1, N, K, 3)
+    moved = np.einsum("tkab,tnkb->tnka", rots, np.broadcast_to(local, (len(rots),) + local.shape[1:]))
+    moved = moved + centres[None, None] + trans[:, None]
+    return np.einsum("nk,tnka->tna", w, moved)
+
+
+def tube(n_around=12, n_along=31, x_range=(-1.5, 1.5), radius=0.25):
+    """A closed-ish tube along X: (N, 3) vertices, (F, 3) faces (outward, CCW)."""
+    xs = np.linspace(*x_range, n_along)
+    ang = np.linspace(0, 2 * np.pi, n_around, endpoint=False)
+    v = np.stack(np.broadcast_arrays(xs[:, None], radius * np.cos(ang)[None], radius * np.sin(ang)[None]), -1)
+    v = v.reshape(-1, 3)
+    faces = []
+    for i in range(n_along - 1):
+        for j in range(n_around):
+            a, b = i * n_around + j, i * n_around + (j + 1) % n_around
+            c, d = a + n_around, b + n_around
+            faces += [(a, c, b), (b, c, d)]
+    return v, np.asarray(faces, dtype=np.int64)
+
+
+def three_part_arms():
+    """Left arm / torso / right arm along X with smooth blends at x = ±0.5 (K = 3)."""
+    v, f = tube()
+    x = v[:, 0]
+    s_left = 1 / (1 + np.exp((x + 0.5) / 0.08))
+    s_right = 1 / (1 + np.exp(-(x - 0.5) / 0.08))
+    w = np.stack([s_left, np.clip(1 - s_left - s_right, 0, None), s_right], axis=1)
+    w /= w.sum(1, keepdims=True)
+    centres = (w.T @ v) / w.sum(0)[:, None]
+    return v, f, w, centres
+
+
+def random_motion(k, t, seed, angle=0.6, shift=0.2):
+    rng = np.random.default_rng(seed)
+    rots = Rotation.from_rotvec(rng.normal(scale=angle, size=(t * k, 3))).as_matrix().reshape(t, k, 3, 3)
+    trans = rng.normal(scale=shift, size=(t, k, 3))
+    return rots, trans
+
+
+def height(v):
+    return float(np.ptp(v[:, 1])) if np.ptp(v[:, 1]) > 0 else float(np.ptp(v))
+
+
+def test_round_trip_three_parts_exact(tmp_path):
+    v, f, w, c = three_part_arms()
+    rots, trans = random_motion(3, 5, seed=0)
+    out = tmp_path / "arms.glb"
+    info = export_rigged_glb(out, v, f, w, c, rots, trans, fps=24)
+    rig = load_rigged_glb(out)
+
+    # exact vertices in order, faces unchanged
+    np.testing.assert_allclose(rig.vertices, v, atol=1e-6)
+    np.testing.assert_array_equal(rig.faces, f)
+    # torso (part 1) is the root; both arms hang off it
+    assert info.joint_parts.tolist() == [0, 1, 2]
+    assert info.root == 1
+    assert info.parents.tolist() == [1, -1, 1]
+    # K = 3 ≤ 4: the skin is the full weights, so the GLB reproduces LBS to float32 accuracy
+    ref = reference_lbs(v, w, c, rots, trans)
+    got = skin_glb(rig)
+    assert got.shape == ref.shape == (5, len(v), 3)
+    assert np.abs(got - ref).max() < 1e-5
+    # keyframe times
+    times = next(iter(rig.tracks.values()))[0]
+    np.testing.assert_allclose(times, np.arange(5) / 24, atol=1e-7)
+
+
+def test_world_matrices_and_inverse_bind(tmp_path):
+    v, f, w, c = three_part_arms()
+    rots, trans = random_motion(3, 3, seed=1)
+    out = tmp_path / "arms.glb"
+    export_rigged_glb(out, v, f, w, c, rots, trans)
+    rig = load_rigged_glb(out)
+    # IBM_k is the inverse of the bind world matrix T(C_k) (from the rest node hierarchy)
+    bind = glb_joint_world_matrices(rig, None)
+    for j in range(3):
+        np.testing.assert_allclose(bind[j] @ rig.inverse_bind[j], np.eye(4), atol=1e-6)
+        np.testing.assert_allclose(bind[j][:3, 3], c[j], atol=1e-6)
+        np.testing.assert_allclose(bind[j][:3, :3], np.eye(3), atol=1e-7)
+    # frame f: G_k = [R_k | C_k + t_k]
+    for fr in range(3):
+        g = glb_joint_world_matrices(rig, fr / 30.0)
+        for j in range(3):
+            np.testing.assert_allclose(g[j][:3, :3], rots[fr, j], atol=1e-6)
+            np.testing.assert_allclose(g[j][:3, 3], c[j] + trans[fr, j], atol=1e-5)
+
+
+def chain_parts(k=8, seed=3):
+    """A tube split into k softly blended parts along X (spread weights: top-4 truncates)."""
+    v, f = tube(n_along=41, x_range=(-2, 2))
+    mids = np.linspace(-2, 2, k)
+    logits = -((v[:, :1] - mids[None]) ** 2) / (2 * 0.35**2)
+    w = np.exp(logits - logits.max(1, keepdims=True))
+    w /= w.sum(1, keepdims=True)
+    # stand the chain up so that height is along Y (rotate X → Y)
+    rot = Rotation.from_euler("z", 90, degrees=True).as_matrix()
+    v = v @ rot.T
+    c = (w.T @ v) / w.sum(0)[:, None]
+    return v, f, w, c
+
+
+def test_top4_truncation_within_one_percent_of_height(tmp_path):
+    v, f, w, c = chain_parts()
+    rots, trans = random_motion(8, 6, seed=4, angle=0.25, shift=0.05)
+    out = tmp_path / "chain.glb"
+    info = export_rigged_glb(out, v, f, w, c, rots, trans)
+    rig = load_rigged_glb(out)
+    assert info.max_dropped_weight > 1e-6  # truncation really happens here
+    err = np.linalg.norm(skin_glb(rig) - reference_lbs(v, w, c, rots, trans), axis=-1).max()
+    assert err < 0.01 * height(v)
+    # the same skin evaluated with the top-4 weights in float64 is what the GLB encodes
+    idx, w4, _ = top_k_weights(w, 4)
+    w_trunc = np.zeros_like(w)
+    np.put_along_axis(w_trunc, idx, w4, axis=1)
+    err4 = np.abs(skin_glb(rig) - reference_lbs(v, w_trunc, c, rots, trans)).max()
+    assert err4 < 1e-5
+    # hierarchy: a tree (every joint reaches the root, no cycles) rooted at a central part
+    parents = info.parents
+    assert (parents == -1).sum() == 1 and parents[info.root] == -1
+    for j in range(len(parents)):
+        seen, p = set(), j
+        while p != -1:
+            assert p not in seen
+            seen.add(p)
+            p = parents[p]
+    assert info.joint_parts[info.root] in (3, 4)
+    # a chain's maximum spanning tree links neighbours only
+    for j, p in enumerate(parents):
+        if p >= 0:
+            assert abs(int(info.joint_parts[j]) - int(info.joint_parts[p])) == 1
+
+
+def test_weights_renormalised_and_joint_indices(tmp_path):
+    v, f, w, c = chain_parts()
+    rots, trans = random_motion(8, 2, seed=5)
+    out = tmp_path / "chain.glb"
+    info = export_rigged_glb(out, v, f, w * 3.0, c, rots, trans)  # unnormalised input rows
+    rig = load_rigged_glb(out)
+    assert rig.weights.dtype == np.float32 and rig.joints.shape == (len(v), 4)
+    assert np.abs(rig.weights.sum(1, dtype=np.float64) - 1).max() < 2e-7
+    assert rig.weights.min() >= 0
+    # the joints are the 4 largest parts of each vertex (where the weight is kept)
+    top_parts = np.argsort(-w, axis=1, kind="stable")[:, :4]
+    nz = rig.weights > 0
+    np.testing.assert_array_equal(info.joint_parts[rig.joints][nz], top_parts[nz])
+    # ratios between kept weights are those of the input
+    both = nz[:, 1]
+    w_sorted = np.take_along_axis(w, top_parts, axis=1)
+    np.testing.assert_allclose(rig.weights[both, 1] / rig.weights[both, 0],
+                               w_sorted[both, 1] / w_sorted[both, 0], rtol=1e-4)
+    gl = json.loads(_json_chunk(out))
+    assert gl["accessors"][gl["meshes"][0]["primitives"][0]["attributes"]["JOINTS_0"]]["componentType"] == 5123
+
+
+def _json_chunk(path: Path) -> str:
+    data = Path(path).read_bytes()
+    n = int.from_bytes(data[12:16], "little")
+    return data[20: 20 + n].decode()
+
+
+def test_empty_parts_dropped_or_kept(tmp_path):
+    v, f, w3, c3 = three_part_arms()
+    w = np.concatenate([w3, np.zeros((len(v), 2))], axis=1)  # parts 3, 4 empty
+    c = np.concatenate([c3, v.mean(0, keepdims=True).repeat(2, 0)], axis=0)
+    rots, trans = random_motion(5, 2, seed=6)
+    ref = reference_lbs(v, w, c, rots, trans)
+    a = export_rigged_glb(tmp_path / "a.glb", v, f, w, c, rots, trans, names=[f"p{i}" for i in range(5)])
+    b = export_rigged_glb(tmp_path / "b.glb", v, f, w, c, rots, trans, keep_empty=True)
+    assert a.joint_parts.tolist() == [0, 1, 2]
+    assert b.joint_parts.tolist() == [0, 1, 2, 3, 4] and (b.parents == -1).sum() == 1
+    for p in ("a.glb", "b.glb"):
+        assert np.abs(skin_glb(load_rigged_glb(tmp_path / p)) - ref).max() < 1e-5
+    names = [n["name"] for n in load_rigged_glb(tmp_path / "a.glb").json["nodes"][1:]]
+    assert names == ["p0", "p1", "p2"]
+
+
+def test_single_frame_quaternions_and_first_pose(tmp_path):
+    v, f, w, c = three_part_arms()
+    rots, trans = random_motion(3, 1, seed=7)
+    quats = Rotation.from_matrix(rots[0]).as_quat()  # (K, 4) xyzw, no T axis
+    out = tmp_path / "one.glb"
+    export_rigged_glb(out, v, f, w, c, -quats, trans[0], node_pose="first")  # -q = q
+    rig = load_rigged_glb(out)
+    ref = reference_lbs(v, w, c, rots, trans)
+    assert np.abs(skin_glb(rig) - ref).max() < 1e-5  # the one-frame animation
+    assert np.abs(skin_glb(rig, [None]) - ref).max() < 1e-5  # nodes hold the pose too
+    export_rigged_glb(out, v, f, w, c, quats, trans[0])  # default: nodes at rest
+    rig = load_rigged_glb(out)
+    assert np.abs(skin_glb(rig, [None])[0] - v).max() < 1e-6
+
+
+def test_scale_metres(tmp_path):
+    v, f, w, c = three_part_arms()
+    rots, trans = random_motion(3, 2, seed=8)
+    out = tmp_path / "s.glb"
+    export_rigged_glb(out, v, f, w, c, rots, trans, scale=1.8)
+    ref = reference_lbs(v * 1.8, w, c * 1.8, rots, trans * 1.8)
+    assert np.abs(skin_glb(load_rigged_glb(out)) - ref).max() < 1e-5
+
+
+def test_trimesh_loads_in_order(tmp_path):
+    v, f, w, c = three_part_arms()
+    rots, trans = random_motion(3, 4, seed=9)
+    out = tmp_path / "arms.glb"
+    export_rigged_glb(out, v, f, w, c, rots, trans, colors=np.tile([0.2, 0.5, 0.9], (len(v), 1)))
+    mesh = trimesh.load(out, force="mesh", process=False)
+    np.testing.assert_allclose(mesh.vertices, v, atol=1e-6)
+    np.testing.assert_array_equal(mesh.faces, f)
+
+
+def test_bad_inputs_raise(tmp_path):
+    v, f, w, c = three_part_arms()
+    rots, trans = random_motion(3, 2, seed=10)
+    out = tmp_path / "bad.glb"
+    bad_w = w.copy()
+    bad_w[5] = 0
+    with pytest.raises(InputError, match="all-zero weights"):
+        export_rigged_glb(out, v, f, bad_w, c, rots, trans)
+    with pytest.raises(InputError, match="NaN"):
+        export_rigged_glb(out, v * np.nan, f, w, c, rots, trans)
+    with pytest.raises(InputError, match="face indices"):
+        export_rigged_glb(out, v, f + len(v), w, c, rots, trans)
+    with pytest.raises(InputError, match="frames"):
+        export_rigged_glb(out, v, f, w, c, rots[:1], trans)
+    with pytest.raises(InputError, match="proper rotation"):
+        export_rigged_glb(out, v, f, w, c, rots * 2, trans)
+    with pytest.raises(InputError, match="bad.glb"):
+        export_rigged_glb(out, v, f, w[:, :2], c, rots, trans)
+    assert not out.exists()
+    (tmp_path / "junk.glb").write_bytes(b"not a glb file at all")
+    with pytest.raises(InputError, match="junk.glb"):
+        load_rigged_glb(tmp_path / "junk.glb")
+
+
+def test_part_hierarchy_disconnected_attaches_nearest():
+    adj = np.zeros((4, 4))
+    adj[0, 1] = adj[1, 0] = 1.0
+    centres = np.array([[0, 0, 0], [1, 0, 0], [5, 0, 0], [1.2, 0, 0]], float)
+    parents = part_hierarchy(adj, centres, root=0)
+    assert parents.tolist() == [-1, 0, 3, 1]
+
+
+def _validator_env():
+    """(node, env) to run Khronos glTF-Validator, or None when node or the module is absent.
+
+    The npm package ``gltf-validator`` is found through NODE_PATH (or the global npm root)."""
+    node = shutil.which("node")
+    if node is None:
+        return None
+    env = dict(os.environ)
+    paths = [p for p in env.get("NODE_PATH", "").split(os.pathsep) if p]
+    npm = shutil.which("npm")
+    if npm:
+        try:
+            paths.append(subprocess.run([npm, "root", "-g"], capture_output=True, text=True, timeout=20).stdout.strip())
+        except (OSError, subprocess.TimeoutExpired):
+            pass
+    env["NODE_PATH"] = os.pathsep.join(paths)
+    ok = subprocess.run([node, "-e", "require('gltf-validator')"], env=env, capture_output=True, timeout=30)
+    return (node, env) if ok.returncode == 0 else None
+
+
+_VALIDATE_JS = """
+const fs = require('fs'); const v = require('gltf-validator');
+v.validateBytes(new Uint8Array(fs.readFileSync(process.argv[1])), {maxIssues: 50})
+  .then(r => { console.log(JSON.stringify(r.issues)); })
+  .catch(e => { console.error(e); process.exit(3); });
+"""
+
+
+@pytest.mark.parametrize("n_frames", [1, 4])
+def test_khronos_validator(tmp_path, n_frames):
+    found = _validator_env()
+    if found is None:
+        pytest.skip("node or the npm package gltf-validator not found (set NODE_PATH)")
+    node, env = found
+    v, f, w, c = chain_parts()
+    rots, trans = random_motion(8, n_frames, seed=11)
+    out = tmp_path / "chain.glb"
+    export_rigged_glb(out, v, f, w, c, rots, trans, colors=np.full((len(v), 3), 0.5))
+    res = subprocess.run([node, "-e", _VALIDATE_JS, str(out)], env=env, capture_output=True, text=True, timeout=60)
+    assert res.returncode == 0, res.stderr
+    issues = json.loads(res.stdout)
+    assert issues["numErrors"] == 0 and issues["numWarnings"] == 0, issues["messages"]
