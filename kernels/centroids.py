@@ -1,0 +1,216 @@
+"""Part centroids (weighted vertex means) with an explicit adjoint.
+
+    C_bk = (Σ_i w_bik v_bi + ε m_b) / (Σ_i w_bik + ε),   m_b = mean of the valid vertices of mesh b
+
+over the valid vertices i < n_verts[b]. With ε = 1e-6 an empty part (Σ_i w_ik = 0) gets the mesh
+mean: a finite centre with finite gradients. A mesh with no valid vertex gets C = 0.
+
+Arrays (batch first; ``Bw`` is 1 for weights shared by the batch, else B):
+
+    verts     (B, N)     vec3    vertex positions (rows i >= n_verts[b] are padding)
+    weights   (Bw, N, K) float   part weights
+    n_verts   (B,)       int32   valid vertices per mesh
+    centres   (B, K)     vec3    output C
+    denom     (B, K)     float   output Σ_i w_ik + ε (kept for the backward)
+
+Forward reductions over N run in two passes without atomics: partial sums per chunk of
+``CHUNK`` vertices (B × chunks × K threads), then per part over the chunks (B × K threads).
+Backward, with G = dL/dC:
+
+    dL/dv_i  = Σ_k (w_ik + ε/n) / D_k · G_k          (B × N threads)
+    dL/dw_ik = G_k · (v_i − C_k) / D_k               (Bw × N × K threads; summed over the batch
+                                                      when the weights are shared)
+"""
+
+from __future__ import annotations
+
+from typing import Any
+
+import warp as wp
+
+from ._common import active_tape, grad_or_none, overload_all, scalar_of, with_grad
+
+wp.set_module_options({"enable_backward": False})
+
+EPS = 1e-6
+CHUNK = 256
+
+
+@wp.kernel
+def centroid_partials_kernel(
+    verts: wp.array2d(dtype=Any),
+    weights: wp.array3d(dtype=Any),
+    n_verts: wp.array(dtype=wp.int32),
+    chunk: int,
+    part_wv: wp.array3d(dtype=Any),
+    part_w: wp.array3d(dtype=Any),
+    part_v: wp.array2d(dtype=Any),
+):
+    """Thread (b, c, k): Σ w_ik v_i and Σ w_ik over chunk c; thread k = 0 also Σ v_i."""
+    b, c, k = wp.tid()
+    wb = wp.min(b, weights.shape[0] - 1)
+    swv = part_wv.dtype()
+    sw = part_w.dtype(0.0)
+    sv = part_v.dtype()
+    i_end = wp.min((c + 1) * chunk, n_verts[b])
+    for i in range(c * chunk, i_end):
+        w = weights[wb, i, k]
+        v = verts[b, i]
+        swv += w * v
+        sw += w
+        sv += v
+    part_wv[b, c, k] = swv
+    part_w[b, c, k] = sw
+    if k == 0:
+        part_v[b, c] = sv
+
+
+@wp.kernel
+def centroid_finish_kernel(
+    part_wv: wp.array3d(dtype=Any),
+    part_w: wp.array3d(dtype=Any),
+    part_v: wp.array2d(dtype=Any),
+    n_verts: wp.array(dtype=wp.int32),
+    eps: Any,
+    centres: wp.array2d(dtype=Any),
+    denom: wp.array2d(dtype=Any),
+):
+    """Thread (b, k): C = (Σ w v + ε m) / (Σ w + ε) from the chunk partials."""
+    b, k = wp.tid()
+    swv = part_wv[b, 0, k]
+    sw = part_w[b, 0, k]
+    sv = part_v[b, 0]
+    for c in range(1, part_w.shape[1]):
+        swv += part_wv[b, c, k]
+        sw += part_w[b, c, k]
+        sv += part_v[b, c]
+    n = wp.max(n_verts[b], 1)
+    mean = sv / type(eps)(n)
+    d = sw + eps
+    centres[b, k] = (swv + eps * mean) / d
+    denom[b, k] = d
+
+
+@wp.kernel
+def centroid_grad_verts_kernel(
+    adj_centres: wp.array2d(dtype=Any),
+    weights: wp.array3d(dtype=Any),
+    denom: wp.array2d(dtype=Any),
+    n_verts: wp.array(dtype=wp.int32),
+    eps: Any,
+    adj_verts: wp.array2d(dtype=Any),
+):
+    """Thread (b, i): adj_v_i += Σ_k (w_ik + ε/n) / D_k · G_k."""
+    b, i = wp.tid()
+    if i >= n_verts[b]:
+        return
+    wb = wp.min(b, weights.shape[0] - 1)
+    e_n = eps / type(eps)(n_verts[b])
+    acc = adj_verts[b, i]
+    for k in range(weights.shape[2]):
+        acc += ((weights[wb, i, k] + e_n) / denom[b, k]) * adj_centres[b, k]
+    adj_verts[b, i] = acc
+
+
+@wp.kernel
+def centroid_grad_weights_kernel(
+    adj_centres: wp.array2d(dtype=Any),
+    verts: wp.array2d(dtype=Any),
+    centres: wp.array2d(dtype=Any),
+    denom: wp.array2d(dtype=Any),
+    n_verts: wp.array(dtype=wp.int32),
+    adj_weights: wp.array3d(dtype=Any),
+):
+    """Thread (bw, i, k): adj_w += Σ_b G_bk · (v_bi − C_bk) / D_bk over the batch members b
+    using weight row bw (all of them when the weights are shared)."""
+    bw, i, k = wp.tid()
+    b_begin = bw
+    b_end = bw + 1
+    if adj_weights.shape[0] == 1:
+        b_begin = 0
+        b_end = verts.shape[0]
+    acc = adj_weights[bw, i, k]
+    for b in range(b_begin, b_end):
+        if i < n_verts[b]:
+            acc += wp.dot(adj_centres[b, k], verts[b, i] - centres[b, k]) / denom[b, k]
+    adj_weights[bw, i, k] = acc
+
+
+def _args_partials(s, v3, m33, q):
+    return [wp.array2d(dtype=v3), wp.array3d(dtype=s), wp.array(dtype=wp.int32), int,
+            wp.array3d(dtype=v3), wp.array3d(dtype=s), wp.array2d(dtype=v3)]  # fmt: skip
+
+
+def _args_finish(s, v3, m33, q):
+    return [wp.array3d(dtype=v3), wp.array3d(dtype=s), wp.array2d(dtype=v3), wp.array(dtype=wp.int32), s,
+            wp.array2d(dtype=v3), wp.array2d(dtype=s)]  # fmt: skip
+
+
+def _args_grad_verts(s, v3, m33, q):
+    return [wp.array2d(dtype=v3), wp.array3d(dtype=s), wp.array2d(dtype=s), wp.array(dtype=wp.int32), s,
+            wp.array2d(dtype=v3)]  # fmt: skip
+
+
+def _args_grad_weights(s, v3, m33, q):
+    return [wp.array2d(dtype=v3), wp.array2d(dtype=v3), wp.array2d(dtype=v3), wp.array2d(dtype=s),
+            wp.array(dtype=wp.int32), wp.array3d(dtype=s)]  # fmt: skip
+
+
+overload_all(centroid_partials_kernel, _args_partials)
+overload_all(centroid_finish_kernel, _args_finish)
+overload_all(centroid_grad_verts_kernel, _args_grad_verts)
+overload_all(centroid_grad_weights_kernel, _args_grad_weights)
+
+
+def centroids_forward(verts: wp.array, weights: wp.array, n_verts: wp.array, centres: wp.array,
+                      denom: wp.array, eps: float = EPS, chunk: int = CHUNK) -> None:  # fmt: skip
+    """Write centres (B,K) vec3 and denom (B,K) float = Σ_i w_ik + ε. No tape recording."""
+    B, N = verts.shape
+    K = weights.shape[2]
+    s = scalar_of(verts)
+    device = verts.device
+    n_chunks = max(1, (N + chunk - 1) // chunk)
+    part_wv = wp.empty((B, n_chunks, K), dtype=verts.dtype, device=device)
+    part_w = wp.empty((B, n_chunks, K), dtype=s, device=device)
+    part_v = wp.empty((B, n_chunks), dtype=verts.dtype, device=device)
+    wp.launch(centroid_partials_kernel, dim=(B, n_chunks, K), inputs=[verts, weights, n_verts, chunk],
+              outputs=[part_wv, part_w, part_v], device=device, record_tape=False)  # fmt: skip
+    wp.launch(centroid_finish_kernel, dim=(B, K), inputs=[part_wv, part_w, part_v, n_verts, s(eps)],
+              outputs=[centres, denom], device=device, record_tape=False)  # fmt: skip
+
+
+def centroids_backward(adj_centres: wp.array, verts: wp.array, weights: wp.array, n_verts: wp.array,
+                       centres: wp.array, denom: wp.array, adj_verts: wp.array | None = None,
+                       adj_weights: wp.array | None = None, eps: float = EPS) -> None:  # fmt: skip
+    """Accumulate dL/dverts (B,N) vec3 and dL/dweights (Bw,N,K) into the non-None adjoints."""
+    B, N = verts.shape
+    K = weights.shape[2]
+    s = scalar_of(verts)
+    if adj_verts is not None:
+        wp.launch(centroid_grad_verts_kernel, dim=(B, N), inputs=[adj_centres, weights, denom, n_verts, s(eps)],
+                  outputs=[adj_verts], device=verts.device, record_tape=False)  # fmt: skip
+    if adj_weights is not None:
+        wp.launch(centroid_grad_weights_kernel, dim=(weights.shape[0], N, K),
+                  inputs=[adj_centres, verts, centres, denom, n_verts], outputs=[adj_weights],
+                  device=verts.device, record_tape=False)  # fmt: skip
+
+
+def part_centroids(verts: wp.array, weights: wp.array, n_verts: wp.array, centres: wp.array,
+                   eps: float = EPS) -> None:  # fmt: skip
+    """Part centroids: centres (B,K) vec3 = (Σ_i w_ik v_i + ε m) / (Σ_i w_ik + ε).
+
+    Inside a ``wp.Tape``, records a backward that accumulates into ``verts.grad`` /
+    ``weights.grad`` (those created with ``requires_grad=True``), reading ``centres.grad``.
+    """
+    denom = wp.empty(centres.shape, dtype=scalar_of(verts), device=verts.device)
+    centroids_forward(verts, weights, n_verts, centres, denom, eps)
+    tape = active_tape()
+    inputs = with_grad(verts, weights)
+    if tape is None or not inputs or not centres.requires_grad:
+        return
+
+    def backward():
+        centroids_backward(centres.grad, verts, weights, n_verts, centres, denom,
+                           grad_or_none(verts), grad_or_none(weights), eps)  # fmt: skip
+
+    tape.record_func(backward, [*inputs, centres])

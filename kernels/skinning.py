@@ -1,0 +1,301 @@
+"""Linear blend skinning about part centres, with explicit adjoint kernels.
+
+    v'_bi = Σ_k w_bik (R_bk (v̄_bi − C_bk) + C_bk + t_bk)
+          = (Σ_k w_bik R_bk) v̄_bi + Σ_k w_bik o_bk,        o_bk = C_bk + t_bk − R_bk C_bk
+
+The per-part affine transforms A_bk = [R_bk | o_bk] are computed first (B×K threads), then each
+vertex blends them once (one 3×4 weighted sum over K) and applies the result (B×N threads).
+
+Arrays (batch first; ``Bw`` is 1 for weights shared by the batch, else B):
+
+    rest          (B, N)     vec3       rest vertices v̄ (rows i >= n_verts[b] are padding)
+    weights       (Bw, N, K) float      skinning weights (need not sum to 1)
+    rotations     (B, K)     mat33 | quat (xyzw, unit)
+    centres       (B, K)     vec3       part centres C
+    translations  (B, K)     vec3       part translations t
+    n_verts       (B,)       int32      valid vertices per mesh
+    out           (B, N)     vec3       posed vertices; padded rows are set to zero
+
+All float arrays of one call share one precision (float32 or float64).
+
+Backward: the per-part gradients Σ_i w_ik g_i v̄_iᵀ and Σ_i w_ik g_i are reductions over N. They
+are computed without atomics in two passes: per chunk of ``CHUNK`` vertices (B × chunks × K
+threads, coalesced over k), then per part over the chunks (B × K threads). Gradients are
+*accumulated* into the given adjoint arrays (Warp's convention), so pass zeroed arrays.
+
+Warp-native use: :func:`lbs` inside ``with wp.Tape() as tape:`` records its own backward
+(``tape.record_func``), so ``tape.backward()`` fills ``.grad`` of every input with
+``requires_grad=True``.
+"""
+
+from __future__ import annotations
+
+from typing import Any
+
+import warp as wp
+
+from ._common import PRECISIONS, active_tape, grad_or_none, with_grad
+from .rotations import rotation_of, rotation_vjp
+
+wp.set_module_options({"enable_backward": False})
+
+CHUNK = 256  # vertices per partial sum in the backward reductions
+
+
+@wp.kernel
+def part_affine_kernel(
+    rotations: wp.array2d(dtype=Any),
+    centres: wp.array2d(dtype=Any),
+    translations: wp.array2d(dtype=Any),
+    linear: wp.array2d(dtype=Any),
+    offset: wp.array2d(dtype=Any),
+):
+    """Thread (b, k): linear = R, offset = C + t − R C."""
+    b, k = wp.tid()
+    r = rotation_of(rotations[b, k])
+    c = centres[b, k]
+    linear[b, k] = r
+    offset[b, k] = c + translations[b, k] - r @ c
+
+
+@wp.kernel
+def blend_kernel(
+    rest: wp.array2d(dtype=Any),
+    weights: wp.array3d(dtype=Any),
+    linear: wp.array2d(dtype=Any),
+    offset: wp.array2d(dtype=Any),
+    n_verts: wp.array(dtype=wp.int32),
+    out: wp.array2d(dtype=Any),
+):
+    """Thread (b, i): out = (Σ_k w_ik R_k) v̄_i + Σ_k w_ik o_k; zero for padded rows."""
+    b, i = wp.tid()
+    v = rest[b, i]
+    if i >= n_verts[b]:
+        out[b, i] = out.dtype()
+        return
+    wb = wp.min(b, weights.shape[0] - 1)
+    m = linear.dtype()
+    o = offset.dtype()
+    for k in range(weights.shape[2]):
+        w = weights[wb, i, k]
+        m += w * linear[b, k]
+        o += w * offset[b, k]
+    out[b, i] = m @ v + o
+
+
+@wp.kernel
+def blend_grad_rest_kernel(
+    adj_out: wp.array2d(dtype=Any),
+    weights: wp.array3d(dtype=Any),
+    linear: wp.array2d(dtype=Any),
+    n_verts: wp.array(dtype=wp.int32),
+    adj_rest: wp.array2d(dtype=Any),
+):
+    """Thread (b, i): adj_rest += (Σ_k w_ik R_k)ᵀ g_i."""
+    b, i = wp.tid()
+    if i >= n_verts[b]:
+        return
+    wb = wp.min(b, weights.shape[0] - 1)
+    m = linear.dtype()
+    for k in range(weights.shape[2]):
+        m += weights[wb, i, k] * linear[b, k]
+    adj_rest[b, i] = adj_rest[b, i] + wp.transpose(m) @ adj_out[b, i]
+
+
+@wp.kernel
+def blend_grad_weights_kernel(
+    adj_out: wp.array2d(dtype=Any),
+    rest: wp.array2d(dtype=Any),
+    linear: wp.array2d(dtype=Any),
+    offset: wp.array2d(dtype=Any),
+    n_verts: wp.array(dtype=wp.int32),
+    adj_weights: wp.array3d(dtype=Any),
+):
+    """Thread (bw, i, k): adj_w[bw,i,k] += Σ_b g_bi · (R_bk v̄_bi + o_bk), over the batch
+    members b that use weight row bw (all b when the weights are shared)."""
+    bw, i, k = wp.tid()
+    b_begin = bw
+    b_end = bw + 1
+    if adj_weights.shape[0] == 1:
+        b_begin = 0
+        b_end = adj_out.shape[0]
+    acc = adj_weights[bw, i, k]
+    for b in range(b_begin, b_end):
+        if i < n_verts[b]:
+            acc += wp.dot(adj_out[b, i], linear[b, k] @ rest[b, i] + offset[b, k])
+    adj_weights[bw, i, k] = acc
+
+
+@wp.kernel
+def affine_grad_partials_kernel(
+    adj_out: wp.array2d(dtype=Any),
+    rest: wp.array2d(dtype=Any),
+    weights: wp.array3d(dtype=Any),
+    n_verts: wp.array(dtype=wp.int32),
+    chunk: int,
+    part_linear: wp.array3d(dtype=Any),
+    part_offset: wp.array3d(dtype=Any),
+):
+    """Thread (b, c, k): partial sums over the vertices of chunk c of
+    Σ_i w_ik g_i v̄_iᵀ (dL/dR_k through the linear part) and Σ_i w_ik g_i (dL/do_k)."""
+    b, c, k = wp.tid()
+    wb = wp.min(b, weights.shape[0] - 1)
+    gl = part_linear.dtype()
+    go = part_offset.dtype()
+    i_end = wp.min((c + 1) * chunk, n_verts[b])
+    for i in range(c * chunk, i_end):
+        wg = weights[wb, i, k] * adj_out[b, i]
+        gl += wp.outer(wg, rest[b, i])
+        go += wg
+    part_linear[b, c, k] = gl
+    part_offset[b, c, k] = go
+
+
+@wp.kernel
+def affine_grad_finish_kernel(
+    part_linear: wp.array3d(dtype=Any),
+    part_offset: wp.array3d(dtype=Any),
+    rotations: wp.array2d(dtype=Any),
+    centres: wp.array2d(dtype=Any),
+    linear: wp.array2d(dtype=Any),
+    adj_rotations: wp.array2d(dtype=Any),
+    adj_centres: wp.array2d(dtype=Any),
+    adj_translations: wp.array2d(dtype=Any),
+):
+    """Thread (b, k): sum the chunk partials, then chain through o = C + t − R C and R(q).
+    Null adjoint arrays (None) are skipped."""
+    b, k = wp.tid()
+    gl = part_linear[b, 0, k]
+    go = part_offset[b, 0, k]
+    for c in range(1, part_linear.shape[1]):
+        gl += part_linear[b, c, k]
+        go += part_offset[b, c, k]
+    c_k = centres[b, k]
+    if adj_translations:
+        adj_translations[b, k] = adj_translations[b, k] + go
+    if adj_centres:
+        adj_centres[b, k] = adj_centres[b, k] + go - wp.transpose(linear[b, k]) @ go
+    if adj_rotations:
+        adj_rotations[b, k] = adj_rotations[b, k] + rotation_vjp(rotations[b, k], gl - wp.outer(go, c_k))
+
+
+def _declare_overloads():
+    for s, v3, m33, q in PRECISIONS:
+        a1 = wp.array(dtype=wp.int32)
+        for rot in (m33, q):
+            r2 = wp.array2d(dtype=rot)
+            wp.overload(part_affine_kernel, [r2, wp.array2d(dtype=v3), wp.array2d(dtype=v3),
+                                             wp.array2d(dtype=m33), wp.array2d(dtype=v3)])  # fmt: skip
+            wp.overload(affine_grad_finish_kernel, [wp.array3d(dtype=m33), wp.array3d(dtype=v3), r2,
+                                                    wp.array2d(dtype=v3), wp.array2d(dtype=m33), r2,
+                                                    wp.array2d(dtype=v3), wp.array2d(dtype=v3)])  # fmt: skip
+        v2, m2, w3 = wp.array2d(dtype=v3), wp.array2d(dtype=m33), wp.array3d(dtype=s)
+        wp.overload(blend_kernel, [v2, w3, m2, v2, a1, v2])
+        wp.overload(blend_grad_rest_kernel, [v2, w3, m2, a1, v2])
+        wp.overload(blend_grad_weights_kernel, [v2, v2, m2, v2, a1, w3])
+        wp.overload(affine_grad_partials_kernel, [v2, v2, w3, a1, int, wp.array3d(dtype=m33), wp.array3d(dtype=v3)])
+
+
+_declare_overloads()
+
+
+def _mat_type(array: wp.array):
+    """mat33 type of the precision of a vec3 array."""
+    return wp.mat33d if array.dtype == wp.vec3d else wp.mat33f
+
+
+def part_affine(rotations: wp.array, centres: wp.array, translations: wp.array,
+                linear: wp.array, offset: wp.array) -> None:  # fmt: skip
+    """Per-part affine transforms: linear (B,K) mat33 = R, offset (B,K) vec3 = C + t − R C.
+
+    ``rotations`` (B,K) is mat33 or quat (xyzw). No tape recording (see :func:`lbs`).
+    """
+    B, K = centres.shape
+    wp.launch(part_affine_kernel, dim=(B, K), inputs=[rotations, centres, translations],
+              outputs=[linear, offset], device=centres.device, record_tape=False)  # fmt: skip
+
+
+def blend(rest: wp.array, weights: wp.array, linear: wp.array, offset: wp.array,
+          n_verts: wp.array, out: wp.array) -> None:  # fmt: skip
+    """Blend and apply the part transforms: out (B,N) vec3 = (Σ_k w R_k) v̄ + Σ_k w o_k."""
+    B, N = rest.shape
+    wp.launch(blend_kernel, dim=(B, N), inputs=[rest, weights, linear, offset, n_verts],
+              outputs=[out], device=rest.device, record_tape=False)  # fmt: skip
+
+
+def lbs_backward(
+    adj_out: wp.array,
+    rest: wp.array,
+    weights: wp.array,
+    rotations: wp.array,
+    centres: wp.array,
+    linear: wp.array,
+    offset: wp.array,
+    n_verts: wp.array,
+    adj_rest: wp.array | None = None,
+    adj_weights: wp.array | None = None,
+    adj_rotations: wp.array | None = None,
+    adj_centres: wp.array | None = None,
+    adj_translations: wp.array | None = None,
+    chunk: int = CHUNK,
+) -> None:
+    """Accumulate the LBS gradients into the non-None adjoint arrays (same shapes as the inputs).
+
+    ``adj_out`` (B,N) vec3 is dL/d(out); ``linear``/``offset`` are :func:`part_affine`'s outputs.
+    Cost: B·N·K for each of rest / weights / per-part gradients; no atomics.
+    """
+    B, N = rest.shape
+    K = weights.shape[2]
+    device = rest.device
+    if adj_rest is not None:
+        wp.launch(blend_grad_rest_kernel, dim=(B, N), inputs=[adj_out, weights, linear, n_verts],
+                  outputs=[adj_rest], device=device, record_tape=False)  # fmt: skip
+    if adj_weights is not None:
+        wp.launch(blend_grad_weights_kernel, dim=(weights.shape[0], N, K),
+                  inputs=[adj_out, rest, linear, offset, n_verts], outputs=[adj_weights],
+                  device=device, record_tape=False)  # fmt: skip
+    if adj_rotations is None and adj_centres is None and adj_translations is None:
+        return
+    n_chunks = max(1, (N + chunk - 1) // chunk)
+    part_linear = wp.empty((B, n_chunks, K), dtype=_mat_type(rest), device=device)
+    part_offset = wp.empty((B, n_chunks, K), dtype=rest.dtype, device=device)
+    wp.launch(affine_grad_partials_kernel, dim=(B, n_chunks, K),
+              inputs=[adj_out, rest, weights, n_verts, chunk], outputs=[part_linear, part_offset],
+              device=device, record_tape=False)  # fmt: skip
+    wp.launch(affine_grad_finish_kernel, dim=(B, K),
+              inputs=[part_linear, part_offset, rotations, centres, linear],
+              outputs=[adj_rotations, adj_centres, adj_translations], device=device, record_tape=False)  # fmt: skip
+
+
+def lbs(
+    rest: wp.array,
+    weights: wp.array,
+    rotations: wp.array,
+    centres: wp.array,
+    translations: wp.array,
+    n_verts: wp.array,
+    out: wp.array,
+) -> None:
+    """LBS about part centres: out (B,N) vec3 = Σ_k w_ik (R_k (v̄_i − C_k) + C_k + t_k).
+
+    Shapes in the module docstring (weights (1,N,K) or (B,N,K); rotations mat33 or quat xyzw).
+    Inside a ``wp.Tape``, records a backward that accumulates into the ``.grad`` of every input
+    created with ``requires_grad=True``, reading ``out.grad``.
+    """
+    B, K = centres.shape
+    linear = wp.empty((B, K), dtype=_mat_type(rest), device=rest.device)
+    offset = wp.empty((B, K), dtype=rest.dtype, device=rest.device)
+    part_affine(rotations, centres, translations, linear, offset)
+    blend(rest, weights, linear, offset, n_verts, out)
+
+    tape = active_tape()
+    inputs = with_grad(rest, weights, rotations, centres, translations)
+    if tape is None or not inputs or not out.requires_grad:
+        return
+
+    def backward():
+        lbs_backward(out.grad, rest, weights, rotations, centres, linear, offset, n_verts,
+                     grad_or_none(rest), grad_or_none(weights), grad_or_none(rotations),
+                     grad_or_none(centres), grad_or_none(translations))  # fmt: skip
+
+    tape.record_func(backward, [*inputs, out])
