@@ -1,1 +1,14 @@
-"""Torch autograd bridge to the Warp kernels in ``sfpt_kernels`` (one op per kernel)."""
+"""Torch autograd bridge to the Warp kernels in ``sfpt_kernels`` (one op per kernel).
+
+Every op runs on its inputs' device (CPU or CUDA) and torch's current CUDA stream, with
+zero-copy views (``wp.from_torch``), in float32 or float64, first-order differentiable.
+Plain-torch equivalents with the same signatures live in ``sfpt_warp.reference``.
+"""
+
+from .centroids import part_centroids
+from .edges import edge_length_loss
+from .skinning import lbs, quat_to_matrix
+
+# weighted_procrustes is re-exported here by its owner (sfpt_warp/ops/procrustes.py).
+
+__all__ = ["edge_length_loss", "lbs", "part_centroids", "quat_to_matrix"]

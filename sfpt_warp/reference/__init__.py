@@ -1,1 +1,10 @@
 """Plain-torch references of every op in ``sfpt_warp.ops``: the readable oracle and the benchmark baseline."""
+
+from .centroids import part_centroids
+from .edges import edge_length_loss
+from .rotations import quat_to_matrix
+from .skinning import lbs
+
+# weighted_procrustes is re-exported here by its owner (sfpt_warp/reference/procrustes.py).
+
+__all__ = ["edge_length_loss", "lbs", "part_centroids", "quat_to_matrix"]
