@@ -108,11 +108,9 @@ def transformation_targets(tgt_rest: torch.Tensor, tgt_posed: torch.Tensor, tgt_
     """
     B, N, K = tgt_weights.shape
     W = tgt_weights.detach()
-    R, t = OPS.weighted_procrustes(tgt_rest, tgt_posed, W, n_verts=n_verts, hard=True)
+    R, t, c_hard = OPS.weighted_procrustes(tgt_rest, tgt_posed, W, n_verts=n_verts, hard=True, return_centres=True)
     mask = torch.ones(B, N, dtype=torch.bool, device=W.device) if n_verts is None else _vertex_mask(n_verts, N)
-    onehot = F.one_hot(W.argmax(-1), K).to(tgt_rest.dtype) * mask.unsqueeze(-1).to(tgt_rest.dtype)
-    count = onehot.sum(1)  # (B, K)
-    c_hard = torch.einsum("bnk,bnc->bkc", onehot, tgt_rest) / count.clamp_min(1).unsqueeze(-1)
+    count = (F.one_hot(W.argmax(-1), K) * mask.unsqueeze(-1)).sum(1)  # (B, K) vertices per hard part
     d = tgt_centres.detach() - c_hard
     t_c = t + torch.einsum("bkij,bkj->bki", R, d) - d
     return matrix_to_quaternion(R), t_c, count >= 3

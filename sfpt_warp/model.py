@@ -14,6 +14,7 @@ from __future__ import annotations
 
 import importlib
 import os
+import pkgutil
 from dataclasses import dataclass
 from typing import Callable
 
@@ -61,15 +62,33 @@ def set_ops_backend(name: str) -> None:
     _backend = name
 
 
+_cache: dict[tuple[str, str], tuple[Callable, str]] = {}
+
+
+def _find(mod_name: str, name: str) -> tuple[Callable, str]:
+    """``name`` exported by package ``mod_name`` or by one of its public submodules."""
+    mod = importlib.import_module(mod_name)
+    if hasattr(mod, name):
+        return getattr(mod, name), mod_name
+    for info in pkgutil.iter_modules(getattr(mod, "__path__", [])):
+        if info.name.startswith("_"):
+            continue
+        sub = importlib.import_module(f"{mod_name}.{info.name}")
+        if hasattr(sub, name):
+            return getattr(sub, name), sub.__name__
+    raise AttributeError(name)
+
+
 def _resolve(name: str) -> tuple[Callable, str]:
+    key = (_backend, name)
+    if key in _cache:
+        return _cache[key]
     for mod_name in _BACKENDS[_backend]:
         try:
-            fn = getattr(importlib.import_module(mod_name), name)
+            _cache[key] = _find(mod_name, name)
         except (ImportError, AttributeError):
             continue
-        return fn, mod_name
-    if _backend == "auto" and name in _FALLBACKS:  # TEMPORARY until sfpt_warp.reference lands
-        return _FALLBACKS[name], "sfpt_warp.model (private fallback)"
+        return _cache[key]
     raise RuntimeError(f"op {name!r} is available in none of {_BACKENDS[_backend]}")
 
 
@@ -88,68 +107,6 @@ class _Ops:
 
 
 OPS = _Ops()
-
-
-# TEMPORARY private torch versions, used only while neither sfpt_warp.ops nor sfpt_warp.reference
-# provides the op. Same signatures as the ops (docs/conventions.md).
-def _masked(w, n_verts):
-    if n_verts is None:
-        return w
-    N = w.shape[-2]
-    m = torch.arange(N, device=w.device)[None, :] < n_verts.to(w.device).long()[:, None]
-    return w * m.unsqueeze(-1).to(w.dtype)
-
-
-def _fb_part_centroids(verts, weights, n_verts=None):
-    w = _masked(weights.expand(verts.shape[0], -1, -1), n_verts)
-    s = w.sum(1)  # (B, K)
-    c = torch.einsum("bnk,bnc->bkc", w, verts) / s.clamp_min(1e-12).unsqueeze(-1)
-    cnt = _masked(torch.ones_like(verts[..., :1]), n_verts)
-    mean = (verts * cnt).sum(1) / cnt.sum(1).clamp_min(1)
-    return torch.where(s.unsqueeze(-1) > 1e-8, c, mean.unsqueeze(1))
-
-
-def _fb_lbs(rest, weights, centres, rotations, translations, n_verts=None):
-    R = quaternion_to_matrix(rotations) if rotations.shape[-1] == 4 else rotations
-    local = rest.unsqueeze(2) - centres.unsqueeze(1)  # (B, N, K, 3)
-    moved = torch.einsum("bkij,bnkj->bnki", R, local) + (centres + translations).unsqueeze(1)
-    w = _masked(weights.expand(rest.shape[0], -1, -1), n_verts)
-    return (w.unsqueeze(-1) * moved).sum(2)
-
-
-def _fb_weighted_procrustes(X, Y, weights, n_verts=None, hard=False):
-    w = weights.expand(X.shape[0], -1, -1)
-    if hard:
-        w = F.one_hot(w.argmax(-1), w.shape[-1]).to(X.dtype)
-    w = _masked(w, n_verts)
-    cx, cy = _fb_part_centroids(X, w, n_verts), _fb_part_centroids(Y, w, n_verts)
-    H = torch.einsum("bnk,bnki,bnkj->bkij", w, X.unsqueeze(2) - cx.unsqueeze(1), Y.unsqueeze(2) - cy.unsqueeze(1))
-    U, S, Vh = torch.linalg.svd(H)
-    d = torch.sign(torch.linalg.det(Vh.transpose(-1, -2) @ U.transpose(-1, -2)))
-    D = torch.diag_embed(torch.stack([torch.ones_like(d), torch.ones_like(d), torch.where(d == 0, 1, d)], -1))
-    R = Vh.transpose(-1, -2) @ D @ U.transpose(-1, -2)
-    return R, cy - cx
-
-
-def _fb_edge_length_loss(pred, rest, edges, n_edges=None, squared=False, reduction="none"):
-    B = pred.shape[0]
-    e = edges.expand(B, -1, -1).long()
-    gi = lambda v, k: torch.gather(v, 1, e[..., k:k + 1].expand(-1, -1, 3))  # noqa: E731
-    lp = (gi(pred, 0) - gi(pred, 1)).norm(dim=-1)
-    lr = (gi(rest, 0) - gi(rest, 1)).norm(dim=-1)
-    d = (lp ** 2 - lr ** 2).abs() if squared else (lp - lr).abs()
-    if n_edges is not None:
-        d = d * (torch.arange(e.shape[1], device=d.device)[None] < n_edges.to(d.device).long()[:, None])
-    if reduction == "sum":
-        return d.sum()
-    if reduction == "mean":
-        cnt = d.numel() if n_edges is None else n_edges.sum()
-        return d.sum() / cnt
-    return d
-
-
-_FALLBACKS = {"part_centroids": _fb_part_centroids, "lbs": _fb_lbs,
-              "weighted_procrustes": _fb_weighted_procrustes, "edge_length_loss": _fb_edge_length_loss}
 
 
 # ----------------------------------------------------------------------------------------------
