@@ -47,3 +47,14 @@ def grad_or_none(array: wp.array | None) -> wp.array | None:
     if array is None or not array.requires_grad:
         return None
     return array.grad
+
+
+def or_empty(array: wp.array | None, dtype, ndim: int, device) -> wp.array:
+    """``array``, or an empty array of the given dtype and ndim where it is None.
+
+    Kernels skip an output of size 0; a typed empty array (unlike None) lets Warp pick the
+    kernel overload.
+    """
+    if array is not None:
+        return array
+    return wp.empty((0,) * ndim, dtype=dtype, device=device)

@@ -26,7 +26,7 @@ from typing import Any
 
 import warp as wp
 
-from ._common import active_tape, grad_or_none, overload_all, with_grad
+from ._common import active_tape, grad_or_none, or_empty, overload_all, with_grad
 
 wp.set_module_options({"enable_backward": False})
 
@@ -95,7 +95,7 @@ def edge_residual_grad_kernel(
     adj_rest: wp.array2d(dtype=Any),
 ):
     """Thread (b, e): scatter g_e · sign(r) · (±∂len) onto both vertices of the edge, for the
-    non-null adjoint arrays."""
+    non-empty adjoint arrays."""
     b, e = wp.tid()
     if e >= n_edges[b]:
         return
@@ -106,11 +106,11 @@ def edge_residual_grad_kernel(
     dr = rest[b, i] - rest[b, j]
     r = _length_term(dp, squared) - _length_term(dr, squared)
     g = adj_out[b, e] * _sign(r)
-    if adj_pred:
+    if adj_pred.shape[0] > 0:
         gp = g * _length_grad(dp, squared)
         wp.atomic_add(adj_pred, b, i, gp)
         wp.atomic_sub(adj_pred, b, j, gp)
-    if adj_rest:
+    if adj_rest.shape[0] > 0:
         gr = g * _length_grad(dr, squared)
         wp.atomic_sub(adj_rest, b, i, gr)
         wp.atomic_add(adj_rest, b, j, gr)
@@ -146,7 +146,8 @@ def edge_residual_backward(adj_out: wp.array, pred: wp.array, rest: wp.array, ed
         return
     B, E = adj_out.shape
     wp.launch(edge_residual_grad_kernel, dim=(B, E), inputs=[adj_out, pred, rest, edges, n_edges, int(squared)],
-              outputs=[adj_pred, adj_rest], device=pred.device, record_tape=False)  # fmt: skip
+              outputs=[or_empty(adj_pred, pred.dtype, 2, pred.device), or_empty(adj_rest, rest.dtype, 2, pred.device)],
+              device=pred.device, record_tape=False)  # fmt: skip
 
 
 def edge_residuals(pred: wp.array, rest: wp.array, edges: wp.array, n_edges: wp.array,

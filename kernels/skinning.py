@@ -34,7 +34,7 @@ from typing import Any
 
 import warp as wp
 
-from ._common import PRECISIONS, active_tape, grad_or_none, with_grad
+from ._common import PRECISIONS, active_tape, grad_or_none, or_empty, with_grad
 from .rotations import rotation_of, rotation_vjp
 
 wp.set_module_options({"enable_backward": False})
@@ -163,7 +163,7 @@ def affine_grad_finish_kernel(
     adj_translations: wp.array2d(dtype=Any),
 ):
     """Thread (b, k): sum the chunk partials, then chain through o = C + t − R C and R(q).
-    Null adjoint arrays (None) are skipped."""
+    Empty adjoint arrays (size 0) are skipped."""
     b, k = wp.tid()
     gl = part_linear[b, 0, k]
     go = part_offset[b, 0, k]
@@ -171,11 +171,11 @@ def affine_grad_finish_kernel(
         gl += part_linear[b, c, k]
         go += part_offset[b, c, k]
     c_k = centres[b, k]
-    if adj_translations:
+    if adj_translations.shape[0] > 0:
         adj_translations[b, k] = adj_translations[b, k] + go
-    if adj_centres:
+    if adj_centres.shape[0] > 0:
         adj_centres[b, k] = adj_centres[b, k] + go - wp.transpose(linear[b, k]) @ go
-    if adj_rotations:
+    if adj_rotations.shape[0] > 0:
         adj_rotations[b, k] = adj_rotations[b, k] + rotation_vjp(rotations[b, k], gl - wp.outer(go, c_k))
 
 
@@ -264,7 +264,9 @@ def lbs_backward(
               device=device, record_tape=False)  # fmt: skip
     wp.launch(affine_grad_finish_kernel, dim=(B, K),
               inputs=[part_linear, part_offset, rotations, centres, linear],
-              outputs=[adj_rotations, adj_centres, adj_translations], device=device, record_tape=False)  # fmt: skip
+              outputs=[or_empty(adj_rotations, rotations.dtype, 2, device), or_empty(adj_centres, rest.dtype, 2, device),
+                       or_empty(adj_translations, rest.dtype, 2, device)],
+              device=device, record_tape=False)  # fmt: skip
 
 
 def lbs(
