@@ -1,0 +1,790 @@
+"""Reading and writing plain triangle geometry without reordering vertices.
+
+Formats: OBJ, OFF (own parsers), PLY, STL (trimesh, ``process=False, maintain_order=True``),
+glTF / GLB (own reader: accessors, scene-graph flattening, node transforms). What "the file's
+vertex order" means per format (docs/meshes.md):
+
+- OBJ: the ``v`` lines in file order, all of them (unreferenced ones included); ``vt``/``vn``
+  indices are ignored, so vertices are never split at UV seams on load.
+- OFF, PLY: the vertex list in file order.
+- STL: a triangle soup; the vertices are the 3F triangle corners in file order (vertex
+  ``3f + c`` is corner ``c`` of facet ``f``). Weld them (``sfpt_warp.mesh.weld``) for a graph.
+- glTF / GLB: the POSITION accessors of every triangle primitive of every mesh node of the
+  scene, concatenated in scene depth-first node order (children in listed order), then
+  primitive order; a mesh used by two nodes appears twice. Node transforms are applied.
+
+Faces keep the file's order (each polygon fan-triangulated in place) for OBJ, OFF, STL, glTF;
+PLY faces come in trimesh's order (triangles of the same polygon size grouped).
+
+All positions are returned in the project frame (+Y up, +Z front, docs/conventions.md): the
+``up`` / ``front`` arguments declare the file's axes and are rotated away on load and back on
+save. Units are untouched.
+"""
+
+from __future__ import annotations
+
+import base64
+import json
+import os
+import struct
+from dataclasses import dataclass, field
+from pathlib import Path
+
+import numpy as np
+
+from sfpt_warp.errors import InputError
+
+MESH_EXTENSIONS = (".obj", ".off", ".ply", ".stl", ".gltf", ".glb")
+
+_AXES = {
+    "+x": (1.0, 0.0, 0.0), "-x": (-1.0, 0.0, 0.0),
+    "+y": (0.0, 1.0, 0.0), "-y": (0.0, -1.0, 0.0),
+    "+z": (0.0, 0.0, 1.0), "-z": (0.0, 0.0, -1.0),
+}
+
+
+# ----------------------------------------------------------------------------- conventions
+def axis_rotation(up: str = "+y", front: str = "+z") -> np.ndarray:
+    """Rotation from a file's axis convention into the project frame (+Y up, +Z front).
+
+    Args:
+        up: the file's up axis, one of "+x", "-x", "+y", "-y", "+z", "-z".
+        front: the direction the character faces in the file, perpendicular to ``up``.
+    Returns:
+        (3, 3) float64 proper rotation R with ``v_project = R @ v_file``. Examples:
+        ("+y", "+z") -> identity (glTF); ("+z", "-y") -> anny / Blender characters.
+    """
+    try:
+        u = np.array(_AXES[up.strip().lower()])
+        f = np.array(_AXES[front.strip().lower()])
+    except (KeyError, AttributeError):
+        raise InputError(f"axis convention up={up!r}, front={front!r}: each must be one of "
+                         f"{', '.join(_AXES)}") from None
+    if abs(float(u @ f)) > 0.5:
+        raise InputError(f"axis convention up={up!r}, front={front!r}: up and front must be "
+                         "perpendicular axes (e.g. up='+z', front='-y')")
+    left = np.cross(u, f)  # +X = the character's left = up x front (right-handed)
+    return np.stack([left, u, f]).astype(np.float64)
+
+
+def to_project_frame(points: np.ndarray, up: str = "+y", front: str = "+z") -> np.ndarray:
+    """(…, 3) points in the file's axes -> project frame (+Y up, +Z front)."""
+    return np.asarray(points, dtype=np.float64) @ axis_rotation(up, front).T
+
+
+def from_project_frame(points: np.ndarray, up: str = "+y", front: str = "+z") -> np.ndarray:
+    """(…, 3) points in the project frame -> the file's axes (inverse of to_project_frame)."""
+    return np.asarray(points, dtype=np.float64) @ axis_rotation(up, front)
+
+
+# ----------------------------------------------------------------------------- data
+@dataclass
+class MeshPiece:
+    """A contiguous block of a loaded mesh that came from one source element.
+
+    Attributes:
+        name: glTF "<node name>/<primitive index>", OBJ object/group name, or the file stem.
+        vertex_start, vertex_count: the block's rows in ``Mesh.vertices``.
+        face_start, face_count: the block's rows in ``Mesh.faces``.
+        node: glTF node index (-1 for other formats).
+        mesh: glTF mesh index (-1 for other formats).
+        primitive: glTF primitive index within the mesh (-1 for other formats).
+        skinned: True when the glTF node has a skin (placed as ``load_gltf_primitives`` says).
+    """
+
+    name: str
+    vertex_start: int
+    vertex_count: int
+    face_start: int
+    face_count: int
+    node: int = -1
+    mesh: int = -1
+    primitive: int = -1
+    skinned: bool = False
+
+
+@dataclass
+class Mesh:
+    """A triangle mesh as read from a file, in the project frame, file vertex order kept.
+
+    Attributes:
+        vertices: (N, 3) float64 positions, +Y up, +Z front, the file's units.
+        faces: (F, 3) int64 triangles into ``vertices`` (counter-clockwise = outward).
+        path: the source file, or None.
+        up, front: the axis convention declared for the file (to write results back).
+        pieces: per source element (glTF primitive, OBJ group, ...) vertex / face blocks.
+    """
+
+    vertices: np.ndarray
+    faces: np.ndarray
+    path: str | None = None
+    up: str = "+y"
+    front: str = "+z"
+    pieces: list[MeshPiece] = field(default_factory=list)
+
+    @property
+    def n_verts(self) -> int:
+        return int(len(self.vertices))
+
+    @property
+    def n_faces(self) -> int:
+        return int(len(self.faces))
+
+    def to_file_frame(self, points: np.ndarray) -> np.ndarray:
+        """(…, 3) project-frame points (e.g. a posed result) -> this file's declared axes."""
+        return from_project_frame(points, self.up, self.front)
+
+
+# ----------------------------------------------------------------------------- helpers
+def _fan(poly: list[int]) -> list[tuple[int, int, int]]:
+    """Fan-triangulate one polygon (k >= 3 indices) in place: (p0, p_i, p_i+1)."""
+    return [(poly[0], poly[i], poly[i + 1]) for i in range(1, len(poly) - 1)]
+
+
+def _as_faces(tris) -> np.ndarray:
+    return np.asarray(tris, dtype=np.int64).reshape(-1, 3)
+
+
+def _check_faces_in_range(faces: np.ndarray, n: int, path) -> None:
+    if faces.size and (faces.min() < 0 or faces.max() >= n):
+        bad = int(faces.max()) if faces.max() >= n else int(faces.min())
+        raise InputError(f"face index {bad} out of range for {n} vertices: the file is "
+                         "corrupt or truncated; re-export it", path)
+
+
+# ----------------------------------------------------------------------------- OBJ / OFF
+def _read_obj(path: Path) -> tuple[np.ndarray, np.ndarray, list[MeshPiece]]:
+    """OBJ: every ``v`` line in order; ``f`` polygons fan-triangulated; 1-based / negative indices."""
+    verts: list[list[float]] = []
+    tris: list[tuple[int, int, int]] = []
+    groups: list[tuple[str, int]] = []  # (name, first face index)
+    with open(path, encoding="utf-8", errors="replace") as fh:
+        for lineno, line in enumerate(fh, 1):
+            parts = line.split()
+            if not parts:
+                continue
+            tag = parts[0]
+            try:
+                if tag == "v":
+                    verts.append([float(x) for x in parts[1:4]])
+                    if len(verts[-1]) != 3:
+                        raise ValueError("a vertex needs 3 coordinates")
+                elif tag == "f":
+                    poly = []
+                    for tok in parts[1:]:
+                        i = int(tok.split("/")[0])
+                        poly.append(i - 1 if i > 0 else len(verts) + i)
+                        if i == 0:
+                            raise ValueError("OBJ indices start at 1")
+                    if len(poly) < 3:
+                        raise ValueError("a face needs at least 3 vertices")
+                    tris.extend(_fan(poly))
+                elif tag in ("o", "g"):
+                    groups.append((" ".join(parts[1:]) or tag, len(tris)))
+            except ValueError as e:
+                raise InputError(f"line {lineno} is not valid OBJ ({e}): {line.strip()[:80]!r}",
+                                 path) from None
+    v = np.asarray(verts, dtype=np.float64).reshape(-1, 3)
+    f = _as_faces(tris)
+    _check_faces_in_range(f, len(v), path)
+    return v, f, _obj_pieces(groups, v, f, path)
+
+
+def _obj_pieces(groups, v, f, path) -> list[MeshPiece]:
+    """Face blocks per OBJ object/group (vertices are shared: each piece spans all of them)."""
+    starts = [(n, s) for n, s in groups if s < len(f)]
+    if not starts or starts[0][1] != 0:
+        starts.insert(0, (Path(path).stem, 0))
+    # consecutive groups starting at the same face: keep the last name
+    dedup: list[tuple[str, int]] = []
+    for n, s in starts:
+        if dedup and dedup[-1][1] == s:
+            dedup[-1] = (n, s)
+        else:
+            dedup.append((n, s))
+    ends = [s for _, s in dedup[1:]] + [len(f)]
+    return [MeshPiece(n, 0, len(v), s, e - s) for (n, s), e in zip(dedup, ends)]
+
+
+def _read_off(path: Path) -> tuple[np.ndarray, np.ndarray]:
+    """OFF / COFF / NOFF: header, counts, vertices (extra columns ignored), polygon faces."""
+    with open(path, encoding="utf-8", errors="replace") as fh:
+        lines = [ln.split("#", 1)[0].strip() for ln in fh]
+    lines = [ln for ln in lines if ln]
+    if not lines or not lines[0].upper().lstrip("CNST4").startswith("OFF"):
+        raise InputError("not an OFF file (no 'OFF' header)", path)
+    head = lines[0].split()
+    rest = head[1:] + []  # counts may follow the keyword on the same line
+    body = lines[1:]
+    if len(rest) < 2:
+        rest, body = body[0].split(), body[1:]
+    try:
+        nv, nf = int(rest[0]), int(rest[1])
+        v = np.array([[float(x) for x in body[i].split()[:3]] for i in range(nv)], dtype=np.float64)
+        tris = []
+        for i in range(nf):
+            tok = body[nv + i].split()
+            k = int(tok[0])
+            poly = [int(t) for t in tok[1:1 + k]]
+            if k < 3 or len(poly) != k:
+                raise ValueError(f"face {i} has {len(poly)} of {k} indices")
+            tris.extend(_fan(poly))
+    except (ValueError, IndexError) as e:
+        raise InputError(f"broken OFF body ({e}): the file is corrupt or truncated", path) from None
+    v = v.reshape(-1, 3)
+    f = _as_faces(tris)
+    _check_faces_in_range(f, len(v), path)
+    return v, f
+
+
+# ----------------------------------------------------------------------------- PLY / STL
+def _read_trimesh(path: Path) -> tuple[np.ndarray, np.ndarray]:
+    """PLY / STL through trimesh without processing (no merging, vertex order kept)."""
+    import trimesh
+
+    try:
+        m = trimesh.load(str(path), process=False, maintain_order=True, force="mesh")
+    except Exception as e:  # trimesh raises many types on garbage
+        raise InputError(f"could not read the mesh ({type(e).__name__}: {e}); is it a valid "
+                         f"{path.suffix[1:].upper()} file?", path) from None
+    v = np.asarray(getattr(m, "vertices", np.zeros((0, 3))), dtype=np.float64).reshape(-1, 3)
+    f = np.asarray(getattr(m, "faces", np.zeros((0, 3))), dtype=np.int64).reshape(-1, 3)
+    _check_faces_in_range(f, len(v), path)
+    return v, f
+
+
+# ----------------------------------------------------------------------------- glTF
+_COMPONENT = {5120: np.int8, 5121: np.uint8, 5122: np.int16, 5123: np.uint16,
+              5125: np.uint32, 5126: np.float32}
+_NCOMP = {"SCALAR": 1, "VEC2": 2, "VEC3": 3, "VEC4": 4, "MAT2": 4, "MAT3": 9, "MAT4": 16}
+
+
+@dataclass
+class GltfDocument:
+    """A parsed glTF 2.0 file: its JSON and its buffers' bytes.
+
+    Attributes:
+        path: the file.
+        json: the glTF JSON object (dict).
+        buffers: the bytes of each buffer (GLB BIN chunk, data URIs, external .bin files).
+    """
+
+    path: str
+    json: dict
+    buffers: list[bytes]
+
+
+@dataclass
+class GltfPrimitive:
+    """One triangle primitive of one mesh node, positions already in scene (world) space.
+
+    Attributes:
+        node, mesh, primitive: glTF indices; name "<node name>/<primitive index>".
+        world: (4, 4) float64 world matrix of the node at its rest (non-animated) TRS.
+        skinned: whether the node has a skin.
+        positions: (n, 3) float64 POSITION accessor placed in the scene (world matrix, or
+            for skinned nodes as ``load_gltf_primitives``'s ``skinned`` says).
+        faces: (f, 3) int64 local triangle indices (strips and fans converted).
+        position_accessor: index of the POSITION accessor (to fetch matching attributes,
+            e.g. JOINTS_0 / WEIGHTS_0, with ``gltf_accessor``).
+    """
+
+    node: int
+    mesh: int
+    primitive: int
+    name: str
+    world: np.ndarray
+    skinned: bool
+    positions: np.ndarray
+    faces: np.ndarray
+    position_accessor: int
+
+
+def read_gltf(path: str | os.PathLike) -> GltfDocument:
+    """Parse a .gltf (JSON + buffers) or .glb file; raises InputError for broken files."""
+    path = Path(path)
+    try:
+        raw = path.read_bytes()
+    except OSError as e:
+        raise InputError(f"cannot read the file ({e.strerror})", path) from None
+    bin_chunk = None
+    try:
+        if raw[:4] == b"glTF":
+            _, version, length = struct.unpack_from("<4sII", raw, 0)
+            if version != 2:
+                raise ValueError(f"glTF version {version}, only 2 is supported")
+            off, doc = 12, None
+            while off + 8 <= min(length, len(raw)):
+                clen, ctype = struct.unpack_from("<II", raw, off)
+                chunk = raw[off + 8: off + 8 + clen]
+                if ctype == 0x4E4F534A:  # JSON
+                    doc = json.loads(chunk.decode("utf-8"))
+                elif ctype == 0x004E4942:  # BIN
+                    bin_chunk = chunk
+                off += 8 + clen + (-clen % 4)
+            if doc is None:
+                raise ValueError("GLB without a JSON chunk")
+        else:
+            doc = json.loads(raw.decode("utf-8"))
+        if not isinstance(doc, dict) or "asset" not in doc:
+            raise ValueError("no 'asset' object: not glTF")
+        buffers = []
+        for i, b in enumerate(doc.get("buffers", [])):
+            uri = b.get("uri")
+            if uri is None:
+                if bin_chunk is None:
+                    raise ValueError(f"buffer {i} has no uri and there is no GLB BIN chunk")
+                buffers.append(bin_chunk)
+            elif uri.startswith("data:"):
+                buffers.append(base64.b64decode(uri.split(",", 1)[1]))
+            else:
+                from urllib.parse import unquote
+
+                buffers.append((path.parent / unquote(uri)).read_bytes())
+    except InputError:
+        raise
+    except (ValueError, UnicodeDecodeError, struct.error, OSError, KeyError, IndexError) as e:
+        raise InputError(f"not a readable glTF 2.0 file ({e}); re-export it as glTF 2.0", path) \
+            from None
+    required = set(doc.get("extensionsRequired", []))
+    unsupported = required & {"KHR_draco_mesh_compression", "EXT_meshopt_compression",
+                              "KHR_mesh_quantization"}
+    if unsupported:
+        raise InputError(f"compressed geometry ({', '.join(sorted(unsupported))}) is not "
+                         "supported; re-export without mesh compression", path)
+    return GltfDocument(str(path), doc, buffers)
+
+
+def gltf_accessor(doc: GltfDocument, index: int) -> np.ndarray:
+    """Read accessor ``index``: (count, ncomp) array (float64 for float / normalized, else int64).
+
+    Handles byteStride, byteOffset, normalized integers, sparse substitution and accessors
+    without a bufferView (zeros). Matrix accessors come flat (count, 4|9|16), column-major.
+    """
+    try:
+        acc = doc.json["accessors"][index]
+        ctype = _COMPONENT[acc["componentType"]]
+        ncomp = _NCOMP[acc["type"]]
+        count = int(acc["count"])
+        out = _read_view(doc, acc.get("bufferView"), acc.get("byteOffset", 0), ctype, ncomp, count)
+        if "sparse" in acc:
+            sp = acc["sparse"]
+            n = int(sp["count"])
+            ityp = _COMPONENT[sp["indices"]["componentType"]]
+            idx = _read_view(doc, sp["indices"]["bufferView"], sp["indices"].get("byteOffset", 0),
+                             ityp, 1, n)[:, 0].astype(np.int64)
+            val = _read_view(doc, sp["values"]["bufferView"], sp["values"].get("byteOffset", 0),
+                             ctype, ncomp, n)
+            out = out.copy()
+            out[idx] = val
+    except (KeyError, IndexError, ValueError, TypeError) as e:
+        raise InputError(f"accessor {index} is broken ({type(e).__name__}: {e}); the file is "
+                         "corrupt or truncated", doc.path) from None
+    if ctype == np.float32:
+        return out.astype(np.float64)
+    if acc.get("normalized", False):
+        info = np.iinfo(ctype)
+        x = out.astype(np.float64) / info.max
+        return np.maximum(x, -1.0) if info.min < 0 else x
+    return out.astype(np.int64)
+
+
+def _read_view(doc: GltfDocument, view_index, byte_offset: int, ctype, ncomp: int,
+               count: int) -> np.ndarray:
+    """(count, ncomp) raw array of ``ctype`` from a bufferView (zeros without one)."""
+    if view_index is None:
+        return np.zeros((count, ncomp), dtype=ctype)
+    view = doc.json["bufferViews"][view_index]
+    buf = doc.buffers[view["buffer"]]
+    item = np.dtype(ctype).itemsize * ncomp
+    stride = view.get("byteStride") or item
+    start = view.get("byteOffset", 0) + byte_offset
+    need = start + (count - 1) * stride + item if count else start
+    if need > len(buf) or need > view.get("byteOffset", 0) + view["byteLength"] + 0:
+        raise ValueError(f"accessor runs past the end of its buffer ({need} > {len(buf)} bytes)")
+    if count == 0:
+        return np.zeros((0, ncomp), dtype=ctype)
+    arr = np.ndarray((count, ncomp), dtype=np.dtype(ctype).newbyteorder("<"), buffer=buf,
+                     offset=start, strides=(stride, np.dtype(ctype).itemsize))
+    return np.array(arr, dtype=ctype)
+
+
+def gltf_node_local(node: dict) -> np.ndarray:
+    """(4, 4) float64 local matrix of a glTF node: ``matrix`` or T * R * S (quaternion xyzw)."""
+    if "matrix" in node:
+        return np.asarray(node["matrix"], dtype=np.float64).reshape(4, 4).T  # column-major
+    t = np.asarray(node.get("translation", [0, 0, 0]), dtype=np.float64)
+    x, y, z, w = np.asarray(node.get("rotation", [0, 0, 0, 1]), dtype=np.float64)
+    s = np.asarray(node.get("scale", [1, 1, 1]), dtype=np.float64)
+    n = x * x + y * y + z * z + w * w
+    x, y, z, w = (np.array([x, y, z, w]) / np.sqrt(n)) if n > 0 else (0.0, 0.0, 0.0, 1.0)
+    r = np.array([
+        [1 - 2 * (y * y + z * z), 2 * (x * y - z * w), 2 * (x * z + y * w)],
+        [2 * (x * y + z * w), 1 - 2 * (x * x + z * z), 2 * (y * z - x * w)],
+        [2 * (x * z - y * w), 2 * (y * z + x * w), 1 - 2 * (x * x + y * y)],
+    ])
+    m = np.eye(4)
+    m[:3, :3] = r * s[None, :]
+    m[:3, 3] = t
+    return m
+
+
+def gltf_scene_nodes(doc: GltfDocument, scene: int | None = None) -> list[tuple[int, np.ndarray]]:
+    """Flatten the scene graph: [(node index, (4, 4) world matrix)] in depth-first order.
+
+    Uses ``scene`` (default: the file's ``scene``, else scene 0; with no scenes at all, every
+    root node in index order). Children follow their parent in listed order; world matrices
+    use each node's rest TRS / matrix (no animation). Cycles raise InputError.
+    """
+    js = doc.json
+    nodes = js.get("nodes", [])
+    scenes = js.get("scenes", [])
+    if scene is None:
+        scene = js.get("scene", 0)
+    if scenes:
+        try:
+            roots = list(scenes[scene].get("nodes", []))
+        except (IndexError, TypeError):
+            raise InputError(f"scene {scene} does not exist ({len(scenes)} scenes)", doc.path) \
+                from None
+    else:
+        children = {c for n in nodes for c in n.get("children", [])}
+        roots = [i for i in range(len(nodes)) if i not in children]
+    out: list[tuple[int, np.ndarray]] = []
+    stack = [(r, np.eye(4), ()) for r in reversed(roots)]
+    while stack:
+        i, parent, ancestors = stack.pop()
+        if i in ancestors or not 0 <= i < len(nodes):
+            raise InputError(f"node {i} is out of range or in a cycle of the scene graph",
+                             doc.path)
+        world = parent @ gltf_node_local(nodes[i])
+        out.append((i, world))
+        for c in reversed(nodes[i].get("children", [])):
+            stack.append((c, world, ancestors + (i,)))
+    return out
+
+
+def _primitive_faces(doc: GltfDocument, prim: dict, n: int) -> np.ndarray | None:
+    """(f, 3) local triangles of a primitive (modes 4, 5, 6); None for points / lines."""
+    mode = prim.get("mode", 4)
+    if mode not in (4, 5, 6):
+        return None
+    idx = (gltf_accessor(doc, prim["indices"])[:, 0] if "indices" in prim
+           else np.arange(n, dtype=np.int64))
+    if mode == 4:
+        return idx[: len(idx) // 3 * 3].reshape(-1, 3)
+    k = np.arange(max(len(idx) - 2, 0))
+    if mode == 5:  # strip: alternate winding
+        even = k % 2 == 0
+        a, b, c = idx[k], idx[k + 1], idx[k + 2]
+        return np.stack([a, np.where(even, b, c), np.where(even, c, b)], axis=1)
+    return np.stack([np.full_like(k, idx[0]), idx[k + 1], idx[k + 2]], axis=1)  # fan
+
+
+SKINNED_MODES = ("bind", "rest", "node", "raw")
+
+
+def gltf_skin_matrices(doc: GltfDocument, skin_index: int,
+                       worlds: dict[int, np.ndarray] | None = None) -> np.ndarray:
+    """(J, 4, 4) skinning matrices ``world(joint_j) @ inverseBind_j`` at the nodes' rest TRS.
+
+    A skinned vertex is placed at ``sum_j w_j M_j v`` (glTF spec). ``worlds``: node -> world
+    matrix (default: ``gltf_scene_nodes``; joints outside the scene use their own chain).
+    """
+    js = doc.json
+    try:
+        skin = js["skins"][skin_index]
+        joints = list(skin["joints"])
+    except (KeyError, IndexError, TypeError):
+        raise InputError(f"skin {skin_index} is missing or has no joints", doc.path) from None
+    if "inverseBindMatrices" in skin:
+        ibm = gltf_accessor(doc, skin["inverseBindMatrices"]).reshape(-1, 4, 4).transpose(0, 2, 1)
+        if len(ibm) < len(joints):
+            raise InputError(f"skin {skin_index}: {len(ibm)} inverse bind matrices for "
+                             f"{len(joints)} joints", doc.path)
+    else:
+        ibm = np.tile(np.eye(4), (len(joints), 1, 1))
+    worlds = dict(gltf_scene_nodes(doc)) if worlds is None else worlds
+    parent = {c: i for i, n in enumerate(js.get("nodes", [])) for c in n.get("children", [])}
+
+    def world(j: int) -> np.ndarray:
+        if j in worlds:
+            return worlds[j]
+        m = gltf_node_local(js["nodes"][j])
+        return world(parent[j]) @ m if j in parent else m
+
+    return np.stack([world(j) for j in joints]) @ ibm[: len(joints)]
+
+
+def _skin_weights(doc: GltfDocument, prim: dict, n: int) -> tuple[np.ndarray, np.ndarray]:
+    """(n, 4k) joint indices and weights (NaN -> 0) over all JOINTS_i / WEIGHTS_i sets."""
+    att = prim.get("attributes", {})
+    js, ws, i = [], [], 0
+    while f"JOINTS_{i}" in att and f"WEIGHTS_{i}" in att:
+        js.append(gltf_accessor(doc, att[f"JOINTS_{i}"]))
+        ws.append(np.nan_to_num(gltf_accessor(doc, att[f"WEIGHTS_{i}"]), nan=0.0))
+        i += 1
+    if not js:
+        return np.zeros((n, 0), np.int64), np.zeros((n, 0))
+    return np.concatenate(js, axis=1), np.concatenate(ws, axis=1)
+
+
+def _bind_placement(doc: GltfDocument, skin_index: int, mats: np.ndarray, joints: np.ndarray,
+                    weights: np.ndarray) -> np.ndarray:
+    """(4, 4) rigid placement of the bind-shape geometry: M of the skin's root joint.
+
+    Root joints are skin joints with no skin joint above them; with several (IK targets),
+    the one whose subtree carries the most skin weight. When the rest pose is the bind pose
+    every M_j equals this matrix and the result is exactly the displayed rest shape.
+    """
+    js = doc.json
+    skin_joints = list(js["skins"][skin_index]["joints"])
+    parent = {c: i for i, n in enumerate(js.get("nodes", [])) for c in n.get("children", [])}
+    in_skin = set(skin_joints)
+
+    def root_of(j: int) -> int:
+        top = j
+        while j in parent:
+            j = parent[j]
+            if j in in_skin:
+                top = j
+        return top
+
+    total = np.bincount(joints.reshape(-1), weights.reshape(-1), minlength=len(skin_joints)) \
+        if joints.size else np.zeros(len(skin_joints))
+    per_root: dict[int, float] = {}
+    for k, j in enumerate(skin_joints):
+        r = root_of(j)
+        per_root[r] = per_root.get(r, 0.0) + float(total[k])
+    best = max(per_root, key=lambda r: (per_root[r], -skin_joints.index(r)))
+    return mats[skin_joints.index(best)]
+
+
+def load_gltf_primitives(doc: GltfDocument, scene: int | None = None,
+                         skinned: str = "bind") -> list[GltfPrimitive]:
+    """Every triangle primitive of every mesh node of the scene, in scene depth-first order.
+
+    Unskinned nodes: positions get the node's world matrix. Skinned nodes (the glTF spec
+    ignores their node transform; joints place the mesh), by ``skinned``:
+        "bind": the stored bind shape placed rigidly by the skin root joint's
+            ``world @ inverseBind`` (the T-pose as modelled; equals "rest" whenever the
+            file's rest pose is its bind pose),
+        "rest": linear blend skinning at the nodes' rest TRS (what a viewer shows with no
+            animation; differs from "bind" in files whose rest pose is not the bind pose),
+        "node": the node's world matrix (trimesh's behaviour; wrong for several files),
+        "raw": the POSITION accessor untransformed.
+    Points / lines primitives are skipped.
+    """
+    if skinned not in SKINNED_MODES:
+        raise InputError(f"skinned={skinned!r}: use one of {', '.join(SKINNED_MODES)}", doc.path)
+    meshes = doc.json.get("meshes", [])
+    nodes = doc.json.get("nodes", [])
+    flat = gltf_scene_nodes(doc, scene)
+    worlds = dict(flat)
+    out = []
+    for ni, world in flat:
+        node = nodes[ni]
+        if "mesh" not in node:
+            continue
+        mi = node["mesh"]
+        has_skin = "skin" in node
+        try:
+            prims = meshes[mi]["primitives"]
+        except (IndexError, KeyError, TypeError):
+            raise InputError(f"node {ni} points to a missing mesh {mi}", doc.path) from None
+        for pi, prim in enumerate(prims):
+            if "POSITION" not in prim.get("attributes", {}):
+                continue
+            pa = prim["attributes"]["POSITION"]
+            p = gltf_accessor(doc, pa)
+            if p.shape[1] != 3:
+                raise InputError(f"mesh {mi} primitive {pi}: POSITION is not VEC3", doc.path)
+            f = _primitive_faces(doc, prim, len(p))
+            if f is None:
+                continue
+            _check_faces_in_range(f, len(p), doc.path)
+            place = world
+            if has_skin and skinned != "node":
+                place = np.eye(4)
+                if skinned in ("bind", "rest"):
+                    mats = gltf_skin_matrices(doc, node["skin"], worlds)
+                    jt, wt = _skin_weights(doc, prim, len(p))
+                    if jt.size and jt.max() >= len(mats):
+                        raise InputError(f"mesh {mi} primitive {pi}: joint index {jt.max()} "
+                                         f"out of range for {len(mats)} skin joints", doc.path)
+                    place = _bind_placement(doc, node["skin"], mats, jt, wt)
+                    if skinned == "rest" and jt.size:
+                        p = _skin_rest(p, mats, jt, wt, place)
+                        place = None
+            if place is not None:
+                p = p @ place[:3, :3].T + place[:3, 3]
+                if np.linalg.det(place[:3, :3]) < 0:  # mirrored node: keep outward winding
+                    f = f[:, [0, 2, 1]]
+            name = f"{node.get('name', f'node{ni}')}/{pi}"
+            out.append(GltfPrimitive(ni, mi, pi, name, world, has_skin, p, f, pa))
+    return out
+
+
+def _skin_rest(p: np.ndarray, mats: np.ndarray, jt: np.ndarray, wt: np.ndarray,
+               fallback: np.ndarray) -> np.ndarray:
+    """(n, 3) LBS ``sum_j w_j M_j p`` with weights renormalised; weightless rows use ``fallback``."""
+    s = wt.sum(axis=1, keepdims=True)
+    w = np.divide(wt, s, out=np.zeros_like(wt), where=s > 1e-12)
+    m = np.einsum("nk,nkij->nij", w, mats[jt])  # (n, 4, 4)
+    m[s[:, 0] <= 1e-12] = fallback
+    return np.einsum("nij,nj->ni", m[:, :3, :3], p) + m[:, :3, 3]
+
+
+def _read_gltf_mesh(path: Path, skinned: str) -> tuple[np.ndarray, np.ndarray, list[MeshPiece]]:
+    prims = load_gltf_primitives(read_gltf(path), skinned=skinned)
+    vs, fs, pieces = [], [], []
+    nv = nf = 0
+    for p in prims:
+        vs.append(p.positions)
+        fs.append(p.faces + nv)
+        pieces.append(MeshPiece(p.name, nv, len(p.positions), nf, len(p.faces), p.node, p.mesh,
+                                p.primitive, p.skinned))
+        nv += len(p.positions)
+        nf += len(p.faces)
+    v = np.concatenate(vs) if vs else np.zeros((0, 3))
+    f = np.concatenate(fs) if fs else np.zeros((0, 3), dtype=np.int64)
+    return v, f.astype(np.int64), pieces
+
+
+# ----------------------------------------------------------------------------- public
+def load_mesh(path: str | os.PathLike, up: str = "+y", front: str = "+z",
+              skinned: str = "bind") -> Mesh:
+    """Read a triangle mesh (OBJ, OFF, PLY, STL, glTF, GLB), keeping the file's vertex order.
+
+    Args:
+        path: the file; the format comes from the extension.
+        up, front: the file's axis convention (default glTF's +Y up, +Z front; anny / Blender
+            Z-up characters: up="+z", front="-y"). Positions are rotated into +Y up, +Z front.
+        skinned: glTF only: how skinned meshes are placed ("bind", "rest", "node", "raw";
+            see ``load_gltf_primitives``).
+    Returns:
+        Mesh with (N, 3) float64 vertices in the file's order and units, (F, 3) int64 faces,
+        polygons fan-triangulated. No vertex is merged or dropped (module docstring).
+    Raises:
+        InputError: missing, unreadable, unsupported or garbage files, and meshes with no
+        vertices. (Mesh quality — NaN, degenerate faces, ... — is ``check_mesh``'s job.)
+    """
+    path = Path(path)
+    rot = axis_rotation(up, front)
+    ext = path.suffix.lower()
+    if ext not in MESH_EXTENSIONS:
+        raise InputError(f"unsupported mesh format {ext or '(no extension)'!r}; use one of "
+                         f"{', '.join(MESH_EXTENSIONS)}", path)
+    if not path.is_file():
+        raise InputError("file not found" if not path.exists() else "not a regular file", path)
+    pieces = None
+    if ext == ".obj":
+        v, f, pieces = _read_obj(path)
+    elif ext == ".off":
+        v, f = _read_off(path)
+    elif ext in (".ply", ".stl"):
+        v, f = _read_trimesh(path)
+    else:
+        v, f, pieces = _read_gltf_mesh(path, skinned)
+    if len(v) == 0:
+        raise InputError("the file contains no vertices (no triangle geometry was found); "
+                         "export the character's mesh into it", path)
+    if pieces is None:
+        pieces = [MeshPiece(path.stem, 0, len(v), 0, len(f))]
+    return Mesh(v @ rot.T, f, str(path), up, front, pieces)
+
+
+def save_mesh(path: str | os.PathLike, vertices: np.ndarray, faces: np.ndarray,
+              up: str = "+y", front: str = "+z") -> None:
+    """Write exactly these vertices, in this order, and these faces (by extension).
+
+    Args:
+        path: .obj, .off, .ply (binary, float64: exact), .stl (binary, float32, writes the
+            3F corners: reading it back gives ``vertices[faces].reshape(-1, 3)``) or .glb
+            (float32 POSITION, uint32 indices, one node, one primitive).
+        vertices: (N, 3) positions in the project frame (+Y up, +Z front).
+        faces: (F, 3) int triangles.
+        up, front: the axis convention to write in (rotates out of the project frame).
+    The file is written atomically (temp file, then ``os.replace``). OBJ / OFF use 17
+    significant digits, so float64 values round-trip exactly.
+    """
+    path = Path(path)
+    v = from_project_frame(np.asarray(vertices, dtype=np.float64).reshape(-1, 3), up, front)
+    f = np.asarray(faces, dtype=np.int64).reshape(-1, 3)
+    _check_faces_in_range(f, len(v), path)
+    writers = {".obj": _write_obj, ".off": _write_off, ".ply": _write_ply, ".stl": _write_stl,
+               ".glb": _write_glb}
+    ext = path.suffix.lower()
+    if ext not in writers:
+        raise InputError(f"cannot write {ext or '(no extension)'!r}; use one of "
+                         f"{', '.join(writers)}", path)
+    tmp = path.with_name(path.name + ".tmp")
+    with open(tmp, "wb") as fh:
+        writers[ext](fh, v, f)
+    os.replace(tmp, path)
+
+
+def _write_obj(fh, v, f):
+    fh.write(b"# sfpt-warp\n")
+    fh.write("".join(f"v {a!r} {b!r} {c!r}\n" for a, b, c in v.tolist()).encode())
+    fh.write("".join(f"f {a} {b} {c}\n" for a, b, c in (f + 1).tolist()).encode())
+
+
+def _write_off(fh, v, f):
+    fh.write(f"OFF\n{len(v)} {len(f)} 0\n".encode())
+    fh.write("".join(f"{a!r} {b!r} {c!r}\n" for a, b, c in v.tolist()).encode())
+    fh.write("".join(f"3 {a} {b} {c}\n" for a, b, c in f.tolist()).encode())
+
+
+def _write_ply(fh, v, f):
+    fh.write(("ply\nformat binary_little_endian 1.0\ncomment sfpt-warp\n"
+              f"element vertex {len(v)}\nproperty double x\nproperty double y\nproperty double z\n"
+              f"element face {len(f)}\nproperty list uchar int vertex_indices\nend_header\n")
+             .encode())
+    fh.write(v.astype("<f8").tobytes())
+    rec = np.zeros(len(f), dtype=[("n", "u1"), ("i", "<i4", (3,))])
+    rec["n"] = 3
+    rec["i"] = f
+    fh.write(rec.tobytes())
+
+
+def _write_stl(fh, v, f):
+    tri = v[f]  # (F, 3, 3)
+    n = np.cross(tri[:, 1] - tri[:, 0], tri[:, 2] - tri[:, 0])
+    ln = np.linalg.norm(n, axis=1, keepdims=True)
+    n = np.divide(n, ln, out=np.zeros_like(n), where=ln > 0)
+    rec = np.zeros(len(f), dtype=[("n", "<f4", (3,)), ("v", "<f4", (3, 3)), ("a", "<u2")])
+    rec["n"] = n
+    rec["v"] = tri
+    fh.write(b"sfpt-warp binary STL".ljust(80, b" "))
+    fh.write(struct.pack("<I", len(f)))
+    fh.write(rec.tobytes())
+
+
+def _write_glb(fh, v, f):
+    pos = v.astype("<f4")
+    idx = f.astype("<u4").reshape(-1)
+    pos_b, idx_b = pos.tobytes(), idx.tobytes()
+    pad = -len(pos_b) % 4
+    blob = pos_b + b"\0" * pad + idx_b
+    lo = pos.min(axis=0).tolist() if len(pos) else [0, 0, 0]
+    hi = pos.max(axis=0).tolist() if len(pos) else [0, 0, 0]
+    doc = {
+        "asset": {"version": "2.0", "generator": "sfpt-warp"},
+        "scene": 0, "scenes": [{"nodes": [0]}], "nodes": [{"mesh": 0}],
+        "meshes": [{"primitives": [{"attributes": {"POSITION": 0}, "indices": 1, "mode": 4}]}],
+        "buffers": [{"byteLength": len(blob)}],
+        "bufferViews": [{"buffer": 0, "byteOffset": 0, "byteLength": len(pos_b), "target": 34962},
+                        {"buffer": 0, "byteOffset": len(pos_b) + pad, "byteLength": len(idx_b),
+                         "target": 34963}],
+        "accessors": [{"bufferView": 0, "componentType": 5126, "count": len(pos), "type": "VEC3",
+                       "min": lo, "max": hi},
+                      {"bufferView": 1, "componentType": 5125, "count": len(idx), "type": "SCALAR"}],
+    }
+    js = json.dumps(doc, separators=(",", ":")).encode()
+    js += b" " * (-len(js) % 4)
+    blob += b"\0" * (-len(blob) % 4)
+    total = 12 + 8 + len(js) + 8 + len(blob)
+    fh.write(struct.pack("<4sII", b"glTF", 2, total))
+    fh.write(struct.pack("<II", len(js), 0x4E4F534A) + js)
+    fh.write(struct.pack("<II", len(blob), 0x004E4942) + blob)
