@@ -10,8 +10,9 @@ vertex order" means per format (docs/meshes.md):
 - STL: a triangle soup; the vertices are the 3F triangle corners in file order (vertex
   ``3f + c`` is corner ``c`` of facet ``f``). Weld them (``sfpt_warp.mesh.weld``) for a graph.
 - glTF / GLB: the POSITION accessors of every triangle primitive of every mesh node of the
-  scene, concatenated in scene depth-first node order (children in listed order), then
-  primitive order; a mesh used by two nodes appears twice. Node transforms are applied.
+  default scene, concatenated by ascending node index, then primitive order (the order of
+  ``sfpt_warp.rig.gltf``); a mesh used by two nodes appears twice. Node transforms applied;
+  skinned meshes in their bind pose (``load_gltf_primitives``).
 
 Faces keep the file's order (each polygon fan-triangulated in place) for OBJ, OFF, STL, glTF;
 PLY faces come in trimesh's order (triangles of the same polygon size grouped).
@@ -280,7 +281,7 @@ class GltfPrimitive:
 
     Attributes:
         node, mesh, primitive: glTF indices; name "<node name>/<primitive index>".
-        world: (4, 4) float64 world matrix of the node at its rest (non-animated) TRS.
+        world: (4, 4) float64 world matrix of the node at the file's (non-animated) TRS.
         skinned: whether the node has a skin.
         positions: (n, 3) float64 POSITION accessor placed in the scene (world matrix, or
             for skinned nodes as ``load_gltf_primitives``'s ``skinned`` says).
@@ -484,6 +485,23 @@ def _primitive_faces(doc: GltfDocument, prim: dict, n: int) -> np.ndarray | None
 SKINNED_MODES = ("bind", "rest", "node", "raw")
 
 
+def gltf_inverse_binds(doc: GltfDocument, skin_index: int) -> np.ndarray:
+    """(J, 4, 4) float64 inverse bind matrices of a skin (identity where the file has none)."""
+    js = doc.json
+    try:
+        skin = js["skins"][skin_index]
+        joints = list(skin["joints"])
+    except (KeyError, IndexError, TypeError):
+        raise InputError(f"skin {skin_index} is missing or has no joints", doc.path) from None
+    if "inverseBindMatrices" not in skin:
+        return np.tile(np.eye(4), (len(joints), 1, 1))
+    ibm = gltf_accessor(doc, skin["inverseBindMatrices"]).reshape(-1, 4, 4).transpose(0, 2, 1)
+    if len(ibm) < len(joints):
+        raise InputError(f"skin {skin_index}: {len(ibm)} inverse bind matrices for "
+                         f"{len(joints)} joints", doc.path)
+    return ibm[: len(joints)]
+
+
 def gltf_skin_matrices(doc: GltfDocument, skin_index: int,
                        worlds: dict[int, np.ndarray] | None = None) -> np.ndarray:
     """(J, 4, 4) skinning matrices ``world(joint_j) @ inverseBind_j`` at the nodes' rest TRS.
@@ -492,18 +510,8 @@ def gltf_skin_matrices(doc: GltfDocument, skin_index: int,
     matrix (default: ``gltf_scene_nodes``; joints outside the scene use their own chain).
     """
     js = doc.json
-    try:
-        skin = js["skins"][skin_index]
-        joints = list(skin["joints"])
-    except (KeyError, IndexError, TypeError):
-        raise InputError(f"skin {skin_index} is missing or has no joints", doc.path) from None
-    if "inverseBindMatrices" in skin:
-        ibm = gltf_accessor(doc, skin["inverseBindMatrices"]).reshape(-1, 4, 4).transpose(0, 2, 1)
-        if len(ibm) < len(joints):
-            raise InputError(f"skin {skin_index}: {len(ibm)} inverse bind matrices for "
-                             f"{len(joints)} joints", doc.path)
-    else:
-        ibm = np.tile(np.eye(4), (len(joints), 1, 1))
+    ibm = gltf_inverse_binds(doc, skin_index)
+    joints = list(js["skins"][skin_index]["joints"])
     worlds = dict(gltf_scene_nodes(doc)) if worlds is None else worlds
     parent = {c: i for i, n in enumerate(js.get("nodes", [])) for c in n.get("children", [])}
 
@@ -529,65 +537,101 @@ def _skin_weights(doc: GltfDocument, prim: dict, n: int) -> tuple[np.ndarray, np
     return np.concatenate(js, axis=1), np.concatenate(ws, axis=1)
 
 
-def _bind_placement(doc: GltfDocument, skin_index: int, mats: np.ndarray, joints: np.ndarray,
-                    weights: np.ndarray) -> np.ndarray:
-    """(4, 4) rigid placement of the bind-shape geometry: M of the skin's root joint.
+def _main_root(skin_joints: list[int], parent: dict[int, int]) -> int:
+    """Position in ``skin_joints`` of the root joint with the most skin joints below it.
 
-    Root joints are skin joints with no skin joint above them; with several (IK targets),
-    the one whose subtree carries the most skin weight. When the rest pose is the bind pose
-    every M_j equals this matrix and the result is exactly the displayed rest shape.
+    Root joints are skin joints with no skin joint above them (several with IK targets).
+    The same rule as ``sfpt_warp.rig.gltf``, so both readers agree on the bind placement.
+    """
+    in_skin = set(skin_joints)
+    count: dict[int, int] = {}
+    for j in skin_joints:
+        p, top = j, j
+        while p in parent:
+            p = parent[p]
+            if p in in_skin:
+                top = p
+        count[top] = count.get(top, 0) + 1
+    best = max(count, key=lambda j: (count[j], -skin_joints.index(j)))
+    return skin_joints.index(best)
+
+
+def gltf_bind_pose(doc: GltfDocument, scene: int | None = None
+                   ) -> tuple[dict[int, np.ndarray], dict[int, np.ndarray], dict[int, np.ndarray]]:
+    """World matrices of the bind pose, with the placement of each skinned mesh node.
+
+    A skin's bind shape is placed rigidly by ``A = world(r) @ IBM_r`` of its main root joint
+    r (``_main_root``); its joints' bind frames are ``A @ IBM_j^-1`` (first skin wins when two
+    skins share a joint); other nodes follow their parent with their file TRS. When the file's
+    node TRS is the bind pose, this equals the file's rest pose.
+
+    Returns:
+        rest_worlds: {node: (4, 4)} world matrices of the file's node TRS (scene nodes);
+        bind_worlds: {node: (4, 4)} world matrices of the bind pose;
+        placement: {skinned mesh node: (4, 4) A}.
     """
     js = doc.json
-    skin_joints = list(js["skins"][skin_index]["joints"])
-    parent = {c: i for i, n in enumerate(js.get("nodes", [])) for c in n.get("children", [])}
-    in_skin = set(skin_joints)
-
-    def root_of(j: int) -> int:
-        top = j
-        while j in parent:
-            j = parent[j]
-            if j in in_skin:
-                top = j
-        return top
-
-    total = np.bincount(joints.reshape(-1), weights.reshape(-1), minlength=len(skin_joints)) \
-        if joints.size else np.zeros(len(skin_joints))
-    per_root: dict[int, float] = {}
-    for k, j in enumerate(skin_joints):
-        r = root_of(j)
-        per_root[r] = per_root.get(r, 0.0) + float(total[k])
-    best = max(per_root, key=lambda r: (per_root[r], -skin_joints.index(r)))
-    return mats[skin_joints.index(best)]
+    nodes = js.get("nodes", [])
+    flat = gltf_scene_nodes(doc, scene)
+    rest = dict(flat)
+    parent = {c: i for i, n in enumerate(nodes) for c in n.get("children", [])}
+    placement: dict[int, np.ndarray] = {}
+    joint_bind: dict[int, np.ndarray] = {}
+    for ni, _ in flat:
+        node = nodes[ni]
+        if "mesh" not in node or node.get("skin") is None:
+            continue
+        mats = gltf_skin_matrices(doc, node["skin"], rest)  # world @ IBM
+        ibm = gltf_inverse_binds(doc, node["skin"])
+        joints = list(js["skins"][node["skin"]]["joints"])
+        a = mats[_main_root(joints, parent)]
+        placement[ni] = a
+        for k, j in enumerate(joints):
+            if j not in joint_bind:
+                try:
+                    joint_bind[j] = a @ np.linalg.inv(ibm[k])
+                except np.linalg.LinAlgError:
+                    raise InputError(f"skin {node['skin']}: inverse bind matrix {k} is "
+                                     "singular", doc.path) from None
+    bind: dict[int, np.ndarray] = {}
+    for ni, _ in flat:  # parents come before children in depth-first order
+        if ni in joint_bind:
+            bind[ni] = joint_bind[ni]
+        else:
+            local = gltf_node_local(nodes[ni])
+            bind[ni] = bind[parent[ni]] @ local if ni in parent and parent[ni] in bind else local
+    return rest, bind, placement
 
 
 def load_gltf_primitives(doc: GltfDocument, scene: int | None = None,
                          skinned: str = "bind") -> list[GltfPrimitive]:
-    """Every triangle primitive of every mesh node of the scene, in scene depth-first order.
+    """Every triangle primitive of every mesh node of the scene: nodes by ascending index
+    (those reachable from the scene), then primitives in order (``sfpt_warp.rig.gltf``'s order).
 
-    Unskinned nodes: positions get the node's world matrix. Skinned nodes (the glTF spec
-    ignores their node transform; joints place the mesh), by ``skinned``:
-        "bind": the stored bind shape placed rigidly by the skin root joint's
-            ``world @ inverseBind`` (the T-pose as modelled; equals "rest" whenever the
-            file's rest pose is its bind pose),
-        "rest": linear blend skinning at the nodes' rest TRS (what a viewer shows with no
-            animation; differs from "bind" in files whose rest pose is not the bind pose),
-        "node": the node's world matrix (trimesh's behaviour; wrong for several files),
-        "raw": the POSITION accessor untransformed.
-    Points / lines primitives are skipped.
+    Placement by ``skinned`` (the glTF spec ignores a skinned node's own transform):
+        "bind" (default): the bind pose (``gltf_bind_pose``): skinned meshes placed by their
+            skin's root-joint ``world @ IBM``, other meshes by their bind-pose world matrix.
+            The modelled T-pose; the same vertices as ``sfpt_warp.rig.gltf``'s ``rest``.
+        "rest": the file's node TRS: skinned meshes by linear blend skinning, other meshes by
+            their world matrix (what a viewer shows with no animation). Equals "bind" when
+            the file's node TRS is its bind pose.
+        "node": every mesh by its node's world matrix (trimesh's behaviour; wrong for
+            skinned meshes in several files).
+        "raw": skinned meshes untransformed, other meshes by their world matrix.
+    Points / lines primitives are skipped. Mirroring placements flip the winding back.
     """
     if skinned not in SKINNED_MODES:
         raise InputError(f"skinned={skinned!r}: use one of {', '.join(SKINNED_MODES)}", doc.path)
     meshes = doc.json.get("meshes", [])
     nodes = doc.json.get("nodes", [])
-    flat = gltf_scene_nodes(doc, scene)
-    worlds = dict(flat)
+    rest, bind, placement = gltf_bind_pose(doc, scene)
     out = []
-    for ni, world in flat:
+    for ni in sorted(rest):
         node = nodes[ni]
         if "mesh" not in node:
             continue
         mi = node["mesh"]
-        has_skin = "skin" in node
+        has_skin = node.get("skin") is not None
         try:
             prims = meshes[mi]["primitives"]
         except (IndexError, KeyError, TypeError):
@@ -603,25 +647,25 @@ def load_gltf_primitives(doc: GltfDocument, scene: int | None = None,
             if f is None:
                 continue
             _check_faces_in_range(f, len(p), doc.path)
-            place = world
-            if has_skin and skinned != "node":
+            place = rest[ni]
+            if skinned == "bind":
+                place = placement[ni] if has_skin else bind[ni]
+            elif has_skin and skinned == "raw":
                 place = np.eye(4)
-                if skinned in ("bind", "rest"):
-                    mats = gltf_skin_matrices(doc, node["skin"], worlds)
-                    jt, wt = _skin_weights(doc, prim, len(p))
-                    if jt.size and jt.max() >= len(mats):
-                        raise InputError(f"mesh {mi} primitive {pi}: joint index {jt.max()} "
-                                         f"out of range for {len(mats)} skin joints", doc.path)
-                    place = _bind_placement(doc, node["skin"], mats, jt, wt)
-                    if skinned == "rest" and jt.size:
-                        p = _skin_rest(p, mats, jt, wt, place)
-                        place = None
+            elif has_skin and skinned == "rest":
+                mats = gltf_skin_matrices(doc, node["skin"], rest)
+                jt, wt = _skin_weights(doc, prim, len(p))
+                if jt.size and (jt.max() >= len(mats) or jt.min() < 0):
+                    raise InputError(f"mesh {mi} primitive {pi}: joint index {jt.max()} out of "
+                                     f"range for {len(mats)} skin joints", doc.path)
+                p = _skin_rest(p, mats, jt, wt, placement[ni])
+                place = None
             if place is not None:
                 p = p @ place[:3, :3].T + place[:3, 3]
-                if np.linalg.det(place[:3, :3]) < 0:  # mirrored node: keep outward winding
+                if np.linalg.det(place[:3, :3]) < 0:  # mirrored: keep outward winding
                     f = f[:, [0, 2, 1]]
             name = f"{node.get('name', f'node{ni}')}/{pi}"
-            out.append(GltfPrimitive(ni, mi, pi, name, world, has_skin, p, f, pa))
+            out.append(GltfPrimitive(ni, mi, pi, name, rest[ni], has_skin, p, f, pa))
     return out
 
 
