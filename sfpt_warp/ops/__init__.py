@@ -9,6 +9,6 @@ from .centroids import part_centroids
 from .edges import edge_length_loss
 from .skinning import lbs, quat_to_matrix
 
-# weighted_procrustes is re-exported here by its owner (sfpt_warp/ops/procrustes.py).
+from .procrustes import weighted_procrustes
 
-__all__ = ["edge_length_loss", "lbs", "part_centroids", "quat_to_matrix"]
+__all__ = ["edge_length_loss", "lbs", "part_centroids", "quat_to_matrix", "weighted_procrustes"]

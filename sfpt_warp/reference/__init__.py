@@ -5,6 +5,6 @@ from .edges import edge_length_loss
 from .rotations import quat_to_matrix
 from .skinning import lbs
 
-# weighted_procrustes is re-exported here by its owner (sfpt_warp/reference/procrustes.py).
+from .procrustes import weighted_procrustes
 
-__all__ = ["edge_length_loss", "lbs", "part_centroids", "quat_to_matrix"]
+__all__ = ["edge_length_loss", "lbs", "part_centroids", "quat_to_matrix", "weighted_procrustes"]
