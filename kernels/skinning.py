@@ -272,15 +272,16 @@ def lbs_backward(
 def lbs(
     rest: wp.array,
     weights: wp.array,
-    rotations: wp.array,
     centres: wp.array,
+    rotations: wp.array,
     translations: wp.array,
     n_verts: wp.array,
     out: wp.array,
 ) -> None:
     """LBS about part centres: out (B,N) vec3 = Σ_k w_ik (R_k (v̄_i − C_k) + C_k + t_k).
 
-    Shapes in the module docstring (weights (1,N,K) or (B,N,K); rotations mat33 or quat xyzw).
+    Same argument order as ``sfpt_warp.ops.lbs``; shapes in the module docstring (weights
+    (1,N,K) or (B,N,K); rotations mat33 or quat xyzw).
     Inside a ``wp.Tape``, records a backward that accumulates into the ``.grad`` of every input
     created with ``requires_grad=True``, reading ``out.grad``.
     """

@@ -150,15 +150,15 @@ def test_warp_native_tape_jacobian_matches_finite_differences():
     arrays = [
         wp.array(rest.numpy(), dtype=wp.vec3d, requires_grad=True, device="cpu"),
         wp.array(w.numpy(), dtype=wp.float64, requires_grad=True, device="cpu"),
-        wp.array(q.numpy(), dtype=wp.quatd, requires_grad=True, device="cpu"),
         wp.array(c.numpy(), dtype=wp.vec3d, requires_grad=True, device="cpu"),
+        wp.array(q.numpy(), dtype=wp.quatd, requires_grad=True, device="cpu"),
         wp.array(t.numpy(), dtype=wp.vec3d, requires_grad=True, device="cpu"),
     ]
     n = wp.array([5], dtype=wp.int32, device="cpu")
 
-    def f(rest_, w_, q_, c_, t_):
+    def f(rest_, w_, c_, q_, t_):
         out = wp.zeros((1, 5), dtype=wp.vec3d, requires_grad=True, device="cpu")
-        ksk.lbs(rest_, w_, q_, c_, t_, n, out)
+        ksk.lbs(rest_, w_, c_, q_, t_, n, out)
         return out
 
     jac = wp.autograd.jacobian(f, inputs=arrays)
