@@ -7,8 +7,7 @@ Plain-torch equivalents with the same signatures live in ``sfpt_warp.reference``
 
 from .centroids import part_centroids
 from .edges import edge_length_loss
-from .skinning import lbs, quat_to_matrix
-
 from .procrustes import weighted_procrustes
+from .skinning import lbs, quat_to_matrix
 
 __all__ = ["edge_length_loss", "lbs", "part_centroids", "quat_to_matrix", "weighted_procrustes"]

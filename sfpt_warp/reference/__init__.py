@@ -2,9 +2,8 @@
 
 from .centroids import part_centroids
 from .edges import edge_length_loss
+from .procrustes import weighted_procrustes
 from .rotations import quat_to_matrix
 from .skinning import lbs
-
-from .procrustes import weighted_procrustes
 
 __all__ = ["edge_length_loss", "lbs", "part_centroids", "quat_to_matrix", "weighted_procrustes"]
