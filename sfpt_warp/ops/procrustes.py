@@ -54,15 +54,16 @@ class _WeightedProcrustes(torch.autograd.Function):
                 used = weights3
             K.launch_forward(wx, wy, to_warp(used), wn, _warp_state(state, used), eps=eps, device=device,
                              record_tape=False)  # fmt: skip
-        ctx.save_for_backward(X, Y, used, n_verts)
-        ctx.state = {k: v for k, v in state.items() if k not in ("rotations", "translations")}
+        # the output "centres" goes through save_for_backward (no reference cycle via ctx)
+        ctx.save_for_backward(X, Y, used, n_verts, state["centres"])
+        ctx.state = {k: v for k, v in state.items() if k not in ("rotations", "translations", "centres")}
         ctx.hard, ctx.eps = hard, eps
         return state["rotations"], state["translations"], state["centres"]
 
     @staticmethod
     @once_differentiable(_OP)
     def backward(ctx, g_rot, g_trans, g_centres):
-        X, Y, used, n_verts = ctx.saved_tensors
+        X, Y, used, n_verts, centres = ctx.saved_tensors
         need_xy = ctx.needs_input_grad[0] or ctx.needs_input_grad[1]
         need_w = ctx.needs_input_grad[2] and not ctx.hard
         gx = torch.zeros_like(X) if need_xy else None
@@ -70,7 +71,7 @@ class _WeightedProcrustes(torch.autograd.Function):
         gw = torch.zeros_like(used) if need_w else None
         if need_xy or need_w:
             # the adjoint reads the intermediates only (rotations / translations are not needed)
-            ws = _warp_state({"rotations": None, "translations": None, **ctx.state}, used)
+            ws = _warp_state({"rotations": None, "translations": None, "centres": centres, **ctx.state}, used)
             with launch_scope(X) as device:
                 K.launch_backward(
                     to_warp(X, "vec3"), to_warp(Y, "vec3"), to_warp(n_verts), ws,
