@@ -13,8 +13,8 @@ with one joint per (non-empty) part, placed at the part centre ``C_k``:
 * hierarchy: a maximum-weight spanning tree of the part-adjacency graph, rooted at the part whose
   centre is nearest the body's centre of mass; a joint's local transform is
   ``inverse(G_parent) · G_k`` (rigid: translation + rotation, no scale);
-* skin: the 4 largest weights per vertex, renormalised (JOINTS_0 unsigned short, WEIGHTS_0
-  float) — the only approximation of the export.
+* skin: the 4 largest weights per vertex (optionally 8), renormalised (JOINTS_0 unsigned short,
+  WEIGHTS_0 float) — the only approximation of the export.
 
 Everything is written with numpy + json + struct. Axes are glTF's and the project's (+Y up,
 +Z front); glTF's unit is the metre: pass ``scale`` (metres per input unit) when the inputs are
@@ -65,7 +65,7 @@ class RigSummary:
         parents: (J,) int64, parent joint index of each joint, -1 for the root.
         root: index of the root joint.
         n_frames: number of animation keyframes T.
-        max_dropped_weight: largest per-vertex weight mass removed by the top-4 truncation.
+        max_dropped_weight: largest per-vertex weight mass removed by the top-4 (or 8) truncation.
     """
 
     joint_parts: np.ndarray
@@ -82,8 +82,8 @@ class GlbRig:
     Attributes:
         vertices: (N, 3) float32 bind-pose positions (file order).
         faces: (F, 3) int64.
-        joints: (N, 4) int64 skin-joint indices (JOINTS_0).
-        weights: (N, 4) float32 (WEIGHTS_0).
+        joints: (N, 4 S) int64 skin-joint indices (JOINTS_0 ... JOINTS_{S-1}, concatenated).
+        weights: (N, 4 S) float32 (WEIGHTS_0 ...).
         inverse_bind: (J, 4, 4) float64 inverse bind matrices (row-major, column vectors).
         joint_nodes: (J,) node index of each skin joint.
         node_parent: (M,) parent node of each node, -1 for scene roots.
@@ -185,10 +185,13 @@ def _adjacency(weights: np.ndarray, faces: np.ndarray) -> np.ndarray:
     A = WᵀW (parts sharing vertices) + Σ_edges (w_a w_bᵀ + w_b w_aᵀ) (parts meeting across mesh
     edges), with W the (N, K) row-normalised weights.
     """
-    a = weights.T @ weights
+    # einsum (single-threaded C loop) rather than BLAS: tiny K × K products, predictable timing
+    # on a busy machine; no subnormals (they slow every float op down)
+    weights = np.where(weights > 1e-12, weights, 0.0)
+    a = np.einsum("ni,nj->ij", weights, weights)
     e = unique_edges(faces, len(weights)) if len(faces) else np.zeros((0, 2), np.int64)
     if len(e):
-        s = weights[e[:, 0]].T @ weights[e[:, 1]]
+        s = np.einsum("ni,nj->ij", weights[e[:, 0]], weights[e[:, 1]])
         a = a + s + s.T
     np.fill_diagonal(a, 0.0)
     return a
@@ -340,6 +343,7 @@ def export_rigged_glb(
     material: bool = True,
     keep_empty: bool = False,
     min_weight: float = 0.0,
+    influences: int = 4,
     node_pose: str = "rest",
 ) -> RigSummary:
     """Write a target mesh with its part weights and per-frame part transforms as a skinned,
@@ -364,6 +368,8 @@ def export_rigged_glb(
         keep_empty: keep a joint for every part; by default parts that influence no vertex after
             the top-4 truncation are left out (``RigSummary.joint_parts`` maps joints to parts).
         min_weight: per-vertex weights below this are dropped before the top-4 selection.
+        influences: joints per vertex, 4 (JOINTS_0/WEIGHTS_0: what every engine supports) or 8
+            (adds JOINTS_1/WEIGHTS_1: closer to the full weights, not read by all engines).
         node_pose: the nodes' default transforms: ``"rest"`` (the bind pose: a viewer that does
             not play animations shows the rest mesh) or ``"first"`` (frame 0). Either way every
             frame, even a single one, is in the animation.
@@ -414,18 +420,20 @@ def export_rigged_glb(
         raise InputError(f"node_pose must be 'rest' or 'first', got {node_pose!r}", path)
     v, c, t = v * scale, c * scale, t * scale
 
-    # skin: top-4 part influences, then the parts that become joints
-    idx, w4, dropped = top_k_weights(w, 4, min_weight)
-    if idx.shape[1] < 4:  # fewer than 4 parts: pad with zero-weight slots
-        pad = 4 - idx.shape[1]
+    # skin: top-4 (or 8) part influences, then the parts that become joints
+    if influences not in (4, 8):
+        raise InputError(f"influences must be 4 or 8, got {influences}", path)
+    idx, w_top, dropped = top_k_weights(w, influences, min_weight)
+    if idx.shape[1] < influences:  # fewer parts than influences: pad with zero-weight slots
+        pad = influences - idx.shape[1]
         idx = np.concatenate([idx, np.repeat(idx[:, :1], pad, axis=1)], axis=1)
-        w4 = np.concatenate([w4, np.zeros((n, pad))], axis=1)
+        w_top = np.concatenate([w_top, np.zeros((n, pad))], axis=1)
     used = np.zeros(k, dtype=bool)
-    used[idx[w4 > 0]] = True
+    used[idx[w_top > 0]] = True
     joint_parts = np.arange(k) if keep_empty else np.flatnonzero(used)
     part_to_joint = np.full(k, -1, dtype=np.int64)
     part_to_joint[joint_parts] = np.arange(len(joint_parts))
-    joints4 = np.where(w4 > 0, part_to_joint[idx], 0)
+    j_top = np.where(w_top > 0, part_to_joint[idx], 0)
 
     # hierarchy: maximum spanning tree of part adjacency, rooted near the centre of mass
     adj = _adjacency(w, f)[np.ix_(joint_parts, joint_parts)]
@@ -452,9 +460,10 @@ def export_rigged_glb(
             raise InputError(f"colors must have shape ({n}, 3) or ({n}, 4), got {tuple(col.shape)}", path)
         _check_finite("colors", col, path)
         attrs["COLOR_0"] = b.add(np.clip(col, 0, 1), _FLOAT, f"VEC{col.shape[1]}", _ARRAY_BUFFER)
-    attrs["JOINTS_0"] = b.add(joints4, _USHORT, "VEC4", _ARRAY_BUFFER)
-    w32 = _normalised_float32(w4)
-    attrs["WEIGHTS_0"] = b.add(w32, _FLOAT, "VEC4", _ARRAY_BUFFER)
+    w32 = _normalised_float32(w_top)
+    for s in range(influences // 4):  # JOINTS_0/WEIGHTS_0 (and JOINTS_1/WEIGHTS_1 for 8)
+        attrs[f"JOINTS_{s}"] = b.add(j_top[:, 4 * s:4 * s + 4], _USHORT, "VEC4", _ARRAY_BUFFER)
+        attrs[f"WEIGHTS_{s}"] = b.add(w32[:, 4 * s:4 * s + 4], _FLOAT, "VEC4", _ARRAY_BUFFER)
     prim = {"attributes": attrs, "mode": 4}
     if len(f):
         prim["indices"] = b.add(f.reshape(-1), _UINT, "SCALAR", _ELEMENT_ARRAY_BUFFER)
@@ -516,7 +525,7 @@ def export_rigged_glb(
 
 
 def _normalised_float32(w: np.ndarray) -> np.ndarray:
-    """(N, 4) float32 rows summing to 1 as closely as float32 allows (the largest entry absorbs
+    """(N, M) float32 rows summing to 1 as closely as float32 allows (the largest entry absorbs
     the rounding residue)."""
     w32 = w.astype(np.float32)
     w32[:, 0] = np.float32(1.0) - w32[:, 1:].sum(axis=1, dtype=np.float32)
@@ -579,8 +588,10 @@ def load_rigged_glb(path) -> GlbRig:
         verts = _accessor(doc, binary, attrs["POSITION"], path).astype(np.float32)
         faces = (_accessor(doc, binary, prim["indices"], path).astype(np.int64).reshape(-1, 3)
                  if "indices" in prim else np.zeros((0, 3), np.int64))
-        joints = _accessor(doc, binary, attrs["JOINTS_0"], path).astype(np.int64)
-        weights = _accessor(doc, binary, attrs["WEIGHTS_0"], path).astype(np.float32)
+        sets = [s for s in range(8) if f"JOINTS_{s}" in attrs and f"WEIGHTS_{s}" in attrs]
+        joints = np.concatenate([_accessor(doc, binary, attrs[f"JOINTS_{s}"], path) for s in sets], 1)
+        weights = np.concatenate([_accessor(doc, binary, attrs[f"WEIGHTS_{s}"], path) for s in sets], 1)
+        joints, weights = joints.astype(np.int64), weights.astype(np.float32)
         skin = doc["skins"][0]
         ibm = _accessor(doc, binary, skin["inverseBindMatrices"], path).astype(np.float64)
         ibm = np.transpose(ibm.reshape(-1, 4, 4), (0, 2, 1))  # column-major → row-major
@@ -656,7 +667,7 @@ def glb_joint_world_matrices(rig: GlbRig, time: float | None) -> np.ndarray:
 
 
 def skin_glb(rig: GlbRig, times=None) -> np.ndarray:
-    """Skinned vertex positions, glTF style: v' = Σ_j w_j (G_j · IBM_j) v with the file's top-4.
+    """Skinned vertex positions, glTF style: v' = Σ_j w_j (G_j · IBM_j) v with the file's top-4 (or 8).
 
     Args:
         rig: a parsed GLB.

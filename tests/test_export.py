@@ -2,6 +2,7 @@
 
 from __future__ import annotations
 
+import functools
 import json
 import os
 import shutil
@@ -160,6 +161,18 @@ def test_top4_truncation_within_one_percent_of_height(tmp_path):
             assert abs(int(info.joint_parts[j]) - int(info.joint_parts[p])) == 1
 
 
+def test_eight_influences_exact_for_eight_parts(tmp_path):
+    v, f, w, c = chain_parts()
+    rots, trans = random_motion(8, 3, seed=12, angle=0.25, shift=0.05)
+    out = tmp_path / "chain8.glb"
+    info = export_rigged_glb(out, v, f, w, c, rots, trans, influences=8)
+    rig = load_rigged_glb(out)
+    assert rig.joints.shape == (len(v), 8) and info.max_dropped_weight < 1e-12
+    assert "JOINTS_1" in rig.json["meshes"][0]["primitives"][0]["attributes"]
+    assert np.abs(rig.weights.sum(1, dtype=np.float64) - 1).max() < 2e-7
+    assert np.abs(skin_glb(rig) - reference_lbs(v, w, c, rots, trans)).max() < 1e-5
+
+
 def test_weights_renormalised_and_joint_indices(tmp_path):
     v, f, w, c = chain_parts()
     rots, trans = random_motion(8, 2, seed=5)
@@ -270,6 +283,7 @@ def test_part_hierarchy_disconnected_attaches_nearest():
     assert parents.tolist() == [-1, 0, 3, 1]
 
 
+@functools.lru_cache(maxsize=1)
 def _validator_env():
     """(node, env) to run Khronos glTF-Validator, or None when node or the module is absent.
 
@@ -298,8 +312,8 @@ v.validateBytes(new Uint8Array(fs.readFileSync(process.argv[1])), {maxIssues: 50
 """
 
 
-@pytest.mark.parametrize("n_frames", [1, 4])
-def test_khronos_validator(tmp_path, n_frames):
+@pytest.mark.parametrize("n_frames, influences", [(1, 4), (4, 4), (3, 8)])
+def test_khronos_validator(tmp_path, n_frames, influences):
     found = _validator_env()
     if found is None:
         pytest.skip("node or the npm package gltf-validator not found (set NODE_PATH)")
@@ -307,7 +321,7 @@ def test_khronos_validator(tmp_path, n_frames):
     v, f, w, c = chain_parts()
     rots, trans = random_motion(8, n_frames, seed=11)
     out = tmp_path / "chain.glb"
-    export_rigged_glb(out, v, f, w, c, rots, trans, colors=np.full((len(v), 3), 0.5))
+    export_rigged_glb(out, v, f, w, c, rots, trans, colors=np.full((len(v), 3), 0.5), influences=influences)
     res = subprocess.run([node, "-e", _VALIDATE_JS, str(out)], env=env, capture_output=True, text=True, timeout=60)
     assert res.returncode == 0, res.stderr
     issues = json.loads(res.stdout)
