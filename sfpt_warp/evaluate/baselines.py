@@ -232,7 +232,8 @@ class RotationFieldTransfer:
         src_edges = unique_edges(sample.src.faces, s.shape[0])
         tgt_edges = unique_edges(sample.tgt.faces, t.shape[0])
         rot_s = local_rotations(s, p, src_edges, self.ring)
-        disp, idx = nn_displacements(sample, self.align, self.k)
+        _, idx = nn_displacements(sample, self.align, self.k)
+        disp = (p - s)[idx[:, 0]] * (normalise_frame(t)[1] / normalise_frame(s)[1])  # = NNDisplacement
         rot_t = project_to_rotation(rot_s[idx].mean(axis=1))
         if len(tgt_edges) == 0:  # a point cloud: nothing to integrate
             return Prediction(t + disp)

@@ -282,6 +282,16 @@ def _register_builtins() -> None:
         register_method(n, cls)
     register_dataset("synthetic", lambda args: tube_pairs(), "bent tubes (built in, for smoke tests)")
 
+    def anny(kind):
+        def make(args):  # imported on use only: the harness does not depend on the data layer
+            from sfpt_warp.evaluate.anny_example import anny_test_pairs
+
+            return anny_test_pairs(args.limit or 48, args.shared_dir, seed=args.seed, kind=kind)
+        return make
+
+    register_dataset("anny-test", anny("ordinary"), "test-split anny bodies x 4 test clips (needs the shared folder)")
+    register_dataset("anny-test-stylized", anny("stylized"), "the same with cartoon-proportioned bodies")
+
 
 _register_builtins()
 

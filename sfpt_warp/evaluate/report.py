@@ -197,8 +197,12 @@ def _draw_mesh(ax, verts: np.ndarray, faces: np.ndarray, view: str, colors=None,
     ax.axis("off")
 
 
-def plot_case(example: Example, path: Path) -> None:
-    """Source posed, target ground truth, and each prediction (error-coloured), front and side."""
+def plot_case(example: Example, path: Path, err_max: float = 5.0) -> None:
+    """Source posed, target ground truth, and each prediction, front and side projections.
+
+    Predictions are coloured by per-vertex error ``100 ||p_i - g_i|| / h`` on one fixed scale
+    for all methods: light = 0, dark = ``err_max`` % of height or more.
+    """
     plt = _plt()
     s = example.sample
     gt = np.asarray(s.tgt_posed, dtype=np.float64)
@@ -206,7 +210,7 @@ def plot_case(example: Example, path: Path) -> None:
     panels = [("source posed", np.asarray(s.src_posed, np.float64), s.src.faces, None),
               ("target GT", gt, s.tgt.faces, None)]
     errs = {m: 100.0 * np.linalg.norm(v - gt, axis=1) / h for m, v in example.predictions.items()}
-    vmax = max([float(np.percentile(e, 98)) for e in errs.values()] + [1e-6])
+    vmax = float(err_max)
     for m, v in example.predictions.items():
         panels.append((f"{m}\nPMD {errs[m].mean():.2f}", v, s.tgt.faces, errs[m] / vmax))
     allv = np.concatenate([p[1] for p in panels])
@@ -226,7 +230,7 @@ def plot_case(example: Example, path: Path) -> None:
         axes[1, 0].text(0.0, 1.0, "side", transform=axes[1, 0].transAxes, fontsize=8, va="top")
     case = s.meta.get("id", "")
     fig.suptitle(f"{example.dataset}: {s.src.name} → {s.tgt.name} {case}  "
-                 f"(colour = vertex error, dark = ≥ {vmax:.1f}% of height)", fontsize=9)
+                 f"(colour = vertex error, light = 0, dark ≥ {vmax:g}% of height)", fontsize=9)
     fig.tight_layout()
     fig.savefig(path)
     plt.close(fig)
