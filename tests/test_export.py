@@ -326,3 +326,39 @@ def test_khronos_validator(tmp_path, n_frames, influences):
     assert res.returncode == 0, res.stderr
     issues = json.loads(res.stdout)
     assert issues["numErrors"] == 0 and issues["numWarnings"] == 0, issues["messages"]
+
+
+def test_real_character_round_trip(shared_dir, tmp_path):
+    """A shipped rigged character (its own skin as the parts, a clip's skinning matrices as the
+    part transforms): the export reproduces the file's own animation, read back by this module
+    and by the independent reader ``sfpt_warp.rig.gltf``."""
+    from sfpt_warp.rig.gltf import load_rigged
+
+    src = shared_dir / "data/characters/mesh2motion/human/human-mesh2motion-with-37-animations.glb"
+    if not src.exists():
+        pytest.skip(f"{src.name} not in the shared folder")
+    ch = load_rigged(src)
+    clip = ch.clip("Backflip")
+    times = np.linspace(clip.start, clip.end, 4)
+    w = ch.weights().astype(np.float64)
+    s = np.stack([ch.skinning_matrices(clip, t)[0] for t in times])  # (T, J, 4, 4), one binding
+    rots, shift = s[..., :3, :3], s[..., :3, 3]
+    mass = w.sum(0)
+    centres = np.where(mass[:, None] > 0, (w.T @ ch.rest) / np.maximum(mass, 1e-12)[:, None], ch.rest.mean(0))
+    trans = np.einsum("tjab,jb->tja", rots, centres) + shift - centres  # R v + T = R (v − C) + C + t
+    fps = (len(times) - 1) / (clip.end - clip.start)
+    out = tmp_path / "human.glb"
+    info = export_rigged_glb(out, ch.rest, ch.faces, w, centres, rots, trans, names=ch.joint_names, fps=fps)
+
+    ref = np.stack([ch.pose(clip, t) for t in times])
+    h = np.ptp(ch.rest[:, 1])
+    assert np.abs(skin_glb(load_rigged_glb(out)) - ref).max() < 1e-4 * h
+    back = load_rigged(out)
+    np.testing.assert_allclose(back.rest, ch.rest, atol=1e-5 * h)
+    other = np.stack([back.pose(0, f / fps) for f in range(len(times))])
+    assert np.abs(other - ref).max() < 1e-4 * h
+    # the derived hierarchy is rooted in the trunk and follows the limbs
+    names = [ch.joint_names[p] for p in info.joint_parts]
+    assert names[info.root] in ("pelvis", "spine_01", "spine_02")
+    parent_name = {names[j]: names[p] for j, p in enumerate(info.parents) if p >= 0}
+    assert parent_name["lowerarm_l"] == "upperarm_l" and parent_name["calf_r"] == "thigh_r"
