@@ -150,10 +150,15 @@ def test_pairing_same_pose_on_both_characters(bank, model):
 
 @pytest.mark.shared
 def test_stylized_pairs_and_unpaired(bank, model):
-    sampler = AnnyPairSampler(bank, range(30), stylize=1.0, paired=False, model=model, seed=3)
+    sampler = AnnyPairSampler(bank, range(30), stylize=0.0, stylized_seeds=range(1000, 1010),
+                              stylized_fraction=1.0, paired=False, model=model, seed=3)
     pairs = sampler.sample(3)
     assert all(not p.paired and p.tgt_posed is None for p in pairs)
-    assert all(p.meta["src_body"]["stylized"] for p in pairs)
+    assert all(p.meta["src_body"]["stylized"] and p.meta["tgt_body"]["stylized"] for p in pairs)
+    assert all(1000 <= p.meta["src_body"]["seed"] < 1010 and p.src.name.startswith("anny/stylized/") for p in pairs)
+    mixed = AnnyPairSampler(bank, range(30), stylize=0.0, stylized_seeds=range(1000, 1010), model=model)
+    kinds = [p.meta["src_body"]["stylized"] for p in mixed.sample(12)]
+    assert any(kinds) and not all(kinds)
     with pytest.raises(InputError):
         AnnyPairSampler(bank, [1], model=model)
     with pytest.raises(InputError):

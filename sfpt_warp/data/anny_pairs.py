@@ -75,8 +75,11 @@ class AnnyPairSampler:
 
     Args:
         bank: retargeted motion (``MotionBank.load`` / ``from_bvh``).
-        body_seeds: the seeds bodies are drawn from (a split's share); source and target of a
-            pair are two different seeds.
+        body_seeds: the seeds bodies are drawn from (a split's share), each body stylized with
+            probability ``stylize``; source and target of a pair are two different bodies.
+        stylized_seeds: optional second pool (a split's stylized range): bodies drawn from it are
+            always stylized; each character of a pair comes from it with probability
+            ``stylized_fraction``.
         clips: clip names to draw poses from (a split's share); default all of the bank.
         stylize: probability that a body has cartoon proportions (``anny_bodies.sample_body``).
         rest_variation: vary rest poses (A- to T-pose ...); else every rest is anny's A-pose.
@@ -89,7 +92,8 @@ class AnnyPairSampler:
     """
 
     def __init__(self, bank: MotionBank, body_seeds: Sequence[int], clips: Sequence[str] | None = None,
-                 stylize: float = 0.5, rest_variation: bool = True, paired: bool = True,
+                 stylize: float = 0.5, stylized_seeds: Sequence[int] | None = None,
+                 stylized_fraction: float = 0.5, rest_variation: bool = True, paired: bool = True,
                  root_motion: bool = False, merge_fingers: bool = True, device: str = "cpu",
                  model=None, seed: int = 0):
         self.model = model if model is not None else ab.load_anny(device)
@@ -101,24 +105,35 @@ class AnnyPairSampler:
         self.body_seeds = np.asarray(list(body_seeds), dtype=np.int64)
         if len(self.body_seeds) < 2:
             raise InputError("need at least two body seeds (source and target differ)")
+        self.stylized_seeds = np.asarray([] if stylized_seeds is None else list(stylized_seeds), dtype=np.int64)
+        self.stylized_fraction = stylized_fraction if len(self.stylized_seeds) else 0.0
         self.stylize, self.rest_variation, self.paired = stylize, rest_variation, paired
         self.root_motion = root_motion
         self.rng = np.random.default_rng(seed)
         labels, self.label_names = ab.part_labels(self.model, merge_fingers)
         self.labels = labels
         self.faces = self.model.faces.detach().cpu().numpy().astype(np.int64)
+        self.faces.setflags(write=False)   # shared by every Character
         self._n_local = len(self.model.local_change_labels)
         frames = np.array([c.n_frames for c in self.bank.clips], dtype=np.float64)
         self._clip_p = frames / frames.sum()   # frames uniform over the bank
 
     # -------------------------------------------------------------------------------------------
-    def draw(self, n: int) -> tuple[list[int], list[int], list[PoseRef]]:
-        """n (source seed, target seed, pose) triples from the sampler's stream."""
+    def _draw_body(self, avoid=None):
+        while True:
+            if self.rng.uniform() < self.stylized_fraction:
+                body = self.bodies([int(self.rng.choice(self.stylized_seeds))], stylize=1.0)[0]
+            else:
+                body = self.bodies([int(self.rng.choice(self.body_seeds))])[0]
+            if avoid is None or (body.seed, body.stylized) != (avoid.seed, avoid.stylized):
+                return body
+
+    def draw(self, n: int) -> tuple[list[ab.BodyParams], list[ab.BodyParams], list[PoseRef]]:
+        """n (source body, target body, pose) triples from the sampler's stream."""
         src, tgt, poses = [], [], []
         for _ in range(n):
-            a, b = self.rng.choice(len(self.body_seeds), size=2, replace=False)
-            src.append(int(self.body_seeds[a]))
-            tgt.append(int(self.body_seeds[b]))
+            src.append(self._draw_body())
+            tgt.append(self._draw_body(avoid=src[-1]))
             clip = self.bank.clips[self.rng.choice(len(self.bank), p=self._clip_p)]
             poses.append(PoseRef(clip.name, int(self.rng.integers(clip.n_frames))))
         return src, tgt, poses
@@ -127,9 +142,13 @@ class AnnyPairSampler:
         """n random pairs (one batched generation)."""
         return self.generate(*self.draw(n))
 
-    def bodies(self, seeds: Sequence[int]) -> list[ab.BodyParams]:
-        return ab.sample_bodies(seeds, n_local_changes=self._n_local, stylize=self.stylize,
-                                rest_variation=self.rest_variation)
+    def bodies(self, seeds: Sequence, stylize: float | None = None) -> list[ab.BodyParams]:
+        """Bodies for int seeds (stylized with probability ``stylize``, default the sampler's);
+        ``BodyParams`` entries are kept as they are."""
+        p = self.stylize if stylize is None else stylize
+        return [s if isinstance(s, ab.BodyParams) else
+                ab.sample_body(int(s), n_local_changes=self._n_local, stylize=p,
+                               rest_variation=self.rest_variation) for s in seeds]
 
     def motion(self, poses: Sequence[PoseRef]) -> tuple[torch.Tensor, torch.Tensor]:
         """(B, J, 3, 3) rotations and (B, 4) root of the given frames."""
@@ -158,9 +177,10 @@ class AnnyPairSampler:
         v_pose = (v_pose - centre) / height
         return v_rest, v_pose, {"pose": p_pose, "bone_poses": bone_poses[B:], "rest": rest}
 
-    def generate(self, src_seeds: Sequence[int], tgt_seeds: Sequence[int],
+    def generate(self, src_seeds: Sequence, tgt_seeds: Sequence,
                  poses: Sequence[PoseRef]) -> list[PairSample]:
-        """Pairs for explicit (source seed, target seed, pose) lists (deterministic)."""
+        """Pairs for explicit (source, target, pose) lists (deterministic); sources and targets
+        are int seeds (see ``bodies``) or ``BodyParams``."""
         if not (len(src_seeds) == len(tgt_seeds) == len(poses)):
             raise InputError("src_seeds, tgt_seeds and poses must have the same length")
         bodies = self.bodies(list(src_seeds) + list(tgt_seeds))
@@ -180,5 +200,6 @@ class AnnyPairSampler:
         return out
 
     def _character(self, body: ab.BodyParams, rest: np.ndarray) -> Character:
-        return Character(name=f"anny/{body.seed}", rest=rest, faces=self.faces,
+        name = f"anny/{'stylized/' if body.stylized else ''}{body.seed}"
+        return Character(name=name, rest=rest, faces=self.faces,
                          labels=self.labels.copy(), label_names=list(self.label_names))
