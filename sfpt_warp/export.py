@@ -416,6 +416,8 @@ def export_rigged_glb(
         raise InputError(f"names must have {k} entries, got {len(names)}", path)
     if not fps > 0:
         raise InputError(f"fps must be positive, got {fps}", path)
+    if not (np.isfinite(scale) and scale > 0):
+        raise InputError(f"scale must be a positive number (metres per input unit), got {scale}", path)
     if node_pose not in ("rest", "first"):
         raise InputError(f"node_pose must be 'rest' or 'first', got {node_pose!r}", path)
     v, c, t = v * scale, c * scale, t * scale

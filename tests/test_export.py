@@ -241,6 +241,18 @@ def test_scale_metres(tmp_path):
     assert np.abs(skin_glb(load_rigged_glb(out)) - ref).max() < 1e-5
 
 
+def test_torch_inputs(tmp_path):
+    torch = pytest.importorskip("torch")
+    v, f, w, c = three_part_arms()
+    rots, trans = random_motion(3, 2, seed=13)
+    quats = Rotation.from_matrix(rots.reshape(-1, 3, 3)).as_quat().reshape(2, 3, 4)
+    args = [torch.tensor(a, dtype=torch.float32) for a in (v, w, c, quats, trans)]
+    out = tmp_path / "t.glb"
+    export_rigged_glb(out, args[0], torch.tensor(f), *args[1:])
+    # float32 inputs: agreement to float32 accuracy
+    assert np.abs(skin_glb(load_rigged_glb(out)) - reference_lbs(v, w, c, rots, trans)).max() < 1e-5
+
+
 def test_trimesh_loads_in_order(tmp_path):
     v, f, w, c = three_part_arms()
     rots, trans = random_motion(3, 4, seed=9)

@@ -149,3 +149,12 @@ def test_bad_inputs():
         render_views([(v, f + 1000, None, "x")], None)
     with pytest.raises(InputError, match="at least one mesh"):
         render_views([], None)
+
+
+def test_torch_inputs_match_numpy():
+    torch = pytest.importorskip("torch")
+    v, f = sphere(2)
+    col = part_colors(np.digitize(v[:, 0], [0.0]))
+    a = render_views([(v, f, col, "np")], None, size=64)
+    b = render_views([(torch.tensor(v, dtype=torch.float64), torch.tensor(f), torch.tensor(col), "np")], None, size=64)
+    np.testing.assert_array_equal(a, b)
