@@ -1,0 +1,259 @@
+"""The SFPT network: layers against naive references, size, padding / permutation invariance, gradients."""
+
+from __future__ import annotations
+
+from dataclasses import replace
+
+import numpy as np
+import pytest
+import roma
+import torch
+import trimesh
+
+from sfpt_warp.batch import MeshBatch, PairBatch, collate_meshes, collate_pairs
+from sfpt_warp.data.sample import Character, PairSample
+from sfpt_warp.losses import LossConfig, total_loss
+from sfpt_warp.model import (
+    OP_NAMES, SFPT, EdgeConv, MaskedBatchNorm, count_parameters, matrix_to_quaternion, ops_in_use,
+    quaternion_to_matrix, set_ops_backend,
+)
+
+
+def _mesh(m):
+    v = np.asarray(m.vertices, np.float32)
+    v = v - (v.max(0) + v.min(0)) / 2
+    return v / (v[:, 1].max() - v[:, 1].min()), np.asarray(m.faces, np.int64)
+
+
+def _char(name, m) -> Character:
+    v, f = _mesh(m)
+    return Character(name, v, f, labels=np.clip(((v[:, 1] + 0.5) * 3).astype(np.int64), 0, 2))
+
+
+def _bend(v: np.ndarray, deg: float) -> np.ndarray:
+    """Rotate the upper half (y > 0) about the x axis through the origin by ``deg``: a toy pose."""
+    a = np.deg2rad(deg)
+    R = np.array([[1, 0, 0], [0, np.cos(a), -np.sin(a)], [0, np.sin(a), np.cos(a)]], np.float32)
+    return np.where(v[:, 1:2] > 0, v @ R.T, v).astype(np.float32)
+
+
+ICO = _char("ico", trimesh.creation.icosphere(1))  # 42 vertices
+CYL = _char("cyl", trimesh.creation.cylinder(0.3, 1.0, sections=8))  # 18 vertices
+CAP = _char("cap", trimesh.creation.capsule(1.0, 0.3, count=[6, 6]))
+
+
+def _samples():
+    return [PairSample(ICO, _bend(ICO.rest, 30), CYL, _bend(CYL.rest, 30)),
+            PairSample(CAP, _bend(CAP.rest, -20), ICO, None)]
+
+
+def _warm(net: SFPT, batch: PairBatch, steps: int = 2) -> SFPT:
+    """A few train-mode forwards so the BatchNorm running statistics are not the identity."""
+    net.train()
+    with torch.no_grad():
+        for _ in range(steps):
+            net(batch, cycle=False)
+    return net.eval()
+
+
+def _double(batch: PairBatch) -> PairBatch:
+    d = lambda m: replace(m, verts=m.verts.double(), normals=m.normals.double())  # noqa: E731
+    return replace(batch, src_rest=d(batch.src_rest), src_posed=d(batch.src_posed), tgt_rest=d(batch.tgt_rest),
+                   tgt_posed=batch.tgt_posed.double())
+
+
+def _repad_mesh(mb: MeshBatch, N2: int) -> MeshBatch:
+    """The same meshes padded to N2 ≥ N vertices (graph indices remapped to b * N2 + i)."""
+    N = mb.max_verts
+    pad = lambda t: torch.cat([t, t.new_zeros((t.shape[0], N2 - N) + t.shape[2:])], 1)  # noqa: E731
+    remap = lambda g: (g // N) * N2 + g % N  # noqa: E731
+    return replace(mb, verts=pad(mb.verts), normals=pad(mb.normals), mask=pad(mb.mask),
+                   nbr_dst=remap(mb.nbr_dst), nbr_src=remap(mb.nbr_src))
+
+
+def test_parameter_count():
+    n = count_parameters(SFPT())
+    print(f"SFPT parameters: {n:,}")
+    # skinning 478,824 + encoder 555,584 + decoder 117,895 (see docs/model.md)
+    assert n == 1_152_303
+    assert abs(n - 1.15e6) / 1.15e6 < 0.01
+
+
+def test_matrix_to_quaternion_matches_roma_including_180_degrees():
+    g = torch.Generator().manual_seed(0)
+    q = torch.nn.functional.normalize(torch.randn(200, 4, generator=g, dtype=torch.float64), dim=-1)
+    axes = torch.nn.functional.normalize(torch.randn(50, 3, generator=g, dtype=torch.float64), dim=-1)
+    near_pi = torch.cat([axes * torch.sin(torch.tensor(0.5 * (np.pi - 1e-7))), torch.full((50, 1), np.cos(0.5 * (np.pi - 1e-7)), dtype=torch.float64)], -1)
+    exact_pi = torch.tensor([[1.0, 0, 0, 0], [0, 1.0, 0, 0], [0, 0, 1.0, 0], [0.6, 0.8, 0, 0]], dtype=torch.float64)
+    q = torch.cat([q, near_pi, exact_pi])
+    R = roma.unitquat_to_rotmat(q)  # roma is xyzw as well
+    torch.testing.assert_close(quaternion_to_matrix(q), R)
+    got = matrix_to_quaternion(R)
+    assert torch.all(got[:, 3] >= 0)
+    err = torch.minimum((got - q).abs().amax(-1), (got + q).abs().amax(-1))
+    assert err.max() < 1e-9
+    torch.testing.assert_close(roma.unitquat_to_rotmat(got), R)
+
+
+def test_masked_batchnorm_train_equals_batchnorm_on_valid_rows():
+    g = torch.Generator().manual_seed(1)
+    x = torch.randn(3, 7, 5, generator=g, dtype=torch.float64)
+    mask = torch.arange(7)[None] < torch.tensor([7, 2, 4])[:, None]
+    x_garbage = torch.where(mask[..., None], x, torch.full_like(x, 1e3))
+    ours = MaskedBatchNorm(5).double()
+    ref = torch.nn.BatchNorm1d(5).double()
+    with torch.no_grad():
+        ours.weight.uniform_(0.5, 2.0, generator=g)
+        ours.bias.normal_(generator=g)
+        ref.weight.copy_(ours.weight)
+        ref.bias.copy_(ours.bias)
+    for _ in range(3):  # running statistics accumulate the same way
+        y = ours(x_garbage, mask)
+        y_ref = ref(x[mask])
+        torch.testing.assert_close(y[mask], y_ref)
+        assert torch.all(y[~mask] == 0)
+    torch.testing.assert_close(ours.running_mean, ref.running_mean)
+    torch.testing.assert_close(ours.running_var, ref.running_var)
+    ours.eval(), ref.eval()
+    torch.testing.assert_close(ours(x_garbage, mask)[mask], ref(x[mask]))
+
+
+def test_edgeconv_matches_naive_max_over_neighbours():
+    mb = collate_meshes([(CYL.rest, CYL.faces), (ICO.rest, ICO.faces)])
+    conv = EdgeConv(6, 8)
+    with torch.no_grad():  # non-trivial BatchNorm statistics, then eval
+        conv(mb.features(), mb)
+    conv.eval()
+    out = conv(mb.features(), mb)
+    x, N = mb.features(), mb.max_verts
+    for b in range(2):
+        n = int(mb.n_verts[b])
+        nbrs = {i: {i} for i in range(n)}
+        for i, j in mb.edges[b, : int(mb.n_edges[b])].tolist():
+            nbrs[i].add(j)
+            nbrs[j].add(i)
+        for i in range(n):
+            xi = x[b, i].expand(len(nbrs[i]), -1)
+            xj = x[b, sorted(nbrs[i])]
+            expect = conv.mlp(torch.cat([xi, xj - xi], -1)).amax(0)
+            torch.testing.assert_close(out[b, i], expect)
+        assert torch.all(out[b, n:] == 0)
+    assert N == 42
+
+
+def test_forward_shapes_and_simplex_weights(device):
+    batch = collate_pairs(_samples(), device)
+    net = SFPT().to(device).train()
+    out = net(batch)
+    B, Ns, Nt, K = 2, batch.src_rest.max_verts, batch.tgt_rest.max_verts, 40
+    assert out.tgt_pred.shape == (B, Nt, 3) and out.cycle_src_pred.shape == (B, Ns, 3)
+    assert out.src_weights.shape == (B, Ns, K) and out.tgt_weights.shape == (B, Nt, K)
+    assert out.src_centres.shape == (B, K, 3) and out.tgt_centres.shape == (B, K, 3)
+    assert out.src_rot.shape == (B, K, 3, 3) and out.src_quat.shape == (B, K, 4)
+    assert out.tgt_quat.shape == (B, K, 4) and out.tgt_trans.shape == (B, K, 3)
+    m = batch.tgt_rest.mask
+    torch.testing.assert_close(out.tgt_weights.sum(-1)[m], torch.ones(int(m.sum()), device=device))
+    assert torch.all(out.tgt_weights[~m] == 0) and torch.all(out.tgt_pred[~m] == 0)
+    torch.testing.assert_close(out.tgt_quat.norm(dim=-1), torch.ones(B, K, device=device))
+    det = torch.linalg.det(out.src_rot)
+    torch.testing.assert_close(det, torch.ones_like(det), atol=1e-4, rtol=0)  # proper rotations
+    net.eval()
+    assert net(batch).cycle_src_pred is None  # no cycle pass at inference
+
+
+def test_batch_equals_one_by_one_in_eval_mode():
+    samples = _samples()
+    batch = collate_pairs(samples)
+    net = _warm(SFPT(), batch)
+    with torch.no_grad():
+        out = net(batch)
+        for b, s in enumerate(samples):
+            one = net(collate_pairs([s]))
+            n = len(s.tgt.rest)
+            torch.testing.assert_close(out.tgt_pred[b, :n], one.tgt_pred[0], atol=1e-5, rtol=1e-4)
+            torch.testing.assert_close(out.tgt_weights[b, :n], one.tgt_weights[0], atol=1e-6, rtol=1e-4)
+            torch.testing.assert_close(out.tgt_quat[b], one.tgt_quat[0], atol=1e-5, rtol=1e-4)
+
+
+def test_extra_padding_changes_nothing_in_train_mode():
+    """Train-mode BatchNorm statistics over a padded batch are those of the valid rows only."""
+    batch = _double(collate_pairs(_samples()))  # float64: no summation-order noise
+    torch.manual_seed(0)
+    net_a = SFPT().double().train()
+    net_b = SFPT().double().train()
+    net_b.load_state_dict(net_a.state_dict())
+    s2, t2 = batch.src_rest.max_verts + 9, batch.tgt_rest.max_verts + 5
+    padded = replace(batch, src_rest=_repad_mesh(batch.src_rest, s2), src_posed=_repad_mesh(batch.src_posed, s2),
+                     tgt_rest=_repad_mesh(batch.tgt_rest, t2),
+                     tgt_posed=torch.cat([batch.tgt_posed, torch.zeros(2, 5, 3, dtype=torch.float64)], 1))
+    with torch.no_grad():
+        a = net_a(batch, cycle=True)
+        b = net_b(padded, cycle=True)
+    Nt, Ns = batch.tgt_rest.max_verts, batch.src_rest.max_verts
+    torch.testing.assert_close(a.tgt_pred, b.tgt_pred[:, :Nt], atol=1e-10, rtol=1e-9)
+    torch.testing.assert_close(a.cycle_src_pred, b.cycle_src_pred[:, :Ns], atol=1e-10, rtol=1e-9)
+    assert torch.all(b.tgt_pred[:, Nt:] == 0)
+    for (name, x), (_, y) in zip(net_a.state_dict().items(), net_b.state_dict().items()):
+        torch.testing.assert_close(x, y, atol=1e-10, rtol=1e-9, msg=name)  # running statistics
+
+
+def test_permuting_target_vertices_permutes_the_output():
+    perm = np.random.default_rng(0).permutation(len(ICO.rest))
+    inv = np.argsort(perm)
+    tgt_p = Character("ico_perm", ICO.rest[perm], inv[ICO.faces], labels=ICO.labels[perm])
+    src = CAP
+    posed = _bend(src.rest, 40)
+    batch = collate_pairs([PairSample(src, posed, ICO, None), PairSample(src, posed, tgt_p, None)])
+    net = _warm(SFPT(), batch)
+    with torch.no_grad():
+        out = net(batch)
+    torch.testing.assert_close(out.tgt_pred[1], out.tgt_pred[0][perm], atol=1e-5, rtol=1e-4)
+    torch.testing.assert_close(out.tgt_weights[1], out.tgt_weights[0][perm], atol=1e-6, rtol=1e-4)
+
+
+def test_gradients_reach_every_parameter():
+    batch = collate_pairs(_samples())
+    torch.manual_seed(0)
+    net = SFPT().train()
+    total, terms = total_loss(net(batch), batch, LossConfig(), generator=torch.Generator().manual_seed(0))
+    total.backward()
+    for name, p in net.named_parameters():
+        assert p.grad is not None, name
+        assert torch.isfinite(p.grad).all(), name
+        assert p.grad.abs().sum() > 0, name
+
+
+def test_a_few_optimiser_steps_reduce_the_loss():
+    sample = PairSample(ICO, _bend(ICO.rest, 45), CAP, _bend(CAP.rest, 45))
+    batch = collate_pairs([sample, PairSample(CAP, _bend(CAP.rest, -30), ICO, _bend(ICO.rest, -30))])
+    torch.manual_seed(0)
+    net = SFPT().train()
+    opt = torch.optim.Adam(net.parameters(), lr=1e-3)
+    history = []
+    for _ in range(12):
+        total, _ = total_loss(net(batch), batch, generator=torch.Generator().manual_seed(0))
+        opt.zero_grad()
+        total.backward()
+        opt.step()
+        history.append(float(total))
+    print("total loss:", [round(h, 4) for h in history])
+    assert min(history[-3:]) < 0.8 * history[0]
+
+
+def test_ops_resolve_to_warp_and_match_the_reference_backend():
+    used = ops_in_use()
+    assert set(used) == set(OP_NAMES)
+    batch = collate_pairs(_samples())
+    net = _warm(SFPT(), batch)
+    with torch.no_grad():
+        a = net(batch)
+        try:
+            set_ops_backend("reference")
+            assert all(m.startswith("sfpt_warp.reference") for m in ops_in_use().values())
+            b = net(batch)
+        finally:
+            set_ops_backend("auto")
+    torch.testing.assert_close(a.tgt_pred, b.tgt_pred, atol=1e-4, rtol=1e-3)
+    torch.testing.assert_close(a.src_quat, b.src_quat, atol=1e-4, rtol=1e-3)
+    with pytest.raises(ValueError):
+        set_ops_backend("nope")
