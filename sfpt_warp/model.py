@@ -155,6 +155,11 @@ def quaternion_to_matrix(q: torch.Tensor) -> torch.Tensor:
 # Layers
 
 
+def _full_precision(x: torch.Tensor) -> torch.Tensor:
+    """float16 / bfloat16 (autocast) → float32; other dtypes unchanged."""
+    return x.float() if x.dtype in (torch.float16, torch.bfloat16) else x
+
+
 class MaskedBatchNorm(nn.Module):
     """BatchNorm over the last dimension whose statistics use valid rows only.
 
@@ -175,6 +180,7 @@ class MaskedBatchNorm(nn.Module):
     def forward(self, x: torch.Tensor, mask: torch.Tensor | None = None) -> torch.Tensor:
         """x: (..., C); mask: (...) bool or None (all valid). Returns (..., C)."""
         C = x.shape[-1]
+        x = _full_precision(x)  # statistics in float32 under autocast, as torch's batch_norm
         flat = x.reshape(-1, C)
         m = None if mask is None else mask.reshape(-1, 1).to(x.dtype)
         if self.training:
@@ -233,7 +239,7 @@ class EdgeConv(nn.Module):
         flat = x.reshape(B * N, C)
         xi, xj = flat[mesh.nbr_dst], flat[mesh.nbr_src]
         msg = self.mlp(torch.cat([xi, xj - xi], dim=-1))  # (M, C_out)
-        out = flat.new_zeros(B * N, self.c_out)
+        out = msg.new_zeros(B * N, self.c_out)
         idx = mesh.nbr_dst.unsqueeze(-1).expand(-1, self.c_out)
         out = out.scatter_reduce(0, idx, msg, reduce="amax", include_self=False)
         return out.reshape(B, N, self.c_out)
@@ -293,7 +299,7 @@ class SkinningPredictor(nn.Module):
         to 1 over valid vertices); all zero on padded rows."""
         h = self.mlp2(self.mlp1(self.gcu(mesh), mesh.mask), mesh.mask)
         mask = mesh.mask.unsqueeze(-1).to(h.dtype)
-        logits = self.head(h) * mask
+        logits = _full_precision(self.head(h)) * mask
         W = torch.softmax(logits, dim=-1) * mask
         return logits, W, column_normalise(W, mesh.mask)
 
@@ -406,7 +412,8 @@ class SFPT(nn.Module):
 
         Returns (R (B, K, 3, 3), t (B, K, 3), q (B, K, 4) xyzw, T (B, K, 7) = [t, q] decoder input).
         """
-        R, t = OPS.weighted_procrustes(rest.verts, posed.verts, weights.detach(), n_verts=rest.n_verts,
+        R, t = OPS.weighted_procrustes(rest.verts, posed.verts, weights.detach().to(rest.verts.dtype),
+                                       n_verts=rest.n_verts,
                                        hard=self.hard_source_parts)
         q = matrix_to_quaternion(R)
         return R, t, q, torch.cat([t, q], dim=-1)
@@ -428,6 +435,9 @@ class SFPT(nn.Module):
         z_tgt = self.encoder(tgt_rest, Wt_t)
         R, t, q, T = self.source_transforms(src_rest, src_posed, Ws)
         tgt_t, tgt_q = self.decoder(z_posed - z_rest, z_tgt, T)
+        # The geometric ops take one float dtype (that of the meshes), also under autocast.
+        dt = tgt_rest.verts.dtype
+        Ws, Wt, tgt_t, tgt_q = Ws.to(dt), Wt.to(dt), tgt_t.to(dt), F.normalize(tgt_q.to(dt), dim=-1)
         src_c = OPS.part_centroids(src_rest.verts, Ws, n_verts=src_rest.n_verts)
         tgt_c = OPS.part_centroids(tgt_rest.verts, Wt, n_verts=tgt_rest.n_verts)
         pred = OPS.lbs(tgt_rest.verts, Wt, tgt_c, tgt_q, tgt_t, n_verts=tgt_rest.n_verts)

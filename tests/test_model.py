@@ -235,7 +235,7 @@ def test_a_few_optimiser_steps_reduce_the_loss():
         opt.zero_grad()
         total.backward()
         opt.step()
-        history.append(float(total))
+        history.append(total.item())
     print("total loss:", [round(h, 4) for h in history])
     assert min(history[-3:]) < 0.8 * history[0]
 
@@ -257,3 +257,16 @@ def test_ops_resolve_to_warp_and_match_the_reference_backend():
     torch.testing.assert_close(a.src_quat, b.src_quat, atol=1e-4, rtol=1e-3)
     with pytest.raises(ValueError):
         set_ops_backend("nope")
+
+
+def test_runs_under_bfloat16_autocast():
+    """train.py runs the network under autocast: the geometric ops still get one float32 dtype."""
+    batch = collate_pairs(_samples())
+    torch.manual_seed(0)
+    net = SFPT().train()
+    with torch.autocast("cpu", dtype=torch.bfloat16):
+        out = net(batch)
+    assert out.tgt_pred.dtype == torch.float32 and torch.isfinite(out.tgt_pred).all()
+    total, _ = total_loss(out, batch, generator=torch.Generator().manual_seed(0))
+    total.backward()
+    assert all(torch.isfinite(p.grad).all() for p in net.parameters() if p.grad is not None)
