@@ -1,0 +1,211 @@
+"""Benchmark the Warp ops against the plain-torch references (eager and torch.compile).
+
+Forward+backward of each op and of the fused step "centroids -> Procrustes -> LBS -> edge loss",
+K = 40, side by side in one run, medians of repeated timings. Prints tables and writes them to
+``docs/benchmarks/kernels_<device>.md`` (collected into docs/benchmarks.md by hand).
+
+    python benchmarks/bench_kernels.py --device cpu            # this CPU: a reduced grid
+    python benchmarks/bench_kernels.py --device cuda           # the GPU: the full grid
+
+Rows that would not fit in memory or time are skipped and marked.
+"""
+
+from __future__ import annotations
+
+import argparse
+import platform
+import statistics
+import sys
+import time
+from pathlib import Path
+
+import numpy as np
+import torch
+
+from sfpt_warp import ops, reference
+
+K = 40
+
+
+def _sync(device: str) -> None:
+    if device.startswith("cuda"):
+        torch.cuda.synchronize()
+
+
+def timeit(fn, device: str, reps: int, warmup: int = 2, budget_s: float = 10.0) -> float:
+    """Median wall time of ``fn()`` in milliseconds (synchronised on CUDA)."""
+    for _ in range(warmup):
+        fn()
+    _sync(device)
+    times = []
+    t_start = time.perf_counter()
+    for _ in range(reps):
+        t0 = time.perf_counter()
+        fn()
+        _sync(device)
+        times.append((time.perf_counter() - t0) * 1e3)
+        if time.perf_counter() - t_start > budget_s and len(times) >= 3:
+            break
+    return statistics.median(times)
+
+
+def make_case(B: int, N: int, device: str, seed: int = 0):
+    """Random rest/posed meshes with smooth soft weights and a ring-like edge list (6 edges a vertex)."""
+    g = torch.Generator(device="cpu").manual_seed(seed)
+    X = torch.rand(B, N, 3, generator=g)
+    # soft weights concentrated around K random seeds (like a trained network's)
+    seeds = torch.rand(K, 3, generator=g)
+    d = torch.cdist(X, seeds.expand(B, K, 3))
+    W = torch.softmax(-d / 0.05, dim=-1)
+    ang = torch.rand(B, K, 3, generator=g) * 0.5
+    Y = X + 0.01 * torch.randn(B, N, 3, generator=g)
+    idx = torch.arange(N)
+    edges = torch.stack([torch.stack([idx, (idx + o) % N], 1) for o in (1, 7, 31)], 0).reshape(-1, 2)
+    edges = edges.to(torch.int32).expand(B, -1, -1).contiguous()
+    return [t.to(device) for t in (X, Y, W, edges)] + [ang.to(device)]
+
+
+def rot_from_axis_angle(a: torch.Tensor) -> torch.Tensor:
+    theta = a.norm(dim=-1, keepdim=True).clamp_min(1e-12)
+    k = a / theta
+    Kx = torch.zeros(*a.shape[:-1], 3, 3, dtype=a.dtype, device=a.device)
+    Kx[..., 0, 1], Kx[..., 0, 2] = -k[..., 2], k[..., 1]
+    Kx[..., 1, 0], Kx[..., 1, 2] = k[..., 2], -k[..., 0]
+    Kx[..., 2, 0], Kx[..., 2, 1] = -k[..., 1], k[..., 0]
+    s, c = torch.sin(theta)[..., None], torch.cos(theta)[..., None]
+    eye = torch.eye(3, dtype=a.dtype, device=a.device).expand_as(Kx)
+    return eye + s * Kx + (1 - c) * (Kx @ Kx)
+
+
+def fused_step(lib, X, Y, W, edges):
+    """Centroids -> Procrustes -> LBS -> edge loss (+ L1 to Y); returns a scalar loss."""
+    C = lib.part_centroids(X, W)
+    R, t = lib.weighted_procrustes(X, Y, W)
+    V = lib.lbs(X, W, C, R, t)
+    return lib.edge_length_loss(V, X, edges, squared=True, reduction="mean") + (V - Y).abs().mean()
+
+
+def op_fns(lib, X, Y, W, edges, R, t):
+    C = lib.part_centroids(X.detach(), W.detach())
+    return {
+        "centroids": lambda: lib.part_centroids(X, W).sum(),
+        "procrustes": lambda: sum(z.sum() for z in lib.weighted_procrustes(X, Y, W)),
+        "lbs": lambda: lib.lbs(X, W, C, R, t).sum(),
+        "edge_loss": lambda: lib.edge_length_loss(Y, X, edges, reduction="sum"),
+        "fused": lambda: fused_step(lib, X, Y, W, edges),
+    }
+
+
+class RefLib:
+    """The torch reference functions, optionally torch.compile'd (compiled once per op)."""
+
+    def __init__(self, compiled: bool):
+        names = ["part_centroids", "weighted_procrustes", "lbs", "edge_length_loss"]
+        for n in names:
+            f = getattr(reference, n)
+            setattr(self, n, torch.compile(f, dynamic=False) if compiled else f)
+
+
+def copy_bandwidth_gbs(device: str) -> float:
+    """Device-to-device copy bandwidth (bytes read + written) in GB/s, median of 20."""
+    x = torch.empty(256 * 1024 * 1024 // 4, dtype=torch.float32, device=device)  # 256 MiB
+    y = torch.empty_like(x)
+    ms = timeit(lambda: y.copy_(x), device, reps=20)
+    return 2 * x.numel() * 4 / (ms * 1e-3) / 1e9
+
+
+def lbs_forward_bandwidth(device: str, B: int, N: int) -> tuple[float, float, float]:
+    """LBS forward (no grad) at (B, N): ms, fewest bytes moved, achieved GB/s."""
+    X, Y, W, edges, ang = make_case(B, N, device)
+    R = rot_from_axis_angle(ang)
+    t = 0.01 * torch.ones(B, K, 3, device=device)
+    C = ops.part_centroids(X, W)
+    with torch.no_grad():
+        ms = timeit(lambda: ops.lbs(X, W, C, R, t), device, reps=20)
+    nbytes = 4 * (X.numel() + W.numel() + X.numel() + C.numel() + R.numel() + t.numel())
+    return ms, nbytes, nbytes / (ms * 1e-3) / 1e9
+
+
+def main(argv=None) -> int:
+    ap = argparse.ArgumentParser(description=__doc__, formatter_class=argparse.RawDescriptionHelpFormatter)
+    ap.add_argument("--device", default="cuda" if torch.cuda.is_available() else "cpu")
+    ap.add_argument("--reps", type=int, default=15)
+    ap.add_argument("--no-compile", action="store_true", help="skip the torch.compile column")
+    ap.add_argument("--out", default=None, help="markdown output (default docs/benchmarks/kernels_<device>.md)")
+    ap.add_argument("--grid", default=None, help="B:N pairs, e.g. 1:2500,64:5000 (default depends on device)")
+    args = ap.parse_args(argv)
+    dev = args.device
+    if dev == "cpu":
+        grid = [(1, 2500), (1, 5000), (16, 2500), (16, 5000), (1, 20000)]
+    else:
+        grid = [(b, n) for b in (1, 16, 64, 256) for n in (2500, 5000, 20000)]
+    if args.grid:
+        grid = [tuple(int(x) for x in p.split(":")) for p in args.grid.split(",")]
+    if dev.startswith("cuda"):
+        card = torch.cuda.get_device_name()
+        torch.backends.cuda.matmul.allow_tf32 = False
+    else:
+        card = f"{platform.processor() or platform.machine()} CPU, {torch.get_num_threads()} torch threads"
+    libs = {"warp": ops, "torch": RefLib(False)}
+    if not args.no_compile:
+        libs["torch.compile"] = RefLib(True)
+
+    lines = [f"## Kernels on {card} ({dev})", "",
+             f"torch {torch.__version__}, K = {K}, float32, forward+backward (gradients w.r.t. every float input), "
+             f"median ms; `x` columns = time / Warp time (> 1: Warp faster).", "",
+             "| op | B | N | warp ms | torch ms | compile ms | torch/warp | compile/warp |",
+             "|---|---:|---:|---:|---:|---:|---:|---:|"]
+    print("\n".join(lines), flush=True)
+    for B, N in grid:
+        try:
+            X, Y, W, edges, ang = make_case(B, N, dev)
+        except RuntimeError as e:  # out of memory
+            print(f"| (B={B}, N={N} skipped: {e.__class__.__name__}) |")
+            continue
+        R = rot_from_axis_angle(ang)
+        t = 0.01 * torch.ones(B, K, 3, device=dev)
+        for leaf in (X, Y, W, R, t):
+            leaf.requires_grad_(True)
+        res: dict[str, dict[str, float]] = {}
+        for lname, lib in libs.items():
+            for oname, fn in op_fns(lib, X, Y, W, edges, R, t).items():
+                def step(fn=fn):
+                    for leaf in (X, Y, W, R, t):
+                        leaf.grad = None
+                    fn().backward()
+                try:
+                    res.setdefault(oname, {})[lname] = timeit(step, dev, args.reps)
+                except (RuntimeError, torch.OutOfMemoryError) as e:
+                    res.setdefault(oname, {})[lname] = float("nan")
+                    print(f"  {lname}/{oname} B={B} N={N} failed: {str(e).splitlines()[0][:120]}", file=sys.stderr)
+                    if dev.startswith("cuda"):
+                        torch.cuda.empty_cache()
+        for oname, r in res.items():
+            w = r.get("warp", float("nan"))
+            tt = r.get("torch", float("nan"))
+            cc = r.get("torch.compile", float("nan"))
+            row = f"| {oname} | {B} | {N} | {w:.3f} | {tt:.3f} | {cc:.3f} | {tt / w:.2f} | {cc / w:.2f} |"
+            lines.append(row)
+            print(row, flush=True)
+        del X, Y, W, edges, R, t
+        if dev.startswith("cuda"):
+            torch.cuda.empty_cache()
+
+    if dev.startswith("cuda"):
+        bw = copy_bandwidth_gbs(dev)
+        ms, nbytes, gbs = lbs_forward_bandwidth(dev, 256, 20000)
+        extra = ["", f"Copy bandwidth (device-to-device, read + write): **{bw:.0f} GB/s**.",
+                 f"LBS forward, B = 256, N = 20000, per-mesh weights (B, N, K): {ms:.3f} ms, fewest bytes "
+                 f"{nbytes / 1e9:.3f} GB (rest + weights read, output written, transforms), "
+                 f"**{gbs:.0f} GB/s = {100 * gbs / bw:.0f} % of copy bandwidth**."]
+        lines += extra
+        print("\n".join(extra))
+    out = Path(args.out or f"docs/benchmarks/kernels_{'cuda' if dev.startswith('cuda') else 'cpu'}.md")
+    out.parent.mkdir(parents=True, exist_ok=True)
+    out.write_text("\n".join(lines) + "\n")
+    print(f"wrote {out}")
+    return 0
+
+
+if __name__ == "__main__":
+    sys.exit(main())

@@ -1,0 +1,167 @@
+"""Named data sources for training and validation: ``make_source({"kind": ..., **kw}, split, seed, device)``.
+
+Every source has ``sample(n, rng) -> list[PairSample]`` (``rng``: a numpy Generator; the same rng
+state gives the same samples, which makes resumed training reproduce its data stream). Kinds:
+
+- ``anny``: pairs of anny bodies in the same retargeted mocap pose (the AMASS role). Options:
+  ``stylize`` (probability of cartoon proportions for a body of the ordinary pool),
+  ``stylized_fraction`` (share of characters drawn from the split's strongly stylized pool: the
+  Mixamo role), ``paired`` (False: no target ground truth, cycle-loss data), ``rest_variation``.
+- ``rest_only``: a posed anny source and an *unpaired* rest-only target (the RigNet role): the
+  split's rigged characters (``characters_pack`` file, or read from the shared folder) and
+  stylized anny bodies, half and half (``character_fraction``).
+- ``toy``: procedural capsule characters (sfpt_warp.data.toy), for tests and smoke runs.
+
+Where the files come from: ``bank`` (the retargeted motion bank, ``benchmarks/build_motion_bank.py``;
+default ``$SFPT_MOTION_BANK``), ``characters_pack`` (``pack_characters`` below; default
+``$SFPT_CHARACTERS_PACK``), else the shared folder ($SFPT_SHARED_DIR or ../shared).
+"""
+
+from __future__ import annotations
+
+import argparse
+import json
+import os
+import sys
+from pathlib import Path
+
+import numpy as np
+import torch
+
+from ..errors import InputError
+from .sample import Character, PairSample
+
+_BANKS: dict[str, object] = {}
+
+
+def _bank(path: str | None):
+    from .motion_bank import MotionBank
+
+    path = path or os.environ.get("SFPT_MOTION_BANK")
+    if not path:
+        raise InputError("no motion bank: pass 'bank' in the source spec or set $SFPT_MOTION_BANK "
+                         "(build one with benchmarks/build_motion_bank.py)")
+    if path not in _BANKS:
+        if not Path(path).is_file():
+            raise InputError("motion bank file not found", path=path)
+        _BANKS[path] = MotionBank.load(path)
+    return _BANKS[path]
+
+
+class AnnySource:
+    """anny pairs from a split's clips and body seeds (see module docstring)."""
+
+    def __init__(self, split: str, seed: int, device: str, bank: str | None = None, stylize: float = 0.0,
+                 stylized_fraction: float = 0.0, paired: bool = True, rest_variation: bool = True):
+        from .anny_pairs import AnnyPairSampler
+        from .splits import get_split
+
+        b = _bank(bank)
+        sp = get_split(split, seed=seed, motion_clips=list(b.names))
+        clips = [c for c in sp.motion_clips if c in set(b.names)]
+        self.sampler = AnnyPairSampler(
+            b, sp.body_seed_range("ordinary"), clips=clips, stylize=stylize,
+            stylized_seeds=sp.body_seed_range("stylized"), stylized_fraction=stylized_fraction,
+            rest_variation=rest_variation, paired=paired, device=device, seed=seed)
+
+    def sample(self, n: int, rng: np.random.Generator) -> list[PairSample]:
+        self.sampler.rng = rng
+        return self.sampler.sample(n)
+
+
+def pack_characters(path: str | os.PathLike, split: str, shared_dir: str | None = None) -> int:
+    """Write the rest meshes of ``split``'s rigged characters (network resolution and space) to one
+    .safetensors file, for machines without the shared folder. Returns the number of characters."""
+    from safetensors.torch import save_file
+
+    from .characters import all_files, load_character
+    from .splits import get_split
+
+    sp = get_split(split, shared_dir=shared_dir)
+    tensors, names = {}, []
+    for i, f in enumerate(all_files(sp.character_groups)):
+        ch = load_character(f, shared_dir).character
+        tensors[f"{i}.rest"] = torch.as_tensor(np.asarray(ch.rest, np.float32))
+        tensors[f"{i}.faces"] = torch.as_tensor(np.asarray(ch.faces, np.int64))
+        tensors[f"{i}.labels"] = torch.as_tensor(np.asarray(ch.labels if ch.labels is not None else
+                                                            np.full(len(ch.rest), -1), np.int64))
+        names.append(ch.name)
+    Path(path).parent.mkdir(parents=True, exist_ok=True)
+    save_file(tensors, str(path), metadata={"names": json.dumps(names), "split": split})
+    return len(names)
+
+
+def load_character_pack(path: str | os.PathLike) -> list[Character]:
+    """Inverse of :func:`pack_characters` (safetensors only: no pickle)."""
+    from safetensors import safe_open
+
+    if not Path(path).is_file():
+        raise InputError("characters pack not found", path=path)
+    with safe_open(str(path), framework="pt") as f:
+        names = json.loads(f.metadata()["names"])
+        return [Character(name=n, rest=f.get_tensor(f"{i}.rest").numpy(), faces=f.get_tensor(f"{i}.faces").numpy(),
+                          labels=f.get_tensor(f"{i}.labels").numpy()) for i, n in enumerate(names)]
+
+
+class RestOnlySource:
+    """Posed anny sources with unpaired rest-only targets (rigged characters or stylized anny)."""
+
+    def __init__(self, split: str, seed: int, device: str, bank: str | None = None,
+                 characters_pack: str | None = None, character_fraction: float = 0.5,
+                 shared_dir: str | None = None):
+        self.anny = AnnySource(split, seed, device, bank=bank, stylize=0.3, stylized_fraction=0.5, paired=False)
+        pack = characters_pack or os.environ.get("SFPT_CHARACTERS_PACK")
+        if pack:
+            self.characters = load_character_pack(pack)
+        else:
+            from .characters import rest_characters
+            from .splits import get_split
+
+            self.characters = rest_characters(get_split(split, shared_dir=shared_dir).character_groups,
+                                              shared_dir, progress=False)
+        self.character_fraction = character_fraction if self.characters else 0.0
+
+    def sample(self, n: int, rng: np.random.Generator) -> list[PairSample]:
+        out = self.anny.sample(n, rng)
+        for i, s in enumerate(out):
+            if rng.uniform() < self.character_fraction:
+                tgt = self.characters[int(rng.integers(len(self.characters)))]
+                out[i] = PairSample(s.src, s.src_posed, tgt, None, meta={**s.meta, "target": tgt.name})
+        return out
+
+
+def make_source(spec: dict, split: str = "train", seed: int = 0, device: str = "cpu"):
+    """Build the source that ``spec`` describes for ``split`` (train / val / test)."""
+    spec = dict(spec)
+    kind = spec.pop("kind", None)
+    if kind == "toy":
+        from .toy import ToySource
+
+        base = {"train": 0, "val": 1000, "test": 2000}[split]
+        n = spec.pop("n_characters", 64)
+        return ToySource(seeds=range(base, base + n), **spec)
+    if kind == "anny":
+        return AnnySource(split, seed, device, **spec)
+    if kind == "rest_only":
+        return RestOnlySource(split, seed, device, **spec)
+    raise InputError(f"unknown data source kind {kind!r} (anny, rest_only, toy)")
+
+
+def main(argv=None) -> int:
+    ap = argparse.ArgumentParser(prog="python -m sfpt_warp.data.sources",
+                                 description="Pack a split's rigged characters for a machine without the shared folder.")
+    ap.add_argument("--pack-characters", required=True, help="output .safetensors")
+    ap.add_argument("--split", default="train")
+    ap.add_argument("--shared-dir", default=None)
+    a = ap.parse_args(argv)
+    try:
+        n = pack_characters(a.pack_characters, a.split, a.shared_dir)
+    except InputError as e:
+        print(f"error: {e}", file=sys.stderr)
+        return 2
+    print(f"packed {n} characters into {a.pack_characters}")
+    return 0
+
+
+if __name__ == "__main__":
+    sys.exit(main())

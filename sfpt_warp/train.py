@@ -1,0 +1,368 @@
+"""The training loop: config, data mixing, AdamW, checkpoints + resume, logging, plots, DDP.
+
+``sfpt train --config FILE`` runs :func:`train_from_config`. A run folder holds
+
+- ``last.safetensors`` + ``last.json``: model and optimiser tensors, and the JSON state (step,
+  samples seen, config, best validation score), written atomically every ``ckpt_every`` steps, so
+  a run killed at any moment resumes losing at most one checkpoint interval;
+- ``best.safetensors``: the model weights with the best validation PMD so far;
+- ``metrics.jsonl``: one JSON line per logged step and per validation;
+- ``curves.png``: losses and validation PMD.
+
+The data stream is a pure function of (seed, rank, step), so a resumed run sees the same samples
+as an uninterrupted one. Multi-GPU: launch with ``torchrun --nproc_per_node G -m sfpt_warp.train
+--config FILE``; the global batch is split over the ranks (NCCL on CUDA, gloo on CPU).
+"""
+
+from __future__ import annotations
+
+import argparse
+import dataclasses
+import json
+import math
+import os
+import sys
+import time
+from dataclasses import dataclass, field
+from pathlib import Path
+
+import numpy as np
+import torch
+import torch.distributed as dist
+from tqdm.auto import tqdm
+
+from .batch import collate_pairs
+from .checkpoint import load_optimizer, load_tensors, optimizer_tensors, save_json, save_tensors
+from .errors import InputError
+from .losses import LossConfig, total_loss
+from .model import SFPT
+
+
+@dataclass
+class TrainConfig:
+    """Everything a run needs; JSON-serialisable. ``sources`` maps a name to a source spec
+    (``{"kind": ..., **kwargs}``, see ``sfpt_warp.data.sources``) and ``mix`` to its share."""
+
+    out_dir: str = "runs/sfpt"
+    seed: int = 0
+    steps: int = 1000
+    batch_size: int = 8  # global batch (split over ranks)
+    lr: float = 1e-4
+    weight_decay: float = 1e-2
+    grad_clip: float = 1.0
+    sources: dict = field(default_factory=lambda: {"toy": {"kind": "toy"}})
+    mix: dict = field(default_factory=lambda: {"toy": 1.0})
+    val_sources: dict = field(default_factory=dict)  # name -> spec; scored by PMD of paired samples
+    val_samples: int = 32
+    loss: dict = field(default_factory=dict)  # LossConfig overrides
+    ckpt_every: int = 200
+    val_every: int = 500
+    log_every: int = 10
+    device: str = "auto"  # auto | cpu | cuda
+    precision: str = "fp32"  # fp32 | bf16 (autocast on CUDA for the network; geometry stays fp32)
+    tf32: bool = True
+    max_minutes: float | None = None
+
+    @classmethod
+    def from_json(cls, path: str | os.PathLike) -> "TrainConfig":
+        p = Path(path)
+        if not p.is_file():
+            raise InputError("config file not found", path=p)
+        try:
+            raw = json.loads(p.read_text())
+        except json.JSONDecodeError as e:
+            raise InputError(f"not valid JSON ({e})", path=p) from None
+        known = {f.name for f in dataclasses.fields(cls)}
+        unknown = sorted(set(raw) - known)
+        if unknown:
+            raise InputError(f"unknown config keys {unknown}; known: {sorted(known)}", path=p)
+        return cls(**raw)
+
+
+# ----------------------------------------------------------------------------- distributed
+
+
+def _dist_info() -> tuple[int, int, int]:
+    """(rank, world size, local rank) from torchrun's environment (1 process: 0, 1, 0)."""
+    return int(os.environ.get("RANK", 0)), int(os.environ.get("WORLD_SIZE", 1)), int(os.environ.get("LOCAL_RANK", 0))
+
+
+def _resolve_device(name: str, local_rank: int) -> torch.device:
+    if name == "auto":
+        name = "cuda" if torch.cuda.is_available() else "cpu"
+    if name == "cuda":
+        if not torch.cuda.is_available():
+            raise InputError("device 'cuda' requested but no CUDA device is available")
+        torch.cuda.set_device(local_rank)
+        return torch.device("cuda", local_rank)
+    return torch.device(name)
+
+
+# ----------------------------------------------------------------------------- data
+
+
+def sample_batch(sources: dict, mix: dict, n: int, seed: int, rank: int, step: int) -> list:
+    """The ``n`` samples of ``rank`` at ``step``: source counts by a multinomial draw over ``mix``.
+
+    A pure function of (seed, rank, step): resuming reproduces the data stream exactly.
+    """
+    rng = np.random.default_rng([seed, rank, step])
+    names = [k for k in mix if mix[k] > 0]
+    p = np.array([mix[k] for k in names], dtype=np.float64)
+    counts = rng.multinomial(n, p / p.sum())
+    out = []
+    for name, c in zip(names, counts):
+        if c:
+            out.extend(sources[name].sample(int(c), rng))
+    return out
+
+
+def build_sources(specs: dict, split: str, seed: int, device: torch.device) -> dict:
+    from .data.sources import make_source
+
+    return {name: make_source(dict(spec), split=split, seed=seed, device=str(device)) for name, spec in specs.items()}
+
+
+# ----------------------------------------------------------------------------- checkpoints
+
+
+def save_checkpoint(run: Path, model: torch.nn.Module, opt: torch.optim.Optimizer, state: dict) -> None:
+    """Atomically write last.safetensors (model + optimiser) and then last.json (state)."""
+    tensors = {f"model.{k}": v for k, v in model.state_dict().items()}
+    opt_t, opt_state = optimizer_tensors(opt)
+    tensors.update(opt_t)
+    save_tensors(run / "last.safetensors", tensors, metadata={"step": state["step"]})
+    save_json(run / "last.json", {**state, "optimizer": opt_state})
+
+
+def load_checkpoint(run: Path, model: torch.nn.Module, opt: torch.optim.Optimizer, device) -> dict | None:
+    """Restore the last checkpoint of ``run`` if there is one; returns its state (None: fresh run)."""
+    meta, weights = run / "last.json", run / "last.safetensors"
+    if not (meta.is_file() and weights.is_file()):
+        return None
+    state = json.loads(meta.read_text())
+    tensors = load_tensors(weights, device=device)
+    if int(tensors.get("__step__", torch.tensor(state["step"]))) != state["step"]:  # pragma: no cover
+        raise InputError("checkpoint tensors and state disagree", path=run)
+    model.load_state_dict({k[len("model."):]: v for k, v in tensors.items() if k.startswith("model.")})
+    load_optimizer(opt, tensors, state.pop("optimizer"))
+    return state
+
+
+def model_weights(model: torch.nn.Module) -> dict[str, torch.Tensor]:
+    m = model.module if hasattr(model, "module") else model
+    return dict(m.state_dict())
+
+
+# ----------------------------------------------------------------------------- validation
+
+
+@torch.no_grad()
+def validate(model: SFPT, samples: list, device, batch_size: int = 8) -> dict:
+    """Mean PMD (% of height, uncentred) of the paired ``samples``, model in eval mode."""
+    was = model.training
+    model.eval()
+    errs = []
+    for i in range(0, len(samples), batch_size):
+        chunk = samples[i:i + batch_size]
+        b = collate_pairs(chunk, device)
+        out = model(b, cycle=False)
+        d = (out.tgt_pred - b.tgt_posed).norm(dim=-1)  # (B, N)
+        m = b.tgt_rest.mask.float()
+        errs.extend(((d * m).sum(1) / m.sum(1) * 100).tolist())
+    model.train(was)
+    return {"pmd": float(np.mean(errs)) if errs else float("nan"), "n": len(errs)}
+
+
+# ----------------------------------------------------------------------------- plots
+
+
+def plot_curves(run: Path) -> Path | None:
+    """Losses (log scale) and validation PMD from metrics.jsonl to curves.png."""
+    path = run / "metrics.jsonl"
+    if not path.is_file():
+        return None
+    import matplotlib
+
+    matplotlib.use("Agg")
+    import matplotlib.pyplot as plt
+
+    rows = [json.loads(line) for line in path.read_text().splitlines() if line.strip()]
+    train = [r for r in rows if r.get("kind") == "train"]
+    val = [r for r in rows if r.get("kind") == "val"]
+    fig, axes = plt.subplots(1, 2, figsize=(11, 4))
+    if train:
+        x = [r["samples"] for r in train]
+        for key in sorted(train[-1]["loss"]):
+            y = [r["loss"].get(key, np.nan) for r in train]
+            if np.nanmax(np.abs(y)) > 0:
+                axes[0].plot(x, np.abs(y), label=key)
+        axes[0].set_yscale("log")
+        axes[0].set_xlabel("samples")
+        axes[0].set_title("training loss terms (unweighted)")
+        axes[0].legend(fontsize=7)
+    for name in sorted({k for r in val for k in r.get("pmd", {})}):
+        axes[1].plot([r["samples"] for r in val], [r["pmd"][name] for r in val], marker="o", label=name)
+    axes[1].set_xlabel("samples")
+    axes[1].set_ylabel("PMD (% of height)")
+    axes[1].set_title("validation PMD")
+    if val:
+        axes[1].legend(fontsize=7)
+    fig.tight_layout()
+    out = run / "curves.png"
+    fig.savefig(out, dpi=100)
+    plt.close(fig)
+    return out
+
+
+# ----------------------------------------------------------------------------- the loop
+
+
+@dataclass
+class TrainResult:
+    """What :func:`train` returns: the final JSON state and the trained network (this rank's copy)."""
+
+    state: dict
+    model: SFPT
+
+
+def train(cfg: TrainConfig, sources: dict | None = None, val_sets: dict | None = None) -> TrainResult:
+    """Run (or resume) training. ``sources`` / ``val_sets`` override the config's specs (tests pass
+    ready-made sources)."""
+    rank, world, local_rank = _dist_info()
+    device = _resolve_device(cfg.device, local_rank)
+    if world > 1 and not dist.is_initialized():
+        dist.init_process_group("nccl" if device.type == "cuda" else "gloo")
+    if cfg.batch_size % world:
+        raise InputError(f"batch_size {cfg.batch_size} is not divisible by the {world} processes")
+    per_rank = cfg.batch_size // world
+    if device.type == "cuda" and cfg.tf32:
+        torch.backends.cuda.matmul.allow_tf32 = True
+        torch.backends.cudnn.allow_tf32 = True
+    torch.manual_seed(cfg.seed)  # identical initial weights on every rank
+    run = Path(cfg.out_dir)
+    model = SFPT().to(device)
+    opt = torch.optim.AdamW(model.parameters(), lr=cfg.lr, weight_decay=cfg.weight_decay)
+    loss_cfg = LossConfig(**cfg.loss)
+    state = load_checkpoint(run, model, opt, device)
+    resumed = state is not None
+    if state is None:
+        state = {"step": 0, "samples": 0, "best_val": None, "elapsed_s": 0.0, "config": dataclasses.asdict(cfg)}
+    net = model
+    if world > 1:
+        net = torch.nn.parallel.DistributedDataParallel(
+            model, device_ids=[local_rank] if device.type == "cuda" else None)
+    if sources is None:
+        sources = build_sources(cfg.sources, "train", cfg.seed, device)
+    if val_sets is None:
+        val_sets = {}
+        for name, spec in cfg.val_sources.items():
+            src = build_sources({name: spec}, "val", cfg.seed, device)[name]
+            val_sets[name] = src.sample(cfg.val_samples, np.random.default_rng([cfg.seed, 999]))
+    if rank == 0:
+        run.mkdir(parents=True, exist_ok=True)
+        save_json(run / "config.json", dataclasses.asdict(cfg))
+    log = open(run / "metrics.jsonl", "a") if rank == 0 else None
+    gen = torch.Generator(device=device).manual_seed(cfg.seed * 1000 + rank)
+    amp = device.type == "cuda" and cfg.precision == "bf16"
+    t0 = time.time()
+    elapsed0 = state["elapsed_s"]
+    bar = tqdm(total=cfg.steps, initial=state["step"], disable=rank != 0, desc="train", unit="step",
+               dynamic_ncols=True)
+    window_t, window_n = time.time(), 0
+    stop_reason = "steps"
+    model.train()
+    while state["step"] < cfg.steps:
+        step = state["step"]
+        samples = sample_batch(sources, cfg.mix, per_rank, cfg.seed, rank, step)
+        batch = collate_pairs(samples, device)
+        with torch.autocast(device_type="cuda", dtype=torch.bfloat16, enabled=amp):
+            out = net(batch, cycle=not bool(batch.paired.all()))
+        loss, terms = total_loss(out, batch, loss_cfg, generator=gen)
+        if not torch.isfinite(loss):
+            raise FloatingPointError(f"non-finite loss at step {step}: { {k: float(v) for k, v in terms.items()} }")
+        opt.zero_grad(set_to_none=True)
+        loss.backward()
+        if cfg.grad_clip:
+            torch.nn.utils.clip_grad_norm_(model.parameters(), cfg.grad_clip)
+        opt.step()
+        state["step"] = step + 1
+        state["samples"] += cfg.batch_size
+        window_n += cfg.batch_size
+        bar.update(1)
+        if rank == 0 and (state["step"] % cfg.log_every == 0 or state["step"] == cfg.steps):
+            now = time.time()
+            sps = window_n / max(now - window_t, 1e-9)
+            window_t, window_n = now, 0
+            row = {"kind": "train", "step": state["step"], "samples": state["samples"],
+                   "time_s": elapsed0 + now - t0, "samples_per_s": sps,
+                   "loss": {k: float(v) for k, v in terms.items()}}
+            log.write(json.dumps(row) + "\n")
+            log.flush()
+            bar.set_postfix(loss=f"{float(terms['total']):.4f}", sps=f"{sps:.0f}")
+        if val_sets and rank == 0 and (state["step"] % cfg.val_every == 0 or state["step"] == cfg.steps):
+            pmd = {name: validate(model, vs, device)["pmd"] for name, vs in val_sets.items()}
+            score = float(np.mean(list(pmd.values())))
+            log.write(json.dumps({"kind": "val", "step": state["step"], "samples": state["samples"], "pmd": pmd}) + "\n")
+            log.flush()
+            if state["best_val"] is None or score < state["best_val"]:
+                state["best_val"] = score
+                state["best_step"] = state["step"]
+                save_tensors(run / "best.safetensors", model_weights(model), metadata={"step": state["step"], "val_pmd": score})
+            plot_curves(run)
+        timed_out = cfg.max_minutes is not None and (time.time() - t0) > cfg.max_minutes * 60
+        if rank == 0 and (state["step"] % cfg.ckpt_every == 0 or state["step"] == cfg.steps or timed_out):
+            state["elapsed_s"] = elapsed0 + time.time() - t0
+            save_checkpoint(run, model, opt, state)
+        if world > 1:
+            flag = torch.tensor([1.0 if timed_out else 0.0], device=device)
+            dist.all_reduce(flag)
+            timed_out = bool(flag.item() > 0)
+        if timed_out:
+            stop_reason = "time"
+            break
+    bar.close()
+    if rank == 0:
+        state["elapsed_s"] = elapsed0 + time.time() - t0
+        save_checkpoint(run, model, opt, state)
+        if not (run / "best.safetensors").exists():
+            save_tensors(run / "best.safetensors", model_weights(model), metadata={"step": state["step"]})
+        log.close()
+        plot_curves(run)
+        print(f"sfpt train: {'resumed, ' if resumed else ''}stopped at step {state['step']} ({stop_reason}), "
+              f"{state['samples']} samples, run folder {run}", file=sys.stderr)
+    if world > 1:
+        dist.barrier()
+    state["stop_reason"] = stop_reason
+    return TrainResult(state, model)
+
+
+def train_from_config(path: str, out_dir: str | None = None, max_minutes: float | None = None) -> TrainResult:
+    """CLI entry: load the JSON config, apply overrides, train (or resume)."""
+    cfg = TrainConfig.from_json(path)
+    if out_dir:
+        cfg.out_dir = out_dir
+    if max_minutes is not None:
+        cfg.max_minutes = max_minutes
+    return train(cfg)
+
+
+def main(argv: list[str] | None = None) -> int:
+    ap = argparse.ArgumentParser(prog="python -m sfpt_warp.train", description="Train SFPT (torchrun-compatible).")
+    ap.add_argument("--config", required=True)
+    ap.add_argument("--out", default=None)
+    ap.add_argument("--max-minutes", type=float, default=None)
+    a = ap.parse_args(argv)
+    try:
+        train_from_config(a.config, a.out, a.max_minutes)
+    except InputError as e:
+        print(f"sfpt train: error: {e}", file=sys.stderr)
+        return 2
+    finally:
+        if dist.is_initialized():
+            dist.destroy_process_group()
+    return 0
+
+
+if __name__ == "__main__":
+    sys.exit(main())

@@ -1,0 +1,122 @@
+"""Trainer: a short run on tiny data whose loss falls; checkpoint round trip; resume after an
+interruption reproduces the uninterrupted run; 2-process gloo DDP matches one process."""
+
+from __future__ import annotations
+
+import json
+import os
+import subprocess
+import sys
+from pathlib import Path
+
+import numpy as np
+import pytest
+import torch
+
+from sfpt_warp.checkpoint import load_tensors
+from sfpt_warp.data.toy import ToySource
+from sfpt_warp.errors import InputError
+from sfpt_warp.train import TrainConfig, sample_batch, train
+
+
+def _cfg(tmp_path: Path, **kw) -> TrainConfig:
+    base = dict(out_dir=str(tmp_path / "run"), steps=12, batch_size=2, lr=2e-3, ckpt_every=4, val_every=6,
+                log_every=1, device="cpu", sources={"toy": {"kind": "toy", "detail": 0, "n_characters": 8}},
+                mix={"toy": 1.0}, val_sources={}, loss={"contrastive_samples": 32})
+    base.update(kw)
+    return TrainConfig(**base)
+
+
+def _losses(run: Path) -> list[float]:
+    rows = [json.loads(x) for x in (run / "metrics.jsonl").read_text().splitlines()]
+    return [r["loss"]["total"] for r in rows if r["kind"] == "train"]
+
+
+def test_data_stream_is_a_function_of_step():
+    src = {"toy": ToySource(range(8), detail=0)}
+    a = sample_batch(src, {"toy": 1.0}, 2, seed=3, rank=0, step=5)
+    b = sample_batch(src, {"toy": 1.0}, 2, seed=3, rank=0, step=5)
+    c = sample_batch(src, {"toy": 1.0}, 2, seed=3, rank=1, step=5)
+    assert all(np.array_equal(x.src_posed, y.src_posed) for x, y in zip(a, b))
+    assert not all(np.array_equal(x.src_posed, y.src_posed) for x, y in zip(a, c))
+
+
+class FixedSource:
+    """The same two real toy pairs every step: fitting them, the loss must fall."""
+
+    def __init__(self):
+        self.samples = ToySource(range(2), detail=0).sample(2, np.random.default_rng(0))
+
+    def sample(self, n, rng):
+        return self.samples[:n]
+
+
+def test_short_run_loss_falls_and_checkpoints(tmp_path):
+    cfg = _cfg(tmp_path, steps=25, val_every=25)
+    val = {"toy": ToySource(range(4), detail=0).sample(2, np.random.default_rng(1))}
+    state = train(cfg, sources={"toy": FixedSource()}, val_sets=val).state
+    run = Path(cfg.out_dir)
+    losses = _losses(run)
+    assert len(losses) == 25
+    assert np.mean(losses[-5:]) < 0.8 * np.mean(losses[:5]), losses
+    for f in ("last.safetensors", "last.json", "best.safetensors", "metrics.jsonl", "curves.png", "config.json"):
+        assert (run / f).is_file(), f
+    meta = json.loads((run / "last.json").read_text())
+    assert meta["step"] == 25 and meta["samples"] == 50 and state["step"] == 25
+    w = load_tensors(run / "best.safetensors")
+    from sfpt_warp.model import SFPT
+
+    SFPT().load_state_dict(w)  # the best weights are a plain state dict of the network
+
+
+def test_resume_after_interruption_matches_uninterrupted(tmp_path):
+    full = _cfg(tmp_path / "a", steps=8, ckpt_every=4)
+    train(full)
+    # interrupted: stop at step 4 (as if killed right after the checkpoint), then resume
+    part = _cfg(tmp_path / "b", steps=4, ckpt_every=4)
+    train(part)
+    resumed = _cfg(tmp_path / "b", steps=8, ckpt_every=4)
+    train(resumed)
+    la, lb = _losses(Path(full.out_dir)), _losses(Path(resumed.out_dir))
+    assert len(lb) == 8
+    np.testing.assert_allclose(la, lb, rtol=1e-4, atol=1e-6)
+    wa = load_tensors(Path(full.out_dir) / "last.safetensors")
+    wb = load_tensors(Path(resumed.out_dir) / "last.safetensors")
+    for k in wa:
+        torch.testing.assert_close(wa[k], wb[k], rtol=1e-4, atol=1e-6)
+
+
+def test_bad_config_is_a_clear_error(tmp_path):
+    p = tmp_path / "c.json"
+    p.write_text(json.dumps({"stepz": 3}))
+    with pytest.raises(InputError, match="unknown config keys"):
+        TrainConfig.from_json(p)
+    p.write_text("{not json")
+    with pytest.raises(InputError, match="not valid JSON"):
+        TrainConfig.from_json(p)
+    with pytest.raises(InputError, match="not found"):
+        TrainConfig.from_json(tmp_path / "missing.json")
+
+
+@pytest.mark.slow
+def test_ddp_gloo_two_processes_match_one(tmp_path):
+    """torchrun, 2 CPU processes, gloo: same global batch → parameters identical across ranks and
+    the same loss curve as one process (BatchNorm statistics are synchronised across ranks)."""
+    cfg1 = _cfg(tmp_path / "one", steps=3, batch_size=4, ckpt_every=3)
+    cfg2 = _cfg(tmp_path / "two", steps=3, batch_size=4, ckpt_every=3)
+    for cfg in (cfg1, cfg2):
+        Path(cfg.out_dir).parent.mkdir(parents=True, exist_ok=True)
+        (Path(cfg.out_dir).parent / "cfg.json").write_text(json.dumps(cfg.__dict__))
+    env = {**os.environ, "OMP_NUM_THREADS": "1"}
+    script = Path(__file__).parent / "ddp_worker.py"
+    subprocess.run([sys.executable, str(script), str(Path(cfg1.out_dir).parent / "cfg.json")], check=True, env=env)
+    subprocess.run([sys.executable, "-m", "torch.distributed.run", "--standalone", "--nproc_per_node", "2",
+                    str(script), str(Path(cfg2.out_dir).parent / "cfg.json")], check=True, env=env, timeout=600)
+    w1 = load_tensors(Path(cfg1.out_dir) / "last.safetensors")
+    r0 = load_tensors(Path(cfg2.out_dir).parent / "rank0.safetensors")
+    r1 = load_tensors(Path(cfg2.out_dir).parent / "rank1.safetensors")
+    for k in r0:
+        torch.testing.assert_close(r0[k], r1[k], rtol=0, atol=0)  # identical across ranks
+    for k in r0:
+        if k.startswith("model."):
+            torch.testing.assert_close(r0[k], w1[k], rtol=2e-3, atol=2e-5)  # same as one process
