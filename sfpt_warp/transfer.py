@@ -1,0 +1,809 @@
+"""What a user touches: ``PoseTransfer`` (Python API) and ``sfpt transfer`` (``transfer_cli``).
+
+Pipeline for one pose (docs/usage.md):
+
+1. read the three meshes without reordering (``sfpt_warp.mesh.load_mesh``; paths, trimesh
+   meshes, ``Mesh`` objects or (vertices, faces) arrays are accepted), validate them;
+2. weld + decimate + normalise source rest and target (``prepare_for_network``); the posed
+   source must have the source rest's vertices and uses the source rest's normalisation;
+3. the network (eval mode, no_grad) predicts the target's skinning weights, part centres and
+   part transforms (``sfpt_warp.model.SFPT``), optionally refined (``sfpt_warp.refine``);
+4. LBS poses the target's network mesh; the result is mapped back onto every vertex of the
+   target file, in the file's order, axes and units (``NetworkMesh.to_file``).
+
+Frames of a sequence share steps 1-2 and the rest-mesh half of step 3 (``sfpt_warp.motion``).
+
+Spaces: "network space" = project axes (+Y up, +Z front), the rest mesh's bbox centre at the
+origin, height 1. "File space" = the target file's declared axes (``up`` / ``front``) and units.
+Part transforms act about part centres: ``v' = R_k (v - C_k) + C_k + t_k`` (docs/conventions.md).
+"""
+
+from __future__ import annotations
+
+import os
+import sys
+import time
+import warnings
+from dataclasses import dataclass, field, replace
+from pathlib import Path
+from typing import Any, Sequence
+
+import numpy as np
+import torch
+import torch.nn.functional as F
+
+from sfpt_warp.errors import InputError
+from sfpt_warp.mesh import (DEFAULT_MAX_FACES, Mesh, NetworkMesh, axis_rotation, check_mesh, check_pair,
+                            from_project_frame, load_mesh, prepare_for_network, save_mesh,
+                            to_project_frame, unique_edges)
+
+__all__ = [
+    "DEFAULT_WEIGHTS",
+    "TransferWarning",
+    "Prepared",
+    "Prediction",
+    "TransferResult",
+    "PoseTransfer",
+    "as_mesh",
+    "load_model",
+    "orientation_warnings",
+    "predict_transforms",
+    "transfer_cli",
+]
+
+DEFAULT_WEIGHTS = Path(__file__).resolve().parent / "weights" / "sfpt_default.safetensors"
+"""Where the integrator ships the trained weights (``PoseTransfer.from_pretrained()``)."""
+
+MESH_OUTPUTS = (".obj", ".ply", ".off")
+"""Extensions written by ``save_mesh`` with exactly the target's vertices and faces."""
+
+
+class TransferWarning(UserWarning):
+    """A fixable problem with the inputs (the transfer goes on): scale, orientation, topology."""
+
+
+# ----------------------------------------------------------------------------------------------
+# Inputs
+
+
+def _triangulate(faces, what: str, path=None) -> np.ndarray:
+    """(F, 3) int64 triangles from (F, k >= 3) polygons or a list of polygons (fan, in place)."""
+    if isinstance(faces, np.ndarray) or hasattr(faces, "detach"):
+        f = np.asarray(faces.detach().cpu() if hasattr(faces, "detach") else faces)
+        if f.ndim == 2 and f.shape[1] == 3:
+            return f
+        if f.ndim == 2 and f.shape[1] > 3:
+            idx = np.arange(1, f.shape[1] - 1)
+            tris = np.stack([np.repeat(f[:, :1], len(idx), 1), f[:, idx], f[:, idx + 1]], -1)
+            return tris.reshape(-1, 3)
+        if f.size == 0:
+            return f.reshape(0, 3)
+        raise InputError(f"{what}: faces must be (F, 3) triangles or (F, k) polygons with k >= 3, "
+                         f"got shape {f.shape}", path)
+    tris = []
+    for poly in faces:
+        poly = list(poly)
+        if len(poly) < 3:
+            raise InputError(f"{what}: a face has {len(poly)} corners (need at least 3)", path)
+        tris += [(poly[0], poly[i], poly[i + 1]) for i in range(1, len(poly) - 1)]
+    return np.asarray(tris).reshape(-1, 3)
+
+
+def _is_array(x) -> bool:
+    return isinstance(x, np.ndarray) or isinstance(x, torch.Tensor)
+
+
+def as_mesh(obj, up: str = "+y", front: str = "+z", role: str = "target") -> Mesh:
+    """Any accepted mesh input -> ``sfpt_warp.mesh.Mesh`` (project frame, input order kept).
+
+    Args:
+        obj: a path (OBJ, OFF, PLY, STL, glTF, GLB), a ``trimesh.Trimesh``, a ``Mesh`` (used as
+            it is: its own ``up`` / ``front``), or a (vertices (N, 3), faces (F, k)) pair
+            (polygons are fan-triangulated).
+        up, front: the axes of a path / trimesh / array input (default glTF's +Y up, +Z front).
+        role: "target", "source rest", ... for messages.
+    Raises:
+        InputError: unreadable files, unsupported objects, malformed arrays.
+    """
+    if isinstance(obj, Mesh):
+        return obj
+    if isinstance(obj, (str, os.PathLike)):
+        return load_mesh(obj, up=up, front=front)
+    name = type(obj).__name__
+    if name == "Scene" and hasattr(obj, "geometry"):
+        raise InputError(f"the {role} is a trimesh.Scene: pass a single mesh (scene.to_mesh()) or "
+                         "the file's path")
+    if hasattr(obj, "vertices") and hasattr(obj, "faces"):  # trimesh.Trimesh and look-alikes
+        v, f = np.asarray(obj.vertices), np.asarray(obj.faces)
+    elif isinstance(obj, (tuple, list)) and len(obj) == 2:
+        v, f = obj
+        v = np.asarray(v.detach().cpu() if hasattr(v, "detach") else v)
+    else:
+        raise InputError(f"the {role}: expected a mesh file path, a trimesh.Trimesh, a "
+                         f"sfpt_warp.mesh.Mesh or a (vertices, faces) pair, got {name}")
+    what = f"the {role} mesh"
+    try:
+        v = np.asarray(v, dtype=np.float64)
+    except (TypeError, ValueError):
+        raise InputError(f"{what}: vertices are not numbers") from None
+    if v.ndim != 2 or v.shape[1] != 3:
+        raise InputError(f"{what}: vertices must be an (N, 3) array, got shape {v.shape}")
+    f = _triangulate(f, what)
+    if f.size and not np.issubdtype(f.dtype, np.integer):
+        if not np.all(np.isfinite(f)) or not np.all(f == np.round(f)):
+            raise InputError(f"{what}: face indices must be integers")
+    rot = axis_rotation(up, front)
+    return Mesh(v @ rot.T, f.astype(np.int64).reshape(-1, 3), None, up, front)
+
+
+def _posed_points(obj, rest: Mesh, role: str, up: str, front: str) -> tuple[np.ndarray, Any]:
+    """A posed frame of ``rest`` -> ((N, 3) project-frame points, path or None).
+
+    ``obj``: anything ``as_mesh`` takes, or an (N, 3) array of vertices in ``rest``'s axes.
+    """
+    if _is_array(obj):
+        p = np.asarray(obj.detach().cpu() if hasattr(obj, "detach") else obj, dtype=np.float64)
+        path = None
+        if p.ndim == 2 and p.shape[1] == 3:
+            p = to_project_frame(p, rest.up, rest.front)
+    else:
+        m = as_mesh(obj, up, front, role)
+        p, path = m.vertices, m.path
+    check_pair(rest.vertices, p, path=path, name=role.replace("posed ", ""))
+    return np.asarray(p, dtype=np.float64), path
+
+
+def orientation_warnings(vertices: np.ndarray, name: str = "target") -> list[str]:
+    """Simple checks that a rest mesh stands upright (+Y up) and faces +Z.
+
+    - Lying down / not Y-up: the Y extent (height) is the smallest of the three bounding-box
+      extents and less than half the largest. (Flat creatures - spread wings, spiders, snakes -
+      trigger it too: the message says so.)
+    - Facing away (-Z): for humanoid-shaped meshes (depth Z < 0.6 x height), the feet (lowest
+      4 % of the height) lie behind the shins (12-25 %) by more than 2 % of the height. Toes point
+      forwards; on the 15 upright humanoids of the shared characters this feature is -0.02 ..
+      +0.05 (negative only for stylised ones), so only clearly reversed feet are reported.
+    Args:
+        vertices: (N, 3) project-frame positions (+Y up, +Z front expected), any units.
+    Returns:
+        Warning sentences (possibly none), each saying what to pass.
+    """
+    v = np.asarray(vertices, dtype=np.float64).reshape(-1, 3)
+    if len(v) < 4 or not np.isfinite(v).all():
+        return []
+    lo, hi = v.min(0), v.max(0)
+    ext = hi - lo
+    h = float(ext[1])
+    out = []
+    if h <= 0:
+        return out
+    if ext[1] < min(ext[0], ext[2]) and ext[1] < 0.5 * ext.max():
+        axis = "XZ"[int(np.argmax(ext[[0, 2]]))]
+        out.append(f"the {name} may be lying down or not +Y up: its height (Y extent {h:.3g}) is "
+                   f"its smallest extent, {ext.max() / h:.1f}x below its {axis} extent. If the "
+                   f"file is Z-up (Blender, anny), pass --up +z --front -y (API: up='+z', "
+                   f"front='-y'); if the {axis} axis is its up, pass --up +{axis.lower()} (or "
+                   f"-{axis.lower()}); ignore this for a flat creature (wings, spider, snake)")
+        return out
+    if ext[2] < 0.6 * h:
+        y = (v[:, 1] - lo[1]) / h
+        feet, shin = v[y < 0.04], v[(y > 0.12) & (y < 0.25)]
+        if len(feet) and len(shin):
+            toe = (feet[:, 2].mean() - shin[:, 2].mean()) / h
+            if toe < -0.02:
+                out.append(f"the {name} may face away (-Z): its feet point to -Z ({toe:+.3f} x "
+                           "height behind the shins). The network expects +Z front: if the "
+                           "character faces -Z, pass --front -z (API: front='-z')")
+    return out
+
+
+@dataclass
+class Prepared:
+    """One character ready for the network.
+
+    Attributes:
+        mesh: the input as read (project frame, file order; ``mesh.up`` / ``mesh.front`` = the
+            file's axes).
+        net: its ``NetworkMesh`` (welded, normalised, decimated; maps to and from the file).
+        warnings: fixable problems found (already emitted as ``TransferWarning``).
+    """
+
+    mesh: Mesh
+    net: NetworkMesh
+    warnings: list[str] = field(default_factory=list)
+
+    @property
+    def name(self) -> str:
+        return self.mesh.path or "(array)"
+
+    def to_network(self, project_points: np.ndarray) -> np.ndarray:
+        """(N, 3) project-frame points of this mesh (a posed frame) -> (M, 3) float32 network space."""
+        return self.net.to_network(from_project_frame(project_points, self.net.up, self.net.front))
+
+
+# ----------------------------------------------------------------------------------------------
+# The network, frames batched
+
+
+@dataclass
+class Prediction:
+    """Network-space outputs for T frames of one (source, target) pair (torch, on the device).
+
+    Attributes:
+        weights: (M, K) target skinning weights on its network vertices.
+        centres: (K, 3) target part centres (network space).
+        quats: (T, K, 4) xyzw, translations: (T, K, 3): target part transforms.
+        src_rot: (T, K, 3, 3), src_trans: (T, K, 3): source part transforms (weighted Procrustes).
+        refine_info: what ``refine_transforms`` reported, or None.
+    """
+
+    weights: torch.Tensor
+    centres: torch.Tensor
+    quats: torch.Tensor
+    translations: torch.Tensor
+    src_rot: torch.Tensor
+    src_trans: torch.Tensor
+    refine_info: Any = None
+
+    @property
+    def rotations(self) -> torch.Tensor:
+        """(T, K, 3, 3) rotation matrices of ``quats``."""
+        from sfpt_warp.model import quaternion_to_matrix
+
+        return quaternion_to_matrix(self.quats)
+
+
+def _progress(total: int, desc: str):
+    from tqdm import tqdm
+
+    return tqdm(total=total, desc=desc, unit="frame", disable=None, leave=False)
+
+
+@torch.no_grad()
+def predict_transforms(model, src_rest, src_frames: Sequence[np.ndarray], src_faces: np.ndarray,
+                       tgt_rest, batch_size: int = 8) -> Prediction:
+    """SFPT's prediction for T posed frames of one source and one target, rest halves computed once.
+
+    Same result as ``model.transfer`` on each frame (tested), but the skinning of both rest
+    meshes and the encodings of the source rest and the target run once; only the posed source
+    is encoded per frame, ``batch_size`` frames per batch (B = frames).
+    Args:
+        model: an ``SFPT`` in eval mode.
+        src_rest, tgt_rest: ``MeshBatch`` of one mesh each (network space), on the model's device.
+        src_frames: T arrays (M_s, 3) of the posed source at the network's resolution.
+        src_faces: (F_s, 3) the source's network faces.
+        batch_size: frames per network batch.
+    """
+    from sfpt_warp.batch import collate_meshes
+    from sfpt_warp.model import OPS
+
+    device = tgt_rest.device
+    _, Ws, Ws_t = model.skinning(src_rest)
+    _, Wt, Wt_t = model.skinning(tgt_rest)
+    z_rest = model.encoder(src_rest, Ws_t)
+    z_tgt = model.encoder(tgt_rest, Wt_t)
+    dt = tgt_rest.verts.dtype
+    Wt = Wt.to(dt)
+    centres = OPS.part_centroids(tgt_rest.verts, Wt, n_verts=tgt_rest.n_verts)  # (1, K, 3)
+    quats, trans, s_rot, s_trans = [], [], [], []
+    bar = _progress(len(src_frames), "network") if len(src_frames) > batch_size else None
+    for a in range(0, len(src_frames), batch_size):
+        chunk = src_frames[a:a + batch_size]
+        B = len(chunk)
+        posed = collate_meshes([(f, src_faces) for f in chunk], device)
+        rest_b = replace(src_rest, verts=src_rest.verts.expand(B, -1, -1).contiguous(),
+                         n_verts=src_rest.n_verts.expand(B).contiguous())
+        z_posed = model.encoder(posed, Ws_t.expand(B, -1, -1).contiguous())
+        R, t, _, T = model.source_transforms(rest_b, posed, Ws.expand(B, -1, -1).contiguous())
+        tt, tq = model.decoder(z_posed - z_rest, z_tgt.expand(B, -1, -1), T)
+        quats.append(F.normalize(tq.to(dt), dim=-1))
+        trans.append(tt.to(dt))
+        s_rot.append(R)
+        s_trans.append(t)
+        if bar is not None:
+            bar.update(B)
+    if bar is not None:
+        bar.close()
+    return Prediction(Wt[0], centres[0], torch.cat(quats), torch.cat(trans), torch.cat(s_rot),
+                      torch.cat(s_trans))
+
+
+def _lbs_frames(verts: torch.Tensor, weights: torch.Tensor, centres: torch.Tensor,
+                quats: torch.Tensor, trans: torch.Tensor) -> torch.Tensor:
+    """LBS of one rest mesh (M, 3) by T frames of part transforms -> (T, M, 3) (Warp op)."""
+    from sfpt_warp.model import OPS
+
+    T = quats.shape[0]
+    return OPS.lbs(verts.expand(T, -1, -1).contiguous(), weights.contiguous(),
+                   centres.expand(T, -1, -1).contiguous(), quats.contiguous(), trans.contiguous())
+
+
+# ----------------------------------------------------------------------------------------------
+# Results
+
+
+def _np(x, dtype=np.float64) -> np.ndarray:
+    if isinstance(x, torch.Tensor):
+        x = x.detach().cpu().numpy()
+    return np.asarray(x, dtype=dtype)
+
+
+@dataclass
+class TransferResult:
+    """One transferred pose, on the target file's own vertices.
+
+    Attributes:
+        vertices: (N, 3) float64 posed target, file vertex order, the file's axes and units.
+        faces: (F, 3) int64 the target's faces (all of them, degenerate ones included).
+        rest_vertices: (N, 3) float64 the target as read (file axes and units).
+        weights: (N, K) float32 skinning weights on the file's vertices (rows on the simplex).
+        rotations: (K, 3, 3), quaternions: (K, 4) xyzw, translations: (K, 3), centres: (K, 3):
+            part transforms and centres in **network space** (project axes, target rest
+            normalised: bbox centre at 0, height 1).
+        centres_file, rotations_file, translations_file: the same in **file space** (the file's
+            axes and units): ``v' = R (v - C) + C + t`` for file-space points.
+        up, front: the target file's axes; norm_centre (3,), norm_scale: its normalisation
+            (project frame, file units: network = (project - centre) / scale).
+        network_vertices (M, 3), network_faces (F', 3), network_weights (M, K),
+            network_posed (M, 3): the network's mesh of the target (network space).
+        source_posed (N_s, 3), source_faces: the posed source (project frame) for previews.
+        warnings: fixable input problems found; timings: seconds per stage; refine_info.
+    """
+
+    vertices: np.ndarray
+    faces: np.ndarray
+    rest_vertices: np.ndarray
+    weights: np.ndarray
+    rotations: np.ndarray
+    quaternions: np.ndarray
+    translations: np.ndarray
+    centres: np.ndarray
+    centres_file: np.ndarray
+    rotations_file: np.ndarray
+    translations_file: np.ndarray
+    up: str
+    front: str
+    norm_centre: np.ndarray
+    norm_scale: float
+    network_vertices: np.ndarray
+    network_faces: np.ndarray
+    network_weights: np.ndarray
+    network_posed: np.ndarray
+    source_posed: np.ndarray | None = None
+    source_faces: np.ndarray | None = None
+    warnings: list[str] = field(default_factory=list)
+    timings: dict[str, float] = field(default_factory=dict)
+    refine_info: Any = None
+
+    @property
+    def n_verts(self) -> int:
+        return int(len(self.vertices))
+
+    def project_vertices(self) -> np.ndarray:
+        """(N, 3) the posed target in the project frame (+Y up, +Z front, file units)."""
+        return to_project_frame(self.vertices, self.up, self.front)
+
+    def save(self, path, fps: float = 30.0, influences: int = 4) -> Path:
+        """Write the result; the format follows the extension.
+
+        ``.obj`` / ``.ply`` / ``.off``: exactly the target's vertices (file order, axes, units)
+        and faces. ``.glb``: a rigged asset (one joint per part at its centre, skin weights,
+        a one-frame animation, nodes in the posed frame), +Y up as glTF requires, file units.
+        """
+        path = Path(path)
+        ext = path.suffix.lower()
+        if ext in MESH_OUTPUTS:
+            save_mesh(path, self.project_vertices(), self.faces, up=self.up, front=self.front)
+        elif ext == ".glb":
+            _save_rigged(path, self, self.rotations[None], self.translations[None], fps,
+                         influences, node_pose="first")
+        else:
+            raise InputError(f"cannot write {ext or '(no extension)'!r}: use .obj, .ply, .off or "
+                             ".glb", path)
+        return path
+
+    def preview(self, path, size: int = 320) -> Path:
+        """PNG: (posed source,) target at rest and transferred, front and side views, part colours."""
+        from sfpt_warp.render import part_colors, render_views
+
+        col = part_colors(self.weights)
+        rest = to_project_frame(self.rest_vertices, self.up, self.front)
+        meshes = []
+        if self.source_posed is not None:
+            meshes.append((self.source_posed, self.source_faces, None, "source"))
+        meshes += [(rest, self.faces, col, "target rest"),
+                   (self.project_vertices(), self.faces, col, "transferred")]
+        render_views(meshes, path, views=("front", "side"), size=size, same_scale=False)
+        return Path(path)
+
+
+def _file_space(R, C, t, prep: Prepared):
+    """Network-space part transforms (…, K, ...) -> file axes and units (rotations, centres, t).
+
+    ``project = scale · network + centre`` and ``file = A^T project`` (A = axis_rotation).
+    """
+    A = axis_rotation(prep.net.up, prep.net.front)
+    s, c = prep.net.norm.scale, prep.net.norm.centre
+    C_f = (C * s + c) @ A
+    t_f = (t * s) @ A
+    R_f = np.einsum("ji,...jk,kl->...il", A, R, A)
+    return R_f, C_f, t_f
+
+
+def _save_rigged(path: Path, res, rotations, translations, fps, influences, node_pose="rest"):
+    """export_rigged_glb in the project frame (glTF: +Y up), file units, for 1 or T frames."""
+    from sfpt_warp.export import export_rigged_glb
+
+    rest = to_project_frame(res.rest_vertices, res.up, res.front)
+    s, c = res.norm_scale, res.norm_centre
+    export_rigged_glb(path, rest, res.faces, res.weights, res.centres * s + c, rotations,
+                      np.asarray(translations) * s, fps=fps, influences=influences,
+                      node_pose=node_pose)
+
+
+# ----------------------------------------------------------------------------------------------
+# The user-facing object
+
+
+def _pick_device(device) -> torch.device:
+    if device is None or str(device) == "auto":
+        return torch.device("cuda" if torch.cuda.is_available() else "cpu")
+    try:
+        dev = torch.device(device)
+    except (RuntimeError, TypeError):
+        raise InputError(f"unknown device {device!r}: use cpu, cuda or cuda:N") from None
+    if dev.type == "cuda" and not torch.cuda.is_available():
+        raise InputError(f"device {device!r} requested but CUDA is not available here: use "
+                         "--device cpu")
+    if dev.type not in ("cpu", "cuda"):
+        raise InputError(f"unsupported device {device!r}: use cpu or cuda")
+    return dev
+
+
+def load_model(weights, device="cpu"):
+    """An ``SFPT`` network with weights from a ``.safetensors`` file (never a pickle).
+
+    Accepts a bare ``state_dict`` or a training checkpoint (keys prefixed ``model.``).
+    Raises:
+        InputError: missing / unreadable file, or tensors that do not fit the network.
+    """
+    from sfpt_warp.checkpoint import load_tensors
+    from sfpt_warp.model import SFPT
+
+    path = Path(weights)
+    if path.suffix.lower() != ".safetensors":
+        raise InputError("model weights must be a .safetensors file (pickled checkpoints are "
+                         "never loaded)", path)
+    tensors = load_tensors(path, device="cpu")
+    if tensors and all(k.startswith("model.") for k in tensors if not k.startswith("optim.")):
+        tensors = {k[len("model."):]: v for k, v in tensors.items() if k.startswith("model.")}
+    head = tensors.get("skinning.head.weight")
+    if head is None:
+        raise InputError("not SFPT weights (no skinning.head.weight tensor)", path)
+    model = SFPT(num_parts=int(head.shape[0]))
+    missing, unexpected = [], []
+    own = model.state_dict()
+    missing = sorted(set(own) - set(tensors))
+    unexpected = sorted(set(tensors) - set(own))
+    bad = [k for k in own if k in tensors and tuple(own[k].shape) != tuple(tensors[k].shape)]
+    if missing or unexpected or bad:
+        raise InputError(f"weights do not fit the SFPT network: {len(missing)} missing (e.g. "
+                         f"{missing[:2]}), {len(unexpected)} unexpected (e.g. {unexpected[:2]}), "
+                         f"{len(bad)} with other shapes (e.g. {bad[:2]})", path)
+    model.load_state_dict(tensors)
+    return model.to(device).eval()
+
+
+class PoseTransfer:
+    """Pose transfer between two characters with a trained SFPT network.
+
+    Args:
+        model: an ``sfpt_warp.model.SFPT`` (put in eval mode and on ``device`` here).
+        device: "cpu", "cuda", "cuda:N", or None = cuda if available else cpu.
+        max_faces: the network's face budget; larger meshes are decimated (default 5000).
+        batch_size: frames per network batch for sequences.
+    Example:
+        >>> pt = PoseTransfer.from_pretrained()
+        >>> res = pt.transfer("src_rest.obj", "src_pose.obj", "target.glb")
+        >>> res.save("target_posed.obj"); res.save("target_rigged.glb")
+    """
+
+    def __init__(self, model, device=None, max_faces: int = DEFAULT_MAX_FACES,
+                 batch_size: int = 8):
+        from sfpt_warp.model import SFPT
+
+        if not isinstance(model, SFPT):
+            raise InputError(f"PoseTransfer needs an sfpt_warp.model.SFPT, got "
+                             f"{type(model).__name__}; use PoseTransfer.from_pretrained()")
+        if int(max_faces) < 4 or int(batch_size) < 1:
+            raise InputError(f"max_faces must be >= 4 and batch_size >= 1, got {max_faces}, "
+                             f"{batch_size}")
+        self.device = _pick_device(device)
+        self.model = model.to(self.device).eval()
+        self.max_faces = int(max_faces)
+        self.batch_size = int(batch_size)
+
+    @classmethod
+    def from_pretrained(cls, weights=None, device=None, **kwargs) -> "PoseTransfer":
+        """The network with the bundled weights (default) or the ``.safetensors`` file ``weights``."""
+        if weights is None:
+            if not DEFAULT_WEIGHTS.is_file():
+                raise InputError(
+                    "the bundled weights sfpt_warp/weights/sfpt_default.safetensors are missing "
+                    "(not shipped with this install yet): pass a weights file, "
+                    "PoseTransfer.from_pretrained(weights='model.safetensors') / "
+                    "sfpt transfer --weights model.safetensors")
+            weights = DEFAULT_WEIGHTS
+        dev = _pick_device(device)
+        return cls(load_model(weights, dev), dev, **kwargs)
+
+    # -- steps ------------------------------------------------------------------------------
+    def prepare(self, obj, role: str = "target", up: str = "+y", front: str = "+z") -> Prepared:
+        """Read (any ``as_mesh`` input), validate, weld + normalise + decimate one rest mesh.
+
+        Warnings (scale, topology, orientation) are emitted as ``TransferWarning`` and kept.
+        """
+        mesh = as_mesh(obj, up, front, role)
+        msgs = check_mesh(mesh.vertices, mesh.faces, path=mesh.path, name=role)
+        net = prepare_for_network(mesh, max_faces=self.max_faces)
+        msgs += orientation_warnings(mesh.vertices, role)
+        if net.decimated:
+            msgs.append(f"the {role} has {mesh.n_faces} faces, more than the network's "
+                        f"{self.max_faces}: decimated to {len(net.faces)} for the network "
+                        "(the result keeps every vertex of the file)")
+        where = f"{mesh.path}: " if mesh.path else ""
+        for m in msgs:
+            warnings.warn(where + m, TransferWarning, stacklevel=3)
+        return Prepared(mesh, net, [where + m for m in msgs])
+
+    def source_frames(self, src: Prepared, posed: Sequence, up: str = "+y", front: str = "+z"
+                      ) -> tuple[list[np.ndarray], list[np.ndarray]]:
+        """Posed frames of the source -> (project-frame (N_s, 3) frames, network (M_s, 3) frames).
+
+        Each frame: a path / mesh / (vertices, faces) pair / (N_s, 3) vertex array with the source
+        rest's vertices in the same order; uses the source rest's normalisation.
+        """
+        proj, net = [], []
+        for i, p in enumerate(posed):
+            role = "posed source" if len(posed) == 1 else f"posed source (frame {i})"
+            pts, _ = _posed_points(p, src.mesh, role, up, front)
+            proj.append(pts)
+            net.append(src.to_network(pts))
+        return proj, net
+
+    def _batch(self, prep: Prepared):
+        from sfpt_warp.batch import collate_meshes
+
+        return collate_meshes([(prep.net.vertices, prep.net.faces)], self.device,
+                              names=[prep.name])
+
+    def predict(self, src: Prepared, frames_net: Sequence[np.ndarray], tgt: Prepared,
+                refine: bool = False, refine_steps: int = 300) -> Prediction:
+        """Network (and optional refinement) for T network-space frames of the source."""
+        pred = predict_transforms(self.model, self._batch(src), list(frames_net), src.net.faces,
+                                  self._batch(tgt), self.batch_size)
+        if refine:
+            pred = self.refine(pred, tgt, refine_steps)
+        return pred
+
+    def refine(self, pred: Prediction, tgt: Prepared, steps: int = 300) -> Prediction:
+        """Test-time refinement of the T frames' part transforms (``sfpt_warp.refine``)."""
+        try:
+            from sfpt_warp.refine import refine_transforms
+        except ImportError as e:
+            raise NotImplementedError(
+                f"refine=True needs sfpt_warp.refine.refine_transforms, which is not available "
+                f"in this install ({e}); run without refine / --refine") from None
+        T = pred.quats.shape[0]
+        dev, dt = pred.quats.device, pred.quats.dtype
+        rest = torch.as_tensor(tgt.net.vertices, dtype=dt, device=dev).expand(T, -1, -1)
+        edges = torch.as_tensor(unique_edges(tgt.net.faces, len(tgt.net.vertices)),
+                                dtype=torch.int64, device=dev)
+        q, t, info = refine_transforms(
+            rest.contiguous(), pred.weights, pred.centres.expand(T, -1, -1).contiguous(),
+            pred.quats, pred.translations, edges, source=(pred.src_rot.to(dt), pred.src_trans.to(dt)),
+            steps=int(steps))
+        return replace(pred, quats=q, translations=t, refine_info=info)
+
+    def pose(self, tgt: Prepared, pred: Prediction, quats=None, translations=None
+             ) -> tuple[np.ndarray, np.ndarray]:
+        """LBS of the target's network mesh, mapped back to the file.
+
+        Returns:
+            (T, N, 3) float64 file-space vertices (file order, axes, units) and
+            (T, M, 3) float64 network-space posed network mesh.
+        """
+        q = pred.quats if quats is None else torch.as_tensor(quats, dtype=pred.quats.dtype,
+                                                              device=pred.quats.device)
+        t = pred.translations if translations is None else torch.as_tensor(
+            translations, dtype=pred.quats.dtype, device=pred.quats.device)
+        verts = torch.as_tensor(tgt.net.vertices, dtype=q.dtype, device=q.device)
+        posed = _np(_lbs_frames(verts, pred.weights, pred.centres, q, t))
+        if not np.isfinite(posed).all():  # never hand out a NaN mesh
+            raise InputError("the network produced non-finite positions for this target (check "
+                             "the weights file and the meshes)", tgt.mesh.path)
+        return tgt.net.to_file(posed), posed
+
+    def result(self, src_proj: np.ndarray, src: Prepared, tgt: Prepared, pred: Prediction,
+               frame: int = 0, quats=None, translations=None, warnings_=(), timings=None
+               ) -> TransferResult:
+        """Assemble the ``TransferResult`` of one frame of ``pred`` (optionally other transforms)."""
+        q = _np(pred.quats[frame] if quats is None else quats)
+        t = _np(pred.translations[frame] if translations is None else translations)
+        t0 = time.perf_counter()
+        file_v, net_v = self.pose(tgt, pred, q[None], t[None])
+        from sfpt_warp.model import quaternion_to_matrix
+
+        R = _np(quaternion_to_matrix(torch.as_tensor(q)))
+        C = _np(pred.centres)
+        R_f, C_f, t_f = _file_space(R, C, t, tgt)
+        W_net = _np(pred.weights, np.float32)
+        W = np.asarray(tgt.net.values_to_file(W_net), dtype=np.float32)
+        tim = dict(timings or {})
+        tim["map_back_s"] = tim.get("map_back_s", 0.0) + time.perf_counter() - t0
+        return TransferResult(
+            vertices=file_v[0], faces=tgt.mesh.faces.copy(),
+            rest_vertices=tgt.mesh.to_file_frame(tgt.mesh.vertices), weights=W,
+            rotations=R, quaternions=q, translations=t, centres=C, centres_file=C_f,
+            rotations_file=R_f, translations_file=t_f, up=tgt.net.up, front=tgt.net.front,
+            norm_centre=np.asarray(tgt.net.norm.centre, np.float64),
+            norm_scale=float(tgt.net.norm.scale), network_vertices=tgt.net.vertices.copy(),
+            network_faces=tgt.net.faces.copy(), network_weights=W_net, network_posed=net_v[0],
+            source_posed=src_proj, source_faces=src.mesh.faces, warnings=list(warnings_),
+            timings=tim, refine_info=pred.refine_info)
+
+    # -- the one call ----------------------------------------------------------------------
+    def transfer(self, source_rest, source_posed, target, refine: bool = False,
+                 up: str = "+y", front: str = "+z", refine_steps: int = 300) -> TransferResult:
+        """Pose ``target`` like ``source_posed`` (a pose of ``source_rest``).
+
+        Args:
+            source_rest, target: mesh file paths, trimesh meshes, ``Mesh`` objects or
+                (vertices, faces) pairs (at rest, +Y up, +Z front unless ``up`` / ``front``).
+            source_posed: the source in the pose: the same kinds, or an (N_s, 3) vertex array;
+                it must have the source rest's vertices in the same order.
+            refine: run test-time refinement of the part transforms (``sfpt_warp.refine``).
+            up, front: axes of path / trimesh / array inputs (``Mesh`` objects keep their own).
+        Returns:
+            TransferResult on the target's own vertices (file order, axes, units).
+        Raises:
+            InputError: missing / broken files, empty meshes, NaN / Inf, mismatched source
+            frames, bad arguments (message = file + problem + what to do).
+        """
+        t0 = time.perf_counter()
+        src = self.prepare(source_rest, "source rest", up, front)
+        tgt = self.prepare(target, "target", up, front)
+        proj, net = self.source_frames(src, [source_posed], up, front)
+        t1 = time.perf_counter()
+        pred = self.predict(src, net, tgt)
+        t2 = time.perf_counter()
+        timings = {"prepare_s": t1 - t0, "network_s": t2 - t1}
+        if refine:
+            pred = self.refine(pred, tgt, refine_steps)
+            timings["refine_s"] = time.perf_counter() - t2
+        return self.result(proj[0], src, tgt, pred, 0, warnings_=src.warnings + tgt.warnings,
+                           timings=timings)
+
+
+# ----------------------------------------------------------------------------------------------
+# sfpt transfer
+
+
+def _frame_files(folder: Path) -> list[Path]:
+    from sfpt_warp.mesh.io import MESH_EXTENSIONS
+
+    files = sorted(p for p in folder.iterdir() if p.is_file() and p.suffix.lower() in MESH_EXTENSIONS)
+    if not files:
+        raise InputError(f"the folder holds no mesh files ({', '.join(MESH_EXTENSIONS)})", folder)
+    return files
+
+
+def _has_animation(path: Path) -> bool:
+    """Whether a glTF / GLB file holds at least one animation (JSON only)."""
+    from sfpt_warp.mesh.io import read_gltf
+
+    return bool(read_gltf(path).json.get("animations"))
+
+
+def clip_frames(path, fps: float | None = None) -> tuple[list[np.ndarray], float, str]:
+    """Sample the first clip of an animated glTF: (frames (N, 3) in the file's axes, fps, name).
+
+    Frames at the file's keyframe rate when its keys are evenly spaced (else 30 fps, or ``fps``),
+    from the clip's start to its end, vertices in the order ``load_mesh`` gives (bind pose).
+    """
+    from sfpt_warp.rig.gltf import load_rigged
+
+    path = Path(path)
+    rig = load_rigged(path)
+    if not rig.clips:
+        raise InputError("the glTF file has no animation clip", path)
+    clip = rig.clips[0]
+    if fps is None:
+        fps = 30.0
+        longest = max(clip.channels, key=lambda c: len(c.times))
+        dt = np.diff(np.asarray(longest.times, dtype=np.float64))
+        if len(dt) and dt.min() > 0 and (dt.max() - dt.min()) <= 1e-3 * dt.mean():
+            fps = float(round(1.0 / dt.mean(), 3))
+    n = max(int(np.floor(clip.duration * fps + 1e-6)) + 1, 1)
+    times = clip.start + np.arange(n) / fps
+    frames = [rig.pose(clip, float(t)) for t in times]
+    return frames, float(fps), clip.name
+
+
+def _source_inputs(items: Sequence[str], up: str, front: str):
+    """--source-posed values -> (list of frame inputs, fps or None, description)."""
+    paths = [Path(p) for p in items]
+    if len(paths) == 1 and paths[0].is_dir():
+        files = _frame_files(paths[0])
+        return [str(f) for f in files], None, f"{len(files)} frames from {paths[0]}"
+    if len(paths) == 1 and paths[0].suffix.lower() in (".glb", ".gltf") and paths[0].is_file():
+        if _has_animation(paths[0]):
+            frames, fps, name = clip_frames(paths[0])  # (N, 3) arrays in the file's axes
+            return frames, fps, f"clip {name!r} of {paths[0]} ({len(frames)} frames at {fps:g} fps)"
+    for p in paths:
+        if p.is_dir():
+            raise InputError("a folder of frames must be the only --source-posed value", p)
+    return [str(p) for p in paths], None, f"{len(paths)} frame{'s' if len(paths) > 1 else ''}"
+
+
+def _say(msg: str) -> None:
+    print(f"sfpt: {msg}", flush=True)
+
+
+def transfer_cli(args) -> int:
+    """``sfpt transfer``: one pose -> OUT; several frames / a folder / an animated glTF -> animation.
+
+    Prints one line per output written and the timings; warnings go to stderr as
+    ``sfpt: warning: ...``. Bad input raises InputError (the CLI prints it and exits 2).
+    """
+    out = Path(args.out)
+    ext = out.suffix.lower()
+    if ext not in MESH_OUTPUTS + (".glb",):
+        raise InputError(f"cannot write {ext or '(no extension)'!r}: use .obj, .ply or .glb", out)
+    if out.parent and not out.parent.exists():
+        raise InputError("the output folder does not exist: create it first", out.parent)
+    if args.smooth is not None and not (np.isfinite(args.smooth) and args.smooth >= 0):
+        raise InputError(f"--smooth must be a number >= 0 (Gaussian sigma in frames), got {args.smooth}")
+    up, front = args.up, args.front
+    axis_rotation(up, front)  # validate early
+    t0 = time.perf_counter()
+    with warnings.catch_warnings(record=True) as caught:
+        warnings.simplefilter("always", TransferWarning)
+        try:
+            pt = PoseTransfer.from_pretrained(args.weights, args.device)
+            frames, fps, what = _source_inputs(args.source_posed, up, front)
+            t_load = time.perf_counter() - t0
+            _say(f"model on {pt.device} ({'bundled weights' if args.weights is None else args.weights}), "
+                 f"source: {what}  [{t_load:.1f} s]")
+            if len(frames) == 1:
+                if args.smooth:
+                    _say("--smooth ignored: a single frame")
+                res = pt.transfer(args.source_rest, frames[0], args.target, refine=args.refine,
+                                  up=up, front=front)
+                t1 = time.perf_counter()
+                res.save(out, fps=fps or 30.0)
+                tim = ", ".join(f"{k[:-2]} {v:.1f} s" for k, v in res.timings.items())
+                _say(f"wrote {out} ({res.n_verts} vertices, {len(res.faces)} faces, 1 pose; {tim}; "
+                     f"write {time.perf_counter() - t1:.1f} s)")
+            else:
+                from sfpt_warp.motion import transfer_sequence
+
+                seq = transfer_sequence(pt, args.source_rest, frames, args.target,
+                                        smooth=args.smooth, refine=args.refine, fps=fps or 30.0,
+                                        up=up, front=front)
+                t1 = time.perf_counter()
+                written = seq.save(out)
+                dt_write = time.perf_counter() - t1
+                for p in written:
+                    _say(f"wrote {p}")
+                tim = ", ".join(f"{k[:-2]} {v:.1f} s" for k, v in seq.timings.items())
+                _say(f"{len(seq)} frames at {seq.fps:g} fps, {seq.vertices.shape[1]} vertices "
+                     f"each ({tim}; write {dt_write:.1f} s)")
+        finally:
+            for w in caught:
+                if issubclass(w.category, TransferWarning):
+                    print(f"sfpt: warning: {w.message}", file=sys.stderr)
+                else:
+                    warnings.showwarning(w.message, w.category, w.filename, w.lineno)
+    _say(f"done in {time.perf_counter() - t0:.1f} s")
+    return 0
