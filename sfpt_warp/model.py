@@ -179,30 +179,28 @@ class MaskedBatchNorm(nn.Module):
 
     def forward(self, x: torch.Tensor, mask: torch.Tensor | None = None) -> torch.Tensor:
         """x: (..., C); mask: (...) bool or None (all valid). Returns (..., C)."""
-        C = x.shape[-1]
-        x = _full_precision(x)  # statistics in float32 under autocast, as torch's batch_norm
-        flat = x.reshape(-1, C)
-        m = None if mask is None else mask.reshape(-1, 1).to(x.dtype)
+        shape = x.shape
+        flat = _full_precision(x).reshape(-1, shape[-1])  # statistics in float32 under autocast
+        m = None if mask is None else mask.reshape(-1, 1).to(flat.dtype)
         if self.training:
-            if m is None:
-                n = torch.tensor(float(flat.shape[0]), dtype=x.dtype, device=x.device)
-                mean = flat.mean(0)
-                var = ((flat - mean) ** 2).mean(0)
-            else:
-                n = m.sum()
-                mean = (flat * m).sum(0) / n.clamp_min(1)
-                var = (((flat - mean) ** 2) * m).sum(0) / n.clamp_min(1)
+            n = torch.tensor(float(flat.shape[0]), dtype=flat.dtype, device=flat.device) if m is None else m.sum()
+            w = None if m is None else m.T / n.clamp_min(1)  # (1, rows): masked mean as one matmul
+            mean = flat.mean(0) if w is None else (w @ flat)[0]
+            centred = flat - mean
+            sq = centred.square()
+            var = sq.mean(0) if w is None else (w @ sq)[0]  # biased, as BatchNorm normalises
             with torch.no_grad():
                 unbiased = var * (n / (n - 1).clamp_min(1))
                 self.running_mean.lerp_(mean.detach().to(self.running_mean.dtype), self.momentum)
                 self.running_var.lerp_(unbiased.detach().to(self.running_var.dtype), self.momentum)
                 self.num_batches_tracked += 1
+            y = torch.addcmul(self.bias, centred, self.weight * torch.rsqrt(var + self.eps))
         else:
-            mean, var = self.running_mean.to(x.dtype), self.running_var.to(x.dtype)
-        y = (flat - mean) * torch.rsqrt(var + self.eps) * self.weight + self.bias
+            scale = self.weight * torch.rsqrt(self.running_var.to(flat.dtype) + self.eps)
+            y = torch.addcmul(self.bias - self.running_mean.to(flat.dtype) * scale, flat, scale)
         if m is not None:
             y = y * m
-        return y.reshape(x.shape)
+        return y.reshape(shape)
 
 
 class MLP(nn.Module):
@@ -226,6 +224,10 @@ class EdgeConv(nn.Module):
     Uses the batch's flattened directed graph (``nbr_dst``, ``nbr_src``: global indices b·N + i,
     self-loops included); max aggregation by ``scatter_reduce(amax)``. Messages exist for valid
     edges only, so the message MLP's BatchNorm sees no padding. Padded vertices get zero.
+
+    The first message layer is evaluated per vertex, not per edge: with its weight split as
+    ``[A | B]``, ``A x_i + B (x_j − x_i) + b = ((A − B) x_i + b) + B x_j`` (same maths, ~7× fewer rows
+    on a triangle mesh, no (M, 2·C) concatenation).
     """
 
     def __init__(self, c_in: int, c_out: int):
@@ -237,8 +239,13 @@ class EdgeConv(nn.Module):
         """x: (B, N, C_in) → (B, N, C_out)."""
         B, N, C = x.shape
         flat = x.reshape(B * N, C)
-        xi, xj = flat[mesh.nbr_dst], flat[mesh.nbr_src]
-        msg = self.mlp(torch.cat([xi, xj - xi], dim=-1))  # (M, C_out)
+        first = self.mlp.linears[0]
+        w_i, w_d = first.weight[:, :C], first.weight[:, C:]
+        own = F.linear(flat, w_i - w_d, first.bias)  # (B·N, out): (A − B) x_i + b
+        nbr = F.linear(flat, w_d)  # (B·N, out): B x_j
+        msg = self.mlp.norms[0](F.relu(own[mesh.nbr_dst] + nbr[mesh.nbr_src]))  # (M, out)
+        for lin, bn in zip(self.mlp.linears[1:], self.mlp.norms[1:]):
+            msg = bn(F.relu(lin(msg)))
         out = msg.new_zeros(B * N, self.c_out)
         idx = mesh.nbr_dst.unsqueeze(-1).expand(-1, self.c_out)
         out = out.scatter_reduce(0, idx, msg, reduce="amax", include_self=False)
