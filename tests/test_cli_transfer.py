@@ -1,0 +1,165 @@
+"""``sfpt transfer`` end to end on real files: one pose, frame lists, folders, animated glTF,
+output formats, flags, messages and exit codes."""
+
+from __future__ import annotations
+
+import subprocess
+import sys
+
+import numpy as np
+import pytest
+
+from _transfer_meshes import anny_characters, save_weights, seeded_model, write_obj
+from sfpt_warp.cli import main
+from sfpt_warp.export import export_rigged_glb, load_rigged_glb, skin_glb, top_k_weights
+from sfpt_warp.mesh import load_mesh
+from sfpt_warp.motion import transfer_sequence
+from sfpt_warp.transfer import PoseTransfer
+
+pytestmark = pytest.mark.filterwarnings("ignore::sfpt_warp.transfer.TransferWarning")
+
+
+@pytest.fixture(scope="module")
+def files(tmp_path_factory):
+    """Source rest, three source frames (blends rest -> pose), target, weights: all files."""
+    d = tmp_path_factory.mktemp("cli")
+    sv, sp, sf, tv, tf = anny_characters()
+    model = seeded_model(2, sharpen=30.0, calibrate=[(sv, sf), (sp, sf), (tv, tf)])
+    frames = [sv + a * (sp - sv) for a in (0.3, 0.6, 1.0)]
+    (d / "frames").mkdir()
+    for i in (2, 0, 1):  # written out of order: the folder is read sorted by name
+        write_obj(d / "frames" / f"pose_{i:02d}.obj", frames[i], sf)
+    return {
+        "dir": d, "model": model, "sv": sv, "sf": sf, "tv": tv, "tf": tf, "frames": frames,
+        "rest": write_obj(d / "s_rest.obj", sv, sf),
+        "pose": str(d / "frames" / "pose_02.obj"),
+        "target": write_obj(d / "target.obj", tv, tf),
+        "weights": save_weights(model, d / "w.safetensors"),
+    }
+
+
+def _top4_bound(weights, displacement) -> float:
+    """Largest difference the GLB's top-4 skin can make: 2 x dropped weight mass x the largest
+    displacement (the dropped parts move a vertex at most that far from the kept ones)."""
+    return 2 * float(top_k_weights(weights, 4)[2].max()) * float(np.abs(displacement).max()) + 1e-5
+
+
+def _run(files, *extra, posed=None, out):
+    argv = ["transfer", "--source-rest", files["rest"], "--source-posed",
+            *(posed or [files["pose"]]), "--target", files["target"], "--out", str(out),
+            "--weights", files["weights"], "--device", "cpu", *extra]
+    return main(argv)
+
+
+def test_one_pose_obj_and_glb(files, tmp_path, capsys):
+    """OUT has exactly the target file's vertices (order) and faces, equals the API result; the
+    .glb is a rigged asset that loads and skins to the same pose."""
+    import trimesh
+
+    assert _run(files, out=tmp_path / "posed.obj") == 0
+    text = capsys.readouterr().out
+    assert "wrote" in text and "posed.obj" in text and f"{len(files['tv'])} vertices" in text
+    out = load_mesh(tmp_path / "posed.obj")
+    api = PoseTransfer(files["model"], "cpu").transfer(files["rest"], files["pose"], files["target"])
+    assert np.array_equal(out.faces, files["tf"]) and out.vertices.shape == files["tv"].shape
+    assert np.allclose(out.vertices, api.vertices, atol=1e-9)
+
+    assert _run(files, out=tmp_path / "posed.glb") == 0
+    tm = trimesh.load(tmp_path / "posed.glb", force="mesh", process=False)
+    assert len(tm.vertices) == len(files["tv"])
+    skinned = skin_glb(load_rigged_glb(tmp_path / "posed.glb"))[-1]
+    assert np.abs(skinned - api.vertices).max() < _top4_bound(api.weights, api.vertices - files["tv"])
+
+
+def test_frames_folder_and_formats(files, tmp_path, capsys):
+    """Several --source-posed files -> numbered OBJs; the same frames as a folder (sorted by name)
+    -> numbered PLYs, identical; -> one animated GLB with one keyframe per frame."""
+    posed = [str(files["dir"] / "frames" / f"pose_{i:02d}.obj") for i in range(3)]
+    assert _run(files, posed=posed, out=tmp_path / "anim.obj") == 0
+    text = capsys.readouterr().out
+    objs = [tmp_path / f"anim_{i:04d}.obj" for i in range(3)]
+    assert all(str(p) in text for p in objs) and "3 frames at 30 fps" in text
+    assert _run(files, posed=[str(files["dir"] / "frames")], out=tmp_path / "anim.ply") == 0
+    for i in range(3):
+        a, b = load_mesh(objs[i]), load_mesh(tmp_path / f"anim_{i:04d}.ply")
+        assert np.allclose(a.vertices, b.vertices, atol=1e-9) and len(a.vertices) == len(files["tv"])
+    seq = transfer_sequence(PoseTransfer(files["model"], "cpu"), files["rest"], files["frames"],
+                            files["target"])
+    for i in range(3):
+        assert np.allclose(load_mesh(objs[i]).vertices, seq.vertices[i], atol=1e-6)
+    assert not np.allclose(seq.vertices[0], seq.vertices[2])
+    assert _run(files, posed=posed, out=tmp_path / "anim.glb") == 0
+    rig = load_rigged_glb(tmp_path / "anim.glb")
+    times = next(iter(rig.tracks.values()))[0]
+    assert np.allclose(times, np.arange(3) / 30.0)
+    assert np.abs(skin_glb(rig) - seq.vertices).max() < _top4_bound(seq.weights, seq.vertices - files["tv"])
+
+
+def test_animated_gltf_source_smooth_refine(files, tmp_path, capsys):
+    """An animated glTF as --source-posed: its first clip sampled at its keyframe rate; with
+    --smooth and --refine."""
+    sv, sf = files["sv"], files["sf"]
+    K = 2  # two parts: lower / upper body, the upper one bending over 4 frames
+    w = np.zeros((len(sv), K))
+    w[np.arange(len(sv)), (sv[:, 1] > np.median(sv[:, 1])).astype(int)] = 1.0
+    centres = np.array([sv[w[:, 0] > 0].mean(0), sv[w[:, 1] > 0].mean(0)])
+    ang = np.linspace(0.0, 0.6, 4)
+    quats = np.zeros((4, K, 4))
+    quats[..., 3] = 1.0
+    quats[:, 1, 0], quats[:, 1, 3] = np.sin(ang / 2), np.cos(ang / 2)
+    anim = tmp_path / "src_anim.glb"
+    export_rigged_glb(anim, sv, sf, w, centres, quats, np.zeros((4, K, 3)), fps=12.0)
+    argv = ["transfer", "--source-rest", str(anim), "--source-posed", str(anim), "--target",
+            files["target"], "--out", str(tmp_path / "out.glb"), "--weights", files["weights"],
+            "--device", "cpu", "--smooth", "1.0", "--refine"]
+    assert main(argv) == 0
+    text = capsys.readouterr().out
+    assert "4 frames at 12 fps" in text and "refine" in text and "smooth" in text
+    rig = load_rigged_glb(tmp_path / "out.glb")
+    times = next(iter(rig.tracks.values()))[0]
+    assert np.allclose(times, np.arange(4) / 12.0)
+    assert np.isfinite(skin_glb(rig)).all()
+
+
+def test_errors_exit_2_with_one_line(files, tmp_path, capsys):
+    """Bad paths and flags: exit 2, 'sfpt: error: <file>: <problem>' and no traceback."""
+    cases = [
+        (["--target", str(tmp_path / "missing.obj")], "missing.obj: file not found"),
+        (["--out", str(tmp_path / "x.fbx")], "cannot write '.fbx'"),
+        (["--out", str(tmp_path / "nodir" / "x.obj")], "output folder does not exist"),
+        (["--smooth", "-1"], "--smooth must be"),
+        (["--up", "+q"], "axis convention"),
+        (["--weights", str(tmp_path / "w.pt")], "pickled checkpoints are never loaded"),
+    ]
+    for extra, msg in cases:
+        argv = ["transfer", "--source-rest", files["rest"], "--source-posed", files["pose"],
+                "--target", files["target"], "--out", str(tmp_path / "o.obj"),
+                "--weights", files["weights"], "--device", "cpu"]
+        flag, value = extra
+        if flag in argv:
+            argv[argv.index(flag) + 1] = value
+        else:
+            argv += [flag, value]
+        assert main(argv) == 2, extra
+        err = capsys.readouterr().err.strip().splitlines()
+        assert err[-1].startswith("sfpt: error: ") and msg in err[-1], err
+        assert "Traceback" not in "\n".join(err)
+    import torch
+
+    if not torch.cuda.is_available():
+        argv = ["transfer", "--source-rest", files["rest"], "--source-posed", files["pose"],
+                "--target", files["target"], "--out", str(tmp_path / "o.obj"), "--weights",
+                files["weights"], "--device", "cuda"]
+        assert main(argv) == 2
+        assert "CUDA is not available" in capsys.readouterr().err
+
+
+def test_process_exit_code(files, tmp_path):
+    """The installed entry point as a process: exit status 2 and the one-line message."""
+    missing = tmp_path / "nope.obj"
+    r = subprocess.run([sys.executable, "-m", "sfpt_warp.cli", "transfer", "--source-rest",
+                        str(missing), "--source-posed", files["pose"], "--target", files["target"],
+                        "--out", str(tmp_path / "o.obj"), "--weights", files["weights"]],
+                       capture_output=True, text=True, timeout=300)
+    assert r.returncode == 2
+    assert r.stderr.strip().splitlines()[-1] == f"sfpt: error: {missing}: file not found"
