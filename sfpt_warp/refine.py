@@ -131,7 +131,7 @@ def _counts(n, B: int, full: int, name: str, device) -> torch.Tensor:
 def _check_inputs(rest, weights, centres, quats, translations, edges, source):
     _check("rest", rest, (None, None, 3), "(B, N, 3)")
     B, N, _ = rest.shape
-    if not rest.dtype in (torch.float32, torch.float64):
+    if rest.dtype not in (torch.float32, torch.float64):
         raise InputError(f"refine_transforms: rest must be float32 or float64, got {rest.dtype}")
     if isinstance(weights, torch.Tensor) and weights.dim() == 2:
         weights = weights.unsqueeze(0).expand(B, -1, -1)
