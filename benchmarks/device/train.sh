@@ -1,0 +1,27 @@
+#!/usr/bin/env bash
+# On the GPU machine: train for MINUTES (resuming the run folder kept on that machine), then copy
+# the small files of the run to $OUT. Usage: bash benchmarks/device/train.sh MINUTES [CONFIG]
+set -uo pipefail
+minutes=${1:-8}
+config=${2:-configs/train_gpu.json}
+source .device/warp-b/install.sh >/dev/null 2>&1 || true
+export PYTHONPATH=/tmp/site:$PWD PYTHONUNBUFFERED=1
+export ANNY_CACHE_DIR=$PWD/.gpu/anny_cache SFPT_MOTION_BANK=$PWD/.gpu/motion_bank.safetensors \
+       SFPT_CHARACTERS_PACK=$PWD/.gpu/characters_train.safetensors
+run=/tmp/sfpt_run
+python3 -m sfpt_warp.train --config "$config" --out "$run" --max-minutes "$minutes" 2>&1 \
+  | tr '\r' '\n' | grep -v "^Module" | awk 'NR % 20 == 1 || /sfpt|Error|error|Traceback/' | tail -60
+out=${OUT:-/tmp/out}
+mkdir -p "$out"
+cp "$run"/best.safetensors "$run"/last.json "$run"/metrics.jsonl "$run"/curves.png "$run"/config.json "$out"/ 2>/dev/null
+python3 - "$run" <<'PY'
+import json, sys
+rows = [json.loads(l) for l in open(sys.argv[1] + "/metrics.jsonl")]
+tr = [r for r in rows if r["kind"] == "train"]
+va = [r for r in rows if r["kind"] == "val"]
+if tr:
+    sps = sorted(r["samples_per_s"] for r in tr[-20:])
+    print("steps", tr[-1]["step"], "samples", tr[-1]["samples"], "median samples/s (last 20 logs)", sps[len(sps) // 2])
+for r in va[-5:]:
+    print("val", r["step"], r["pmd"])
+PY
