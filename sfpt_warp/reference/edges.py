@@ -29,7 +29,7 @@ def edge_length_loss(pred: torch.Tensor, rest: torch.Tensor, edges: torch.Tensor
     'sum' -> sum over valid edges.
     """
     B = pred.shape[0]
-    edges = edges.long()
+    edges = torch.as_tensor(edges).to(device=pred.device, dtype=torch.long)  # edges may live on another device
     if edges.dim() == 2:
         edges = edges.unsqueeze(0).expand(B, -1, -1)
     mask = valid_mask(n_edges, B, edges.shape[1], pred.device)
