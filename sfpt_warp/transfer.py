@@ -767,43 +767,46 @@ def transfer_cli(args) -> int:
     up, front = args.up, args.front
     axis_rotation(up, front)  # validate early
     t0 = time.perf_counter()
-    with warnings.catch_warnings(record=True) as caught:
+    with warnings.catch_warnings():
         warnings.simplefilter("always", TransferWarning)
-        try:
-            pt = PoseTransfer.from_pretrained(args.weights, args.device)
-            frames, fps, what = _source_inputs(args.source_posed, up, front)
-            t_load = time.perf_counter() - t0
-            _say(f"model on {pt.device} ({'bundled weights' if args.weights is None else args.weights}), "
-                 f"source: {what}  [{t_load:.1f} s]")
-            if len(frames) == 1:
-                if args.smooth:
-                    _say("--smooth ignored: a single frame")
-                res = pt.transfer(args.source_rest, frames[0], args.target, refine=args.refine,
-                                  up=up, front=front)
-                t1 = time.perf_counter()
-                res.save(out, fps=fps or 30.0)
-                tim = ", ".join(f"{k[:-2]} {v:.1f} s" for k, v in res.timings.items())
-                _say(f"wrote {out} ({res.n_verts} vertices, {len(res.faces)} faces, 1 pose; {tim}; "
-                     f"write {time.perf_counter() - t1:.1f} s)")
-            else:
-                from sfpt_warp.motion import transfer_sequence
+        warnings.simplefilter("ignore", RuntimeWarning)  # numpy on NaN input: reported as an error
+        original = warnings.showwarning
 
-                seq = transfer_sequence(pt, args.source_rest, frames, args.target,
-                                        smooth=args.smooth, refine=args.refine, fps=fps or 30.0,
-                                        up=up, front=front)
-                t1 = time.perf_counter()
-                written = seq.save(out)
-                dt_write = time.perf_counter() - t1
-                for p in written:
-                    _say(f"wrote {p}")
-                tim = ", ".join(f"{k[:-2]} {v:.1f} s" for k, v in seq.timings.items())
-                _say(f"{len(seq)} frames at {seq.fps:g} fps, {seq.vertices.shape[1]} vertices "
-                     f"each ({tim}; write {dt_write:.1f} s)")
-        finally:
-            for w in caught:
-                if issubclass(w.category, TransferWarning):
-                    print(f"sfpt: warning: {w.message}", file=sys.stderr)
-                else:
-                    warnings.showwarning(w.message, w.category, w.filename, w.lineno)
+        def show(message, category, filename, lineno, file=None, line=None):
+            if issubclass(category, TransferWarning):
+                print(f"sfpt: warning: {message}", file=sys.stderr, flush=True)
+            else:
+                original(message, category, filename, lineno, file, line)
+
+        warnings.showwarning = show
+        pt = PoseTransfer.from_pretrained(args.weights, args.device)
+        frames, fps, what = _source_inputs(args.source_posed, up, front)
+        t_load = time.perf_counter() - t0
+        _say(f"model on {pt.device} ({'bundled weights' if args.weights is None else args.weights}), "
+             f"source: {what}  [{t_load:.1f} s]")
+        if len(frames) == 1:
+            if args.smooth:
+                _say("--smooth ignored: a single frame")
+            res = pt.transfer(args.source_rest, frames[0], args.target, refine=args.refine,
+                              up=up, front=front)
+            t1 = time.perf_counter()
+            res.save(out, fps=fps or 30.0)
+            tim = ", ".join(f"{k[:-2]} {v:.1f} s" for k, v in res.timings.items())
+            _say(f"wrote {out} ({res.n_verts} vertices, {len(res.faces)} faces, 1 pose; {tim}; "
+                 f"write {time.perf_counter() - t1:.1f} s)")
+        else:
+            from sfpt_warp.motion import transfer_sequence
+
+            seq = transfer_sequence(pt, args.source_rest, frames, args.target,
+                                    smooth=args.smooth, refine=args.refine, fps=fps or 30.0,
+                                    up=up, front=front)
+            t1 = time.perf_counter()
+            written = seq.save(out)
+            dt_write = time.perf_counter() - t1
+            for p in written:
+                _say(f"wrote {p}")
+            tim = ", ".join(f"{k[:-2]} {v:.1f} s" for k, v in seq.timings.items())
+            _say(f"{len(seq)} frames at {seq.fps:g} fps, {seq.vertices.shape[1]} vertices "
+                 f"each ({tim}; write {dt_write:.1f} s)")
     _say(f"done in {time.perf_counter() - t0:.1f} s")
     return 0

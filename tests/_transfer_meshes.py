@@ -20,7 +20,8 @@ from sfpt_warp.mesh import build_map_back, decimate
 from sfpt_warp.model import SFPT
 
 
-def seeded_model(seed: int = 0, sharpen: float | None = None, calibrate=None) -> SFPT:
+def seeded_model(seed: int = 0, sharpen: float | None = None, calibrate=None,
+                 decoder_scale: float = 0.1) -> SFPT:
     """An SFPT with seeded random weights (eval mode).
 
     Args:
@@ -29,6 +30,8 @@ def seeded_model(seed: int = 0, sharpen: float | None = None, calibrate=None) ->
         calibrate: optional list of (vertices, faces) meshes: the BatchNorm running statistics
             are set from one train-mode pass over them (data-dependent init), so the weights vary
             over the surface instead of putting every vertex on the same part.
+        decoder_scale: scales the decoder's last layer: part transforms stay near the identity
+            (a random decoder otherwise throws parts many heights away).
     """
     from sfpt_warp.batch import collate_meshes
     from sfpt_warp.model import MaskedBatchNorm
@@ -36,6 +39,7 @@ def seeded_model(seed: int = 0, sharpen: float | None = None, calibrate=None) ->
     torch.manual_seed(seed)
     m = SFPT().eval()
     with torch.no_grad():
+        m.decoder.net[-1].weight.mul_(decoder_scale)
         if sharpen:
             m.skinning.head.weight.mul_(sharpen)
             m.skinning.head.bias.mul_(sharpen)
