@@ -160,6 +160,13 @@ def _full_precision(x: torch.Tensor) -> torch.Tensor:
     return x.float() if x.dtype in (torch.float16, torch.bfloat16) else x
 
 
+def _sync_batchnorm() -> bool:
+    """True when training runs data-parallel over several processes."""
+    import torch.distributed as dist
+
+    return dist.is_available() and dist.is_initialized() and dist.get_world_size() > 1
+
+
 class MaskedBatchNorm(nn.Module):
     """BatchNorm over the last dimension whose statistics use valid rows only.
 
@@ -177,18 +184,37 @@ class MaskedBatchNorm(nn.Module):
         self.register_buffer("running_var", torch.ones(num_features))
         self.register_buffer("num_batches_tracked", torch.tensor(0, dtype=torch.long))
 
+    @staticmethod
+    def _synced_statistics(flat: torch.Tensor, m: torch.Tensor | None):
+        """Mean and biased variance over the valid rows of *every* process (data parallel): the
+        statistics one process would compute on the whole global batch. Two differentiable
+        all-reduces (sums, then centred squares), so gradients flow across ranks too."""
+        from torch.distributed.nn.functional import all_reduce
+
+        mm = torch.ones(flat.shape[0], 1, dtype=flat.dtype, device=flat.device) if m is None else m
+        packed = all_reduce(torch.cat([(flat * mm).sum(0), mm.sum().reshape(1)]))
+        n = packed[-1]
+        mean = packed[:-1] / n.clamp_min(1)
+        centred = flat - mean
+        var = all_reduce((centred.square() * mm).sum(0)) / n.clamp_min(1)
+        return mean, var, n, centred
+
     def forward(self, x: torch.Tensor, mask: torch.Tensor | None = None) -> torch.Tensor:
-        """x: (..., C); mask: (...) bool or None (all valid). Returns (..., C)."""
+        """x: (..., C); mask: (...) bool or None (all valid). Returns (..., C). Under
+        ``torch.distributed`` with several processes, training statistics are synchronised."""
         shape = x.shape
         flat = _full_precision(x).reshape(-1, shape[-1])  # statistics in float32 under autocast
         m = None if mask is None else mask.reshape(-1, 1).to(flat.dtype)
-        if self.training:
+        if self.training and _sync_batchnorm():
+            mean, var, n, centred = self._synced_statistics(flat, m)
+        elif self.training:
             n = torch.tensor(float(flat.shape[0]), dtype=flat.dtype, device=flat.device) if m is None else m.sum()
             w = None if m is None else m.T / n.clamp_min(1)  # (1, rows): masked mean as one matmul
             mean = flat.mean(0) if w is None else (w @ flat)[0]
             centred = flat - mean
             sq = centred.square()
             var = sq.mean(0) if w is None else (w @ sq)[0]  # biased, as BatchNorm normalises
+        if self.training:
             with torch.no_grad():
                 unbiased = var * (n / (n - 1).clamp_min(1))
                 self.running_mean.lerp_(mean.detach().to(self.running_mean.dtype), self.momentum)

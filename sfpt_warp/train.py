@@ -275,6 +275,7 @@ def train(cfg: TrainConfig, sources: dict | None = None, val_sets: dict | None =
     while state["step"] < cfg.steps:
         step = state["step"]
         samples = sample_batch(sources, cfg.mix, per_rank, cfg.seed, rank, step)
+        gen.manual_seed(int(np.random.default_rng([cfg.seed, rank, step, 7]).integers(2**62)))  # loss sampling
         batch = collate_pairs(samples, device)
         with torch.autocast(device_type="cuda", dtype=torch.bfloat16, enabled=amp):
             out = net(batch, cycle=not bool(batch.paired.all()))

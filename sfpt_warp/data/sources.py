@@ -6,7 +6,9 @@ state gives the same samples, which makes resumed training reproduce its data st
 - ``anny``: pairs of anny bodies in the same retargeted mocap pose (the AMASS role). Options:
   ``stylize`` (probability of cartoon proportions for a body of the ordinary pool),
   ``stylized_fraction`` (share of characters drawn from the split's strongly stylized pool: the
-  Mixamo role), ``paired`` (False: no target ground truth, cycle-loss data), ``rest_variation``.
+  Mixamo role), ``paired`` (False: no target ground truth, cycle-loss data), ``rest_variation``,
+  ``clip_prefixes`` (keep only clips whose name starts with one of these, e.g. ``["cmu/"]`` for
+  freely licensed motion only).
 - ``rest_only``: a posed anny source and an *unpaired* rest-only target (the RigNet role): the
   split's rigged characters (``characters_pack`` file, or read from the shared folder) and
   stylized anny bodies, half and half (``character_fraction``).
@@ -52,13 +54,17 @@ class AnnySource:
     """anny pairs from a split's clips and body seeds (see module docstring)."""
 
     def __init__(self, split: str, seed: int, device: str, bank: str | None = None, stylize: float = 0.0,
-                 stylized_fraction: float = 0.0, paired: bool = True, rest_variation: bool = True):
+                 stylized_fraction: float = 0.0, paired: bool = True, rest_variation: bool = True,
+                 clip_prefixes: list[str] | None = None):
         from .anny_pairs import AnnyPairSampler
         from .splits import get_split
 
         b = _bank(bank)
         sp = get_split(split, seed=seed, motion_clips=list(b.names))
-        clips = [c for c in sp.motion_clips if c in set(b.names)]
+        clips = [c for c in sp.motion_clips if c in set(b.names)
+                 and (not clip_prefixes or any(c.startswith(p) for p in clip_prefixes))]
+        if not clips:
+            raise InputError(f"no motion clip of the {split} split matches {clip_prefixes}")
         self.sampler = AnnyPairSampler(
             b, sp.body_seed_range("ordinary"), clips=clips, stylize=stylize,
             stylized_seeds=sp.body_seed_range("stylized"), stylized_fraction=stylized_fraction,
@@ -108,8 +114,9 @@ class RestOnlySource:
 
     def __init__(self, split: str, seed: int, device: str, bank: str | None = None,
                  characters_pack: str | None = None, character_fraction: float = 0.5,
-                 shared_dir: str | None = None):
-        self.anny = AnnySource(split, seed, device, bank=bank, stylize=0.3, stylized_fraction=0.5, paired=False)
+                 shared_dir: str | None = None, clip_prefixes: list[str] | None = None):
+        self.anny = AnnySource(split, seed, device, bank=bank, stylize=0.3, stylized_fraction=0.5, paired=False,
+                               clip_prefixes=clip_prefixes)
         pack = characters_pack or os.environ.get("SFPT_CHARACTERS_PACK")
         if pack:
             self.characters = load_character_pack(pack)
