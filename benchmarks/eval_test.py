@@ -1,0 +1,254 @@
+"""The quality table: the trained network and every baseline on the test split (docs/results.md).
+
+    python benchmarks/eval_test.py [--shared-dir DIR] [--bank motion_bank.safetensors] \\
+        [--weights W.safetensors] [--out out/eval_test] [--images docs/images] \\
+        [--n-anny 64] [--n-stylized 64] [--n-humanoid 48] [--n-animal 48] [--n-diag 32]
+
+Datasets (fixed seed): anny test bodies (ordinary / stylized pool) x all test clips; rigged test
+characters with ground truth, humanoid (kaykit_adventurers, mesh2motion/human) and non-humanoid
+(quaternius/animals); diagnostics: anny val and anny *train* bodies x clips (same sampler
+settings as the test set), to tell under-training (train ~ test) from poor generalisation
+(train << test). Methods: rest, nn_disp, rotfield, sfpt.
+
+Writes into ``--out`` the harness report (results.md/json, PNGs) plus ``targets.md`` /
+``targets.json`` (each project target: value, threshold, met / missed) and ``breakdown.md``
+(per body kind / clip source / character pair). The case pictures are copied to
+``<images>/results_<dataset>.png``. ``--time-data N`` also times the training data path
+(sampling + collation of N batches of the GPU config) on this machine.
+"""
+
+from __future__ import annotations
+
+import argparse
+import json
+import os
+import shutil
+import sys
+import time
+from collections import defaultdict
+from pathlib import Path
+
+import numpy as np
+
+from sfpt_warp.evaluate import NNDisplacement, RestBaseline, RotationFieldTransfer, evaluate
+from sfpt_warp.evaluate.datasets import ANIMAL_TEST_GROUPS, HUMANOID_TEST_GROUPS, anny_split_pairs, character_pairs
+from sfpt_warp.evaluate.network import SFPTMethod
+from sfpt_warp.evaluate.report import markdown_tables
+
+ROOT = Path(__file__).resolve().parents[1]
+BASELINES = ("rest", "nn_disp", "rotfield")
+HUMANOID_SETS = ("anny-test", "anny-test-stylized", "test-humanoids")
+
+
+# --------------------------------------------------------------------------- targets
+def _summary(res, dataset: str, method: str) -> dict:
+    for s in res.summary:
+        if s["dataset"] == dataset and s["method"] == method:
+            return s
+    raise KeyError((dataset, method))
+
+
+def check_targets(res) -> list[dict]:
+    """Each project target as {target, value, threshold, met}; PMD in % of height."""
+    out = []
+
+    def add(name, value, op, thr):
+        met = bool(value <= thr) if op == "<=" else bool(value >= thr)
+        out.append({"target": name, "value": float(value), "op": op, "threshold": float(thr), "met": met})
+
+    def pmd(d, m="sfpt"):
+        return _summary(res, d, m)["pmd_mean"]
+
+    have = set(res.datasets)
+    if "anny-test" in have:
+        add("anny test PMD", pmd("anny-test"), "<=", 1.5)
+    if "anny-test-stylized" in have:
+        add("stylized anny test PMD", pmd("anny-test-stylized"), "<=", 2.5)
+    if "test-humanoids" in have:
+        add("humanoid characters PMD", pmd("test-humanoids"), "<=", 3.0)
+        add("humanoid characters PMD / nn_disp PMD", pmd("test-humanoids") / pmd("test-humanoids", "nn_disp"), "<=", 0.5)
+    if "test-animals" in have:
+        add("animals PMD / nn_disp PMD", pmd("test-animals") / pmd("test-animals", "nn_disp"), "<=", 0.7)
+    for d in HUMANOID_SETS:
+        if d in have:
+            for b in BASELINES:
+                add(f"{d}: {b} PMD / sfpt PMD", pmd(d, b) / pmd(d), ">=", 1.5)
+    if "anny-test" in have:
+        s = _summary(res, "anny-test", "sfpt")
+        add(f"semantic consistency Pred→GT (anny test, {s['sem_characters']} bodies)", s["sem_pred_to_gt"], ">=", 0.95)
+        add(f"semantic consistency GT→Pred (anny test, {s['sem_characters']} bodies)", s["sem_gt_to_pred"], ">=", 0.90)
+    return out
+
+
+def targets_markdown(rows: list[dict]) -> str:
+    lines = ["| target | value | goal | |", "|---|---|---|---|"]
+    for r in rows:
+        lines.append(f"| {r['target']} | {r['value']:.3f} | {r['op']} {r['threshold']:g} | "
+                     f"{'met' if r['met'] else '**missed**'} |")
+    return "\n".join(lines) + "\n"
+
+
+# --------------------------------------------------------------------------- breakdowns
+def _groups_anny(s) -> dict[str, str]:
+    """Breakdown keys of an anny case: body kind, rest-pose difference, clip source."""
+    src, tgt = s.meta["src_body"], s.meta["tgt_body"]
+    d_arm = abs(src["arm_raise"] - tgt["arm_raise"])
+    clip = s.meta["clip"]
+    source = "cmu" if clip.startswith("cmu/") else "/".join(clip.split("/")[:2])
+    age = tgt["phenotype"][1]
+    return {
+        "|Δ rest arm raise| src vs tgt": "< 0.25" if d_arm < 0.25 else ("0.25–0.5" if d_arm < 0.5 else ">= 0.5"),
+        "target rest arms": "A-pose-like (raise < 0.5)" if tgt["arm_raise"] < 0.5 else "T-pose-like (raise >= 0.5)",
+        "target age (anny phenotype)": "child (< 0.25)" if age < 0.25 else "adult",
+        "clip source": source,
+    }
+
+
+def _groups_character(s) -> dict[str, str]:
+    a, b = (p.rsplit("/", 1)[-1].rsplit(".", 1)[0] for p in s.meta["pair"])
+    return {"group": s.meta["group"], "directed pair": f"{a} → {b}", "match": s.meta["match"]}
+
+
+def breakdown(res, samples: dict[str, list], methods: list[str]) -> str:
+    """Mean PMD per breakdown key (rows) x method (columns), one table per dataset and key."""
+    by_id = {d: {str(s.meta["id"]): s for s in ss} for d, ss in samples.items()}
+    lines = []
+    for d, ss in samples.items():
+        if not ss:
+            continue
+        key_fn = _groups_anny if "src_body" in ss[0].meta else _groups_character
+        cells: dict[str, dict[str, dict[str, list]]] = defaultdict(lambda: defaultdict(lambda: defaultdict(list)))
+        for r in res.rows:
+            if r["dataset"] != d:
+                continue
+            for key, val in key_fn(by_id[d][r["case"]]).items():
+                cells[key][val][r["method"]].append(r["pmd"])
+        for key, vals in cells.items():
+            lines += [f"#### {d}: by {key}", "", "| " + key + " | n | " + " | ".join(methods) + " |",
+                      "|---|---|" + "---|" * len(methods)]
+            for val in sorted(vals):
+                n = len(vals[val][methods[0]])
+                lines.append(f"| {val} | {n} | " + " | ".join(f"{np.mean(vals[val][m]):.2f}" for m in methods) + " |")
+            lines.append("")
+    return "\n".join(lines)
+
+
+# --------------------------------------------------------------------------- training data timing
+def time_training_data(n_batches: int, config: Path, bank: str | None) -> dict:
+    """Seconds per training batch spent making data on this machine (sampling + collation).
+
+    Uses the training config's sources on the train split, like ``sfpt_warp.train`` does (one
+    process, synchronous, before every step).
+    """
+    import torch
+
+    from sfpt_warp.batch import collate_pairs
+    from sfpt_warp.train import build_sources, sample_batch
+
+    cfg = json.loads(config.read_text())
+    if bank:
+        for spec in cfg["sources"].values():
+            spec.setdefault("bank", bank)
+    sources = build_sources(cfg["sources"], "train", cfg["seed"], torch.device("cpu"))
+    t_sample = t_collate = 0.0
+    sample_batch(sources, cfg["mix"], cfg["batch_size"], cfg["seed"], 0, 10**6)  # warm-up
+    for step in range(n_batches):
+        t0 = time.perf_counter()
+        samples = sample_batch(sources, cfg["mix"], cfg["batch_size"], cfg["seed"], 0, step)
+        t1 = time.perf_counter()
+        collate_pairs(samples, "cpu")
+        t2 = time.perf_counter()
+        t_sample += t1 - t0
+        t_collate += t2 - t1
+    per = (t_sample + t_collate) / n_batches
+    return {"batches": n_batches, "batch_size": cfg["batch_size"], "sample_s_per_batch": t_sample / n_batches,
+            "collate_s_per_batch": t_collate / n_batches, "data_samples_per_s": cfg["batch_size"] / per}
+
+
+# --------------------------------------------------------------------------- main
+def build_datasets(a) -> dict[str, list]:
+    from sfpt_warp.data.anny_bodies import load_anny
+
+    model = load_anny("cpu")
+    common = dict(shared_dir=a.shared_dir, bank=a.bank, seed=a.seed, model=model, progress=None)
+    sets: dict[str, list] = {}
+    t0 = time.perf_counter()
+    if a.n_anny:
+        sets["anny-test"] = anny_split_pairs(a.n_anny, "test", "ordinary", **common)
+    if a.n_stylized:
+        sets["anny-test-stylized"] = anny_split_pairs(a.n_stylized, "test", "stylized", **common)
+    if a.n_humanoid:
+        sets["test-humanoids"] = character_pairs(HUMANOID_TEST_GROUPS, a.n_humanoid, a.shared_dir, a.seed)
+    if a.n_animal:
+        sets["test-animals"] = character_pairs(ANIMAL_TEST_GROUPS, a.n_animal, a.shared_dir, a.seed)
+    if a.n_diag:
+        sets["diag-anny-val"] = anny_split_pairs(a.n_diag, "val", "ordinary", **common)
+        sets["diag-anny-train"] = anny_split_pairs(a.n_diag, "train", "ordinary", **common)
+    print(f"datasets built in {time.perf_counter() - t0:.0f} s: " + ", ".join(f"{k} {len(v)}" for k, v in sets.items()))
+    return sets
+
+
+def copy_images(out: Path, images: Path, datasets) -> list[Path]:
+    from sfpt_warp.evaluate.report import _safe
+
+    images.mkdir(parents=True, exist_ok=True)
+    done = []
+    for d in datasets:
+        src = out / f"case_{_safe(d)}.png"
+        if src.is_file():
+            dst = images / f"results_{_safe(d)}.png"
+            shutil.copyfile(src, dst)
+            done.append(dst)
+    return done
+
+
+def main(argv=None) -> int:
+    p = argparse.ArgumentParser(description=__doc__.split("\n\n")[0],
+                                formatter_class=argparse.RawDescriptionHelpFormatter)
+    p.add_argument("--shared-dir", default=os.environ.get("SFPT_SHARED_DIR"),
+                   help="the shared data folder (default $SFPT_SHARED_DIR)")
+    p.add_argument("--bank", default=os.environ.get("SFPT_MOTION_BANK"),
+                   help="motion bank .safetensors (default $SFPT_MOTION_BANK; else the BVH files are retargeted)")
+    p.add_argument("--weights", default=None, help="SFPT weights (default: the shipped ones)")
+    p.add_argument("--device", default="cpu")
+    p.add_argument("--out", default="out/eval_test")
+    p.add_argument("--images", default=None, help="copy the case pictures here as results_<dataset>.png")
+    p.add_argument("--n-anny", type=int, default=64)
+    p.add_argument("--n-stylized", type=int, default=64)
+    p.add_argument("--n-humanoid", type=int, default=48)
+    p.add_argument("--n-animal", type=int, default=48)
+    p.add_argument("--n-diag", type=int, default=32, help="anny val and train cases each (0 = none)")
+    p.add_argument("--batch-size", type=int, default=8)
+    p.add_argument("--seed", type=int, default=0)
+    p.add_argument("--time-data", type=int, default=0, help="also time N training data batches")
+    a = p.parse_args(argv)
+    if a.shared_dir is None:
+        p.error("no shared folder: pass --shared-dir or set SFPT_SHARED_DIR")
+    out = Path(a.out)
+    t_start = time.perf_counter()
+    sets = build_datasets(a)
+    net = SFPTMethod(a.weights, device=a.device, batch_size=a.batch_size)
+    methods = [RestBaseline(), NNDisplacement(), RotationFieldTransfer(), net]
+    res = evaluate(methods, sets, out, batch_size=a.batch_size)
+    targets = check_targets(res)
+    names = [m.name for m in methods]
+    (out / "targets.json").write_text(json.dumps(targets, indent=1))
+    (out / "targets.md").write_text(targets_markdown(targets))
+    (out / "breakdown.md").write_text(breakdown(res, sets, names))
+    if a.images:
+        for f in copy_images(out, Path(a.images), res.datasets):
+            print("picture:", f)
+    print(markdown_tables(res))
+    print(targets_markdown(targets))
+    secs = {s["dataset"]: s["seconds_mean"] for s in res.summary if s["method"] == "sfpt"}
+    print("sfpt s/case:", {k: round(v, 3) for k, v in secs.items()})
+    if a.time_data:
+        t = time_training_data(a.time_data, ROOT / "configs" / "train_gpu.json", a.bank)
+        (out / "data_timing.json").write_text(json.dumps(t, indent=1))
+        print("training data path on this machine:", t)
+    print(f"total {time.perf_counter() - t_start:.0f} s; report in {out}")
+    return 0
+
+
+if __name__ == "__main__":
+    sys.exit(main())

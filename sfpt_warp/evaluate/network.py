@@ -1,0 +1,88 @@
+"""The trained SFPT network as an evaluation :class:`~sfpt_warp.evaluate.method.Method` ("sfpt").
+
+``SFPTMethod`` loads weights (default: the shipped ``sfpt_warp/weights/sfpt_default.safetensors``)
+and predicts, in network space, the target posed like the source plus the target's predicted
+skinning weights (for the semantic-consistency scores). Cases are collated in padded batches
+(``sfpt_warp.batch.collate_pairs``) and run with ``cycle=False`` under ``torch.no_grad``.
+
+The ground truth never reaches the network: each sample is copied with ``tgt_posed=None`` before
+collation.
+"""
+
+from __future__ import annotations
+
+from collections.abc import Sequence
+from dataclasses import replace
+from pathlib import Path
+
+import numpy as np
+import torch
+
+from sfpt_warp.data.sample import PairSample
+from sfpt_warp.errors import InputError
+from sfpt_warp.evaluate.method import Prediction
+
+
+def _default_weights() -> Path:
+    from sfpt_warp.weights import DEFAULT_WEIGHTS
+
+    return DEFAULT_WEIGHTS
+
+
+class SFPTMethod:
+    """The SFPT network, batched over cases.
+
+    Args:
+        weights: a ``.safetensors`` state dict or training checkpoint (None = the shipped
+            weights); or ``model``: an already-built ``SFPT`` module (used as given, set to eval).
+        device: torch device ("cpu", "cuda", "cuda:N"; "auto" = CUDA when present).
+        batch_size: cases per forward pass inside :meth:`predict_batch`.
+        name: the method's name in the tables.
+    Raises:
+        InputError: missing / unreadable weights, or weights that do not fit the network.
+    """
+
+    def __init__(self, weights=None, device="cpu", batch_size: int = 8, name: str = "sfpt", model=None):
+        from sfpt_warp.transfer import _pick_device, load_model
+
+        if batch_size < 1:
+            raise InputError(f"SFPTMethod: batch_size must be >= 1, got {batch_size}")
+        self.name = name
+        self.batch_size = int(batch_size)
+        self.device = _pick_device(device)
+        if model is not None:
+            self.model = model.to(self.device).eval()
+            self.weights = None
+        else:
+            path = Path(weights) if weights is not None else _default_weights()
+            if not path.is_file():
+                raise InputError(f"SFPT weights not found: {path} (pass a .safetensors file)")
+            self.weights = path
+            self.model = load_model(path, self.device)
+
+    def predict(self, sample: PairSample) -> Prediction:
+        """One case: target posed (Nt, 3) in the target's network space + weights (Nt, K)."""
+        return self._forward([sample])[0]
+
+    def predict_batch(self, samples: Sequence[PairSample]) -> list[Prediction]:
+        """Many cases, run ``batch_size`` at a time (padded batches); order kept."""
+        out: list[Prediction] = []
+        for i in range(0, len(samples), self.batch_size):
+            out.extend(self._forward(list(samples[i:i + self.batch_size])))
+        return out
+
+    @torch.no_grad()
+    def _forward(self, samples: list[PairSample]) -> list[Prediction]:
+        from sfpt_warp.batch import collate_pairs
+
+        blind = [replace(s, tgt_posed=None) for s in samples]  # the network never sees the GT
+        batch = collate_pairs(blind, self.device)
+        out = self.model(batch, cycle=False)
+        verts = out.tgt_pred.detach().to("cpu", torch.float64).numpy()
+        weights = out.tgt_weights.detach().to("cpu", torch.float64).numpy()
+        preds = []
+        for b, s in enumerate(samples):
+            n = len(s.tgt.rest)
+            preds.append(Prediction(verts=np.ascontiguousarray(verts[b, :n]),
+                                    weights=np.ascontiguousarray(weights[b, :n])))
+        return preds
