@@ -292,6 +292,27 @@ def _register_builtins() -> None:
     register_dataset("anny-test", anny("ordinary"), "test-split anny bodies x 4 test clips (needs the shared folder)")
     register_dataset("anny-test-stylized", anny("stylized"), "the same with cartoon-proportioned bodies")
 
+    def sfpt():  # the trained network (shipped weights), CUDA when present
+        from sfpt_warp.evaluate.network import SFPTMethod
+
+        return SFPTMethod(device="auto")
+
+    register_method("sfpt", sfpt)
+
+    def characters(groups):
+        def make(args):
+            from sfpt_warp.evaluate.datasets import character_pairs
+
+            return character_pairs(groups, args.limit or 48, args.shared_dir, seed=args.seed)
+        return make
+
+    from sfpt_warp.evaluate.datasets import ANIMAL_TEST_GROUPS, HUMANOID_TEST_GROUPS
+
+    register_dataset("test-humanoids", characters(HUMANOID_TEST_GROUPS),
+                     "rigged humanoid test pairs (kaykit_adventurers, mesh2motion/human; needs the shared folder)")
+    register_dataset("test-animals", characters(ANIMAL_TEST_GROUPS),
+                     "rigged quadruped test pairs (quaternius/animals; needs the shared folder)")
+
 
 _register_builtins()
 
