@@ -157,12 +157,12 @@ def orientation_warnings(vertices: np.ndarray, name: str = "target") -> list[str
     """Simple checks that a rest mesh stands upright (+Y up) and faces +Z.
 
     - Lying down / not Y-up: the Y extent (height) is the smallest of the three bounding-box
-      extents and less than half the largest. (Flat creatures - spread wings, spiders, snakes -
-      trigger it too: the message says so.)
+      extents and less than half the largest. (Flat creatures - spread wings, fish, spiders,
+      snakes: 9 of the 51 shared character files - trigger it too: the message says so.)
     - Facing away (-Z): for humanoid-shaped meshes (depth Z < 0.6 x height), the feet (lowest
       4 % of the height) lie behind the shins (12-25 %) by more than 2 % of the height. Toes point
-      forwards; on the 15 upright humanoids of the shared characters this feature is -0.02 ..
-      +0.05 (negative only for stylised ones), so only clearly reversed feet are reported.
+      forwards: on the 10 humanoid-shaped shared characters this feature is -0.019 .. +0.052,
+      so only clearly reversed feet are reported (7 of the 10 when turned around).
     Args:
         vertices: (N, 3) project-frame positions (+Y up, +Z front expected), any units.
     Returns:

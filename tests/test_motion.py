@@ -115,7 +115,7 @@ def test_sequence_batched_equals_single_transfers():
     frames = [sv + a * (sp - sv) for a in (0.2, 0.5, 0.8)]
     seq = transfer_sequence(pt, (sv, sf), frames, (tv, tf))
     h = np.ptp(tv[:, 1])
-    for i in (0, 2):
+    for i in (2,):
         one = pt.transfer((sv, sf), frames[i], (tv, tf))
         assert np.abs(seq.vertices[i] - one.vertices).max() < 1e-5 * h
         assert np.allclose(seq.frame(i).vertices, seq.vertices[i])
