@@ -113,6 +113,7 @@ class DemoReport:
         edge_change: (target, pose) -> mean relative edge-length change vs the target's rest, %.
         pmd: (target, pose) -> PMD of the transfer to the ground truth, % of the target's height.
         pmd_rest: (target, pose) -> PMD of the unposed target (baseline), same units.
+        edge_change_gt: (target, pose) -> the ground truth's edge-length change, % (reference).
         timings: seconds: "load" (model + weights), "transfer" (per target, dict), "write",
             "preview", "total".
         device: the torch device used; refine: whether refinement ran.
@@ -126,6 +127,7 @@ class DemoReport:
     edge_change: dict = field(default_factory=dict)
     pmd: dict = field(default_factory=dict)
     pmd_rest: dict = field(default_factory=dict)
+    edge_change_gt: dict = field(default_factory=dict)
     timings: dict = field(default_factory=dict)
     device: str = "cpu"
     refine: bool = False
@@ -138,6 +140,7 @@ class DemoReport:
         return {"device": self.device, "refine": self.refine,
                 "files": [p.name for p in self.files],
                 "edge_length_change_pct": keyed(self.edge_change),
+                "edge_length_change_ground_truth_pct": keyed(self.edge_change_gt),
                 "pmd_pct_height": keyed(self.pmd), "pmd_rest_baseline_pct_height": keyed(self.pmd_rest),
                 "timings_s": {k: (round(v, 3) if not isinstance(v, dict) else
                                   {a: round(b, 3) for a, b in v.items()})
@@ -212,6 +215,7 @@ def run_demo(out_dir="sfpt_demo", device="cpu", refine: bool = False, assets_dir
     from sfpt_warp.evaluate.metrics import edge_length_change, pmd
     from sfpt_warp.mesh import load_mesh, to_project_frame, unique_edges
     from sfpt_warp.motion import transfer_sequence
+    from sfpt_warp.render import part_colors
     from sfpt_warp.transfer import PoseTransfer, TransferWarning
 
     t_start = time.perf_counter()
@@ -234,6 +238,9 @@ def run_demo(out_dir="sfpt_demo", device="cpu", refine: bool = False, assets_dir
     for p, path in assets.poses.items():
         preview_src[p] = (load_mesh(path).vertices, src_rest.faces)
     preview_tgt = {}
+    _say("per pose: edges = mean edge-length change vs the target's rest (ground truth's in "
+         "brackets); PMD = mean vertex distance to the ground truth, % of the target's height "
+         "(leaving the target at rest in brackets)", verbose)
     report.timings["transfer"] = {}
     t_write = 0.0
     bar = tqdm(assets.targets.items(), desc="targets", unit="target", disable=None, leave=False)
@@ -248,8 +255,6 @@ def run_demo(out_dir="sfpt_demo", device="cpu", refine: bool = False, assets_dir
         rest = to_project_frame(seq.rest_vertices, seq.up, seq.front)
         edges = unique_edges(seq.faces, len(rest))
         preview_tgt[name] = {"rest": (rest, seq.faces)}
-        from sfpt_warp.render import part_colors
-
         preview_tgt[name]["colors"] = part_colors(seq.weights)
         for i, pose in enumerate(pose_names):
             posed = to_project_frame(seq.vertices[i], seq.up, seq.front)
@@ -262,6 +267,7 @@ def run_demo(out_dir="sfpt_demo", device="cpu", refine: bool = False, assets_dir
             if gt is not None and gt.shape == posed.shape:
                 report.pmd[(name, pose)] = pmd(posed, gt, rest)
                 report.pmd_rest[(name, pose)] = pmd(rest, gt, rest)
+                report.edge_change_gt[(name, pose)] = 100.0 * edge_length_change(gt, rest, edges)
         glb = out / f"{name}_animated.glb"
         seq.save(glb)
         report.files.append(glb)
@@ -297,7 +303,8 @@ def _target_line(name: str, seq, pose_names, report: DemoReport) -> str:
     for p in pose_names:
         s = f"{p}: edges {report.edge_change[(name, p)]:.1f} %"
         if (name, p) in report.pmd:
-            s += f", PMD {report.pmd[(name, p)]:.2f} (rest {report.pmd_rest[(name, p)]:.2f})"
+            s = (f"{s} (truth {report.edge_change_gt[(name, p)]:.1f} %), PMD "
+                 f"{report.pmd[(name, p)]:.2f} (at rest {report.pmd_rest[(name, p)]:.2f})")
         parts.append(s)
     return (f"{name}: {seq.vertices.shape[1]} vertices, {len(seq)} poses in "
             f"{report.timings['transfer'][name]:.1f} s; " + "; ".join(parts))

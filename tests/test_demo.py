@@ -218,6 +218,7 @@ def test_demo_transfer_beats_the_rest_baseline(demo_run, assets):
     assert mean < 0.5 * np.mean(list(summary["pmd_rest_baseline_pct_height"].values()))
     # a transfer bends at the joints, it does not stretch the mesh
     assert all(0 < v < 15 for v in summary["edge_length_change_pct"].values())
+    assert set(summary["edge_length_change_ground_truth_pct"]) == set(summary["pmd_pct_height"])
 
 
 # ---------------------------------------------------------------------------------------------
