@@ -208,15 +208,13 @@ def run_demo(out_dir="sfpt_demo", device="cpu", refine: bool = False, assets_dir
         InputError: missing assets / weights, an unusable device, an output folder that cannot
             be created.
     """
-    import warnings
-
     from tqdm import tqdm
 
     from sfpt_warp.evaluate.metrics import edge_length_change, pmd
     from sfpt_warp.mesh import load_mesh, to_project_frame, unique_edges
     from sfpt_warp.motion import transfer_sequence
     from sfpt_warp.render import part_colors
-    from sfpt_warp.transfer import PoseTransfer, TransferWarning
+    from sfpt_warp.transfer import PoseTransfer
 
     t_start = time.perf_counter()
     out = Path(out_dir)
@@ -246,10 +244,8 @@ def run_demo(out_dir="sfpt_demo", device="cpu", refine: bool = False, assets_dir
     bar = tqdm(assets.targets.items(), desc="targets", unit="target", disable=None, leave=False)
     for name, tgt_path in bar:
         t0 = time.perf_counter()
-        with warnings.catch_warnings():
-            warnings.simplefilter("ignore", TransferWarning)  # the bundled bodies are clean
-            seq = transfer_sequence(pt, assets.source_rest, [str(assets.poses[p]) for p in pose_names],
-                                    str(tgt_path), refine=refine, fps=GLB_FPS)
+        seq = transfer_sequence(pt, assets.source_rest, [str(assets.poses[p]) for p in pose_names],
+                                str(tgt_path), refine=refine, fps=GLB_FPS)
         report.timings["transfer"][name] = time.perf_counter() - t0
         t1 = time.perf_counter()
         rest = to_project_frame(seq.rest_vertices, seq.up, seq.front)
