@@ -9,7 +9,7 @@
 - ``metrics.jsonl``: one JSON line per logged step and per validation;
 - ``curves.png``: losses and validation PMD.
 
-The data stream is a pure function of (seed, rank, step), so a resumed run sees the same samples
+The data stream is a pure function of (seed, step, position in the global batch), so a resumed run sees the same samples
 as an uninterrupted one. Multi-GPU: launch with ``torchrun --nproc_per_node G -m sfpt_warp.train
 --config FILE``; the global batch is split over the ranks (NCCL on CUDA, gloo on CPU).
 """
@@ -101,19 +101,33 @@ def _resolve_device(name: str, local_rank: int) -> torch.device:
 # ----------------------------------------------------------------------------- data
 
 
-def sample_batch(sources: dict, mix: dict, n: int, seed: int, rank: int, step: int) -> list:
-    """The ``n`` samples of ``rank`` at ``step``: source counts by a multinomial draw over ``mix``.
+def sample_batch(sources: dict, mix: dict, indices, seed: int, step: int) -> list:
+    """The samples of global batch positions ``indices`` at ``step``.
 
-    A pure function of (seed, rank, step): resuming reproduces the data stream exactly.
+    Sample ``i`` of step ``step`` is a pure function of (seed, step, i): its source is drawn from
+    ``mix`` and its content from that source with the generator ``default_rng([seed, step, i])``.
+    So a resumed run reproduces the data stream exactly, and under data parallelism rank r, given
+    positions ``[r·b, (r+1)·b)``, gets exactly its slice of the batch one process would draw.
+    Samples of the same source are generated together (``source.sample_each(rngs)`` when the source
+    has it, else one ``sample(1, rng)`` each).
     """
-    rng = np.random.default_rng([seed, rank, step])
     names = [k for k in mix if mix[k] > 0]
     p = np.array([mix[k] for k in names], dtype=np.float64)
-    counts = rng.multinomial(n, p / p.sum())
-    out = []
-    for name, c in zip(names, counts):
-        if c:
-            out.extend(sources[name].sample(int(c), rng))
+    p /= p.sum()
+    rngs = [np.random.default_rng([seed, step, int(i)]) for i in indices]
+    picks = [names[int(r.choice(len(names), p=p))] for r in rngs]
+    out: list = [None] * len(rngs)
+    for name in names:
+        pos = [j for j, k in enumerate(picks) if k == name]
+        if not pos:
+            continue
+        src = sources[name]
+        if hasattr(src, "sample_each"):
+            got = src.sample_each([rngs[j] for j in pos])
+        else:
+            got = [src.sample(1, rngs[j])[0] for j in pos]
+        for j, smp in zip(pos, got):
+            out[j] = smp
     return out
 
 
@@ -274,7 +288,7 @@ def train(cfg: TrainConfig, sources: dict | None = None, val_sets: dict | None =
     model.train()
     while state["step"] < cfg.steps:
         step = state["step"]
-        samples = sample_batch(sources, cfg.mix, per_rank, cfg.seed, rank, step)
+        samples = sample_batch(sources, cfg.mix, range(rank * per_rank, (rank + 1) * per_rank), cfg.seed, step)
         gen.manual_seed(int(np.random.default_rng([cfg.seed, rank, step, 7]).integers(2**62)))  # loss sampling
         batch = collate_pairs(samples, device)
         with torch.autocast(device_type="cuda", dtype=torch.bfloat16, enabled=amp):
@@ -291,7 +305,13 @@ def train(cfg: TrainConfig, sources: dict | None = None, val_sets: dict | None =
         state["samples"] += cfg.batch_size
         window_n += cfg.batch_size
         bar.update(1)
-        if rank == 0 and (state["step"] % cfg.log_every == 0 or state["step"] == cfg.steps):
+        log_now = state["step"] % cfg.log_every == 0 or state["step"] == cfg.steps
+        if world > 1 and log_now:  # log the global batch's loss: the mean of the ranks' equal shares
+            names = sorted(terms)
+            vec = torch.stack([terms[k].float() for k in names])
+            dist.all_reduce(vec)
+            terms = {k: v / world for k, v in zip(names, vec)}
+        if rank == 0 and log_now:
             now = time.time()
             sps = window_n / max(now - window_t, 1e-9)
             window_t, window_n = now, 0

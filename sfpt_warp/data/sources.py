@@ -74,6 +74,17 @@ class AnnySource:
         self.sampler.rng = rng
         return self.sampler.sample(n)
 
+    def sample_each(self, rngs: list[np.random.Generator]) -> list[PairSample]:
+        """One sample per generator (each drawn from its own rng), generated in one batch."""
+        src, tgt, poses = [], [], []
+        for r in rngs:
+            self.sampler.rng = r
+            s, t, p = self.sampler.draw(1)
+            src += s
+            tgt += t
+            poses += p
+        return self.sampler.generate(src, tgt, poses)
+
 
 def pack_characters(path: str | os.PathLike, split: str, shared_dir: str | None = None) -> int:
     """Write the rest meshes of ``split``'s rigged characters (network resolution and space) to one
@@ -129,8 +140,15 @@ class RestOnlySource:
         self.character_fraction = character_fraction if self.characters else 0.0
 
     def sample(self, n: int, rng: np.random.Generator) -> list[PairSample]:
-        out = self.anny.sample(n, rng)
-        for i, s in enumerate(out):
+        return self._swap_targets(self.anny.sample(n, rng), [rng] * n)
+
+    def sample_each(self, rngs: list[np.random.Generator]) -> list[PairSample]:
+        return self._swap_targets(self.anny.sample_each(rngs), rngs)
+
+    def _swap_targets(self, samples: list[PairSample], rngs) -> list[PairSample]:
+        """Replace each target by a rigged rest-only character with probability character_fraction."""
+        out = list(samples)
+        for i, (s, rng) in enumerate(zip(samples, rngs)):
             if rng.uniform() < self.character_fraction:
                 tgt = self.characters[int(rng.integers(len(self.characters)))]
                 out[i] = PairSample(s.src, s.src_posed, tgt, None, meta={**s.meta, "target": tgt.name})
