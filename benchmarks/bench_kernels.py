@@ -126,15 +126,81 @@ def lbs_forward_bandwidth(device: str, B: int, N: int) -> tuple[float, float, fl
     return ms, nbytes, nbytes / (ms * 1e-3) / 1e9
 
 
+class LaunchCounter:
+    """Counts ``wp.launch`` calls while active (the kernel files call ``wp.launch`` by attribute)."""
+
+    def __init__(self):
+        import warp as wp
+
+        self._wp, self.count = wp, 0
+
+    def __enter__(self):
+        self._orig = self._wp.launch
+
+        def counting(*a, **kw):
+            self.count += 1
+            return self._orig(*a, **kw)
+
+        self._wp.launch = counting
+        return self
+
+    def __exit__(self, *exc):
+        self._wp.launch = self._orig
+
+
+def overhead_rows(device: str, reps: int, B: int = 1, N: int = 100) -> list[str]:
+    """Per-call wall time at a tiny size (B=1, N=100, K=40): median of ``reps`` calls, forward
+    (no grad) and forward+backward, Warp op vs torch reference, with Warp launches per call."""
+    X, Y, W, edges, ang = make_case(B, N, device)
+    R = rot_from_axis_angle(ang)
+    t = 0.01 * torch.ones(B, K, 3, device=device)
+    leaves = (X, Y, W, R, t)
+    rows = ["| op | warp fwd µs | warp fwd+bwd µs | launches fwd / fwd+bwd | torch fwd µs | torch fwd+bwd µs |",
+            "|---|---:|---:|---:|---:|---:|"]
+    for leaf in leaves:
+        leaf.requires_grad_(True)
+    fns = {lname: op_fns(lib, X, Y, W, edges, R, t) for lname, lib in (("warp", ops), ("torch", RefLib(False)))}
+    for oname in fns["warp"]:
+        res = {}
+        for lname, d in fns.items():
+            fn = d[oname]
+
+            def fwd(fn=fn):
+                with torch.no_grad():
+                    fn()
+
+            def fwd_bwd(fn=fn):
+                for leaf in leaves:
+                    leaf.grad = None
+                fn().backward()
+
+            res[lname] = [1e3 * timeit(f, device, reps, warmup=5, budget_s=30.0) for f in (fwd, fwd_bwd)]
+            if lname == "warp":
+                with LaunchCounter() as c1:
+                    fwd()
+                with LaunchCounter() as c2:
+                    fwd_bwd()
+                res["launches"] = f"{c1.count} / {c2.count}"
+        w, tt = res["warp"], res["torch"]
+        rows.append(f"| {oname} | {w[0]:.0f} | {w[1]:.0f} | {res['launches']} | {tt[0]:.0f} | {tt[1]:.0f} |")
+        print(rows[-1], flush=True)
+    return rows
+
+
 def main(argv=None) -> int:
     ap = argparse.ArgumentParser(description=__doc__, formatter_class=argparse.RawDescriptionHelpFormatter)
     ap.add_argument("--device", default="cuda" if torch.cuda.is_available() else "cpu")
     ap.add_argument("--reps", type=int, default=15)
     ap.add_argument("--no-compile", action="store_true", help="skip the torch.compile column")
     ap.add_argument("--out", default=None, help="markdown output (default docs/benchmarks/kernels_<device>.md)")
+    ap.add_argument("--overhead", action="store_true", help="only the per-call overhead table (B=1, N=100)")
+    ap.add_argument("--torch-threads", type=int, default=None,
+                    help="torch intra-op threads (default on CPU: 1, like Warp's CPU backend)")
     ap.add_argument("--grid", default=None, help="B:N pairs, e.g. 1:2500,64:5000 (default depends on device)")
     args = ap.parse_args(argv)
     dev = args.device
+    if args.torch_threads or dev == "cpu":
+        torch.set_num_threads(args.torch_threads or 1)
     if dev == "cpu":
         grid = [(1, 2500), (1, 5000), (16, 2500), (16, 5000), (1, 20000)]
     else:
@@ -146,6 +212,10 @@ def main(argv=None) -> int:
         torch.backends.cuda.matmul.allow_tf32 = False
     else:
         card = f"{platform.processor() or platform.machine()} CPU, {torch.get_num_threads()} torch threads"
+    if args.overhead:
+        rows = overhead_rows(dev, reps=200)
+        print("\n".join(rows))
+        return 0
     libs = {"warp": ops, "torch": RefLib(False)}
     if not args.no_compile:
         libs["torch.compile"] = RefLib(True)

@@ -1,4 +1,5 @@
-"""Small helpers shared by the kernel files: float32/float64 overloads and the active wp.Tape."""
+"""Small helpers shared by the kernel files: float32/float64 overloads, cached-overload launches,
+per-mesh counts, and the active wp.Tape."""
 
 from __future__ import annotations
 
@@ -57,4 +58,90 @@ def or_empty(array: wp.array | None, dtype, ndim: int, device) -> wp.array:
     """
     if array is not None:
         return array
-    return wp.empty((0,) * ndim, dtype=dtype, device=device)
+    key = (dtype, ndim, str(device))
+    empty = _EMPTIES.get(key)
+    if empty is None:  # size 0: nothing is ever written, so one cached array per type serves all calls
+        empty = _EMPTIES[key] = wp.empty((0,) * ndim, dtype=dtype, device=device)
+    return empty
+
+
+_EMPTIES: dict = {}
+
+
+class ArrayView:
+    """A typed zero-copy view of existing memory, accepted by :func:`launch` wherever a kernel takes
+    an array (and by the launch functions of this package in place of a ``wp.array``).
+
+    It holds what the launch functions read of an array (``dtype``, ``ndim``, ``shape``,
+    ``device``) and Warp's array descriptor (``wp.from_torch(..., return_ctype=True)`` makes one,
+    keeping the tensor alive). Building one costs ~3 µs against ~6 µs for a ``wp.array``; the torch
+    ops wrap ~80 tensors per fused training step.
+    """
+
+    __slots__ = ("descriptor", "device", "dtype", "ndim", "shape")
+
+    def __init__(self, descriptor, dtype, shape: tuple, device):
+        self.descriptor, self.dtype, self.shape, self.ndim = descriptor, dtype, shape, len(shape)
+        self.device = device
+
+    @property
+    def requires_grad(self) -> bool:
+        return False
+
+
+# (kernel, argument type key...) -> the kernel's concrete overload for those argument types
+_OVERLOADS: dict = {}
+
+
+def _type_key(value):
+    """Cheap hashable key of a launch argument's Warp type: (dtype, ndim) of an array, else its type."""
+    if isinstance(value, (wp.array, ArrayView)):
+        return value.dtype, value.ndim
+    return type(value)
+
+
+def _arg_type(value):
+    """Warp type of a launch argument, as written in the overload declarations."""
+    if isinstance(value, (wp.array, ArrayView)):
+        return wp.array(dtype=value.dtype, ndim=value.ndim)
+    return type(value)
+
+
+def _unwrap(value):
+    return value.descriptor if isinstance(value, ArrayView) else value
+
+
+def launch(kernel, dim, inputs, outputs, device=None, stream=None, record_tape: bool = False) -> None:
+    """``wp.launch(kernel, ...)`` (not recorded on a tape unless ``record_tape``), on ``stream`` if given.
+
+    Arrays may be ``wp.array`` or :class:`ArrayView`. For a generic kernel the concrete overload
+    matching the argument types is resolved once and cached: Warp otherwise re-infers it from
+    the arguments on every launch (~25 µs of Python per launch, most of a small op's cost). The
+    overloads themselves are declared at import time.
+    """
+    if kernel.is_generic:
+        key = (kernel, *map(_type_key, inputs), *map(_type_key, outputs))
+        ovl = _OVERLOADS.get(key)
+        if ovl is None:
+            types = [_arg_type(a) for a in (*inputs, *outputs)]
+            ovl = _OVERLOADS[key] = kernel.get_overload(types) or kernel.add_overload(types)
+        kernel = ovl
+    wp.launch(kernel, dim=dim, inputs=[_unwrap(a) for a in inputs], outputs=[_unwrap(a) for a in outputs],
+              device=device, stream=stream, record_tape=record_tape)  # fmt: skip
+
+
+def empty_counts(device) -> wp.array:
+    """Counts array of size 0: "every row is valid" (what the kernels' ``valid_count`` reads)."""
+    return or_empty(None, wp.int32, 1, device)
+
+
+@wp.func
+def valid_count(counts: wp.array(dtype=wp.int32), b: int, full: int):
+    """Valid rows of mesh ``b``: ``counts[b]`` clamped to [0, full]; ``full`` if ``counts`` is empty.
+
+    The clamp keeps a kernel in bounds whatever the counts hold, so the torch ops need not
+    check counts on the host (a device-to-host sync) on every call.
+    """
+    if counts.shape[0] == 0:
+        return full
+    return wp.clamp(counts[b], 0, full)

@@ -9,7 +9,7 @@ Arrays (batch first; ``Bw`` is 1 for weights shared by the batch, else B):
 
     verts     (B, N)     vec3    vertex positions (rows i >= n_verts[b] are padding)
     weights   (Bw, N, K) float   part weights
-    n_verts   (B,)       int32   valid vertices per mesh
+    n_verts   (B,)       int32   valid vertices per mesh, clamped to [0, N]; size 0 = all N valid
     centres   (B, K)     vec3    output C
     denom     (B, K)     float   output Σ_i w_ik + ε (kept for the backward)
 
@@ -28,7 +28,7 @@ from typing import Any
 
 import warp as wp
 
-from ._common import active_tape, grad_or_none, overload_all, scalar_of, with_grad
+from ._common import active_tape, grad_or_none, launch, overload_all, scalar_of, valid_count, with_grad
 
 wp.set_module_options({"enable_backward": False})
 
@@ -52,7 +52,7 @@ def centroid_partials_kernel(
     swv = part_wv.dtype()
     sw = part_w.dtype(0.0)
     sv = part_v.dtype()
-    i_end = wp.min((c + 1) * chunk, n_verts[b])
+    i_end = wp.min((c + 1) * chunk, valid_count(n_verts, b, verts.shape[1]))
     for i in range(c * chunk, i_end):
         w = weights[wb, i, k]
         v = verts[b, i]
@@ -71,11 +71,12 @@ def centroid_finish_kernel(
     part_w: wp.array3d(dtype=Any),
     part_v: wp.array2d(dtype=Any),
     n_verts: wp.array(dtype=wp.int32),
+    n_rows: int,
     eps: Any,
     centres: wp.array2d(dtype=Any),
     denom: wp.array2d(dtype=Any),
 ):
-    """Thread (b, k): C = (Σ w v + ε m) / (Σ w + ε) from the chunk partials."""
+    """Thread (b, k): C = (Σ w v + ε m) / (Σ w + ε) from the chunk partials (n_rows = N)."""
     b, k = wp.tid()
     swv = part_wv[b, 0, k]
     sw = part_w[b, 0, k]
@@ -84,7 +85,7 @@ def centroid_finish_kernel(
         swv += part_wv[b, c, k]
         sw += part_w[b, c, k]
         sv += part_v[b, c]
-    n = wp.max(n_verts[b], 1)
+    n = wp.max(valid_count(n_verts, b, n_rows), 1)
     mean = sv / type(eps)(n)
     d = sw + eps
     centres[b, k] = (swv + eps * mean) / d
@@ -102,10 +103,11 @@ def centroid_grad_verts_kernel(
 ):
     """Thread (b, i): adj_v_i += Σ_k (w_ik + ε/n) / D_k · G_k."""
     b, i = wp.tid()
-    if i >= n_verts[b]:
+    n = valid_count(n_verts, b, adj_verts.shape[1])
+    if i >= n:
         return
     wb = wp.min(b, weights.shape[0] - 1)
-    e_n = eps / type(eps)(n_verts[b])
+    e_n = eps / type(eps)(n)
     acc = adj_verts[b, i]
     for k in range(weights.shape[2]):
         acc += ((weights[wb, i, k] + e_n) / denom[b, k]) * adj_centres[b, k]
@@ -131,7 +133,7 @@ def centroid_grad_weights_kernel(
         b_end = verts.shape[0]
     acc = adj_weights[bw, i, k]
     for b in range(b_begin, b_end):
-        if i < n_verts[b]:
+        if i < valid_count(n_verts, b, verts.shape[1]):
             acc += wp.dot(adj_centres[b, k], verts[b, i] - centres[b, k]) / denom[b, k]
     adj_weights[bw, i, k] = acc
 
@@ -142,7 +144,7 @@ def _args_partials(s, v3, m33, q):
 
 
 def _args_finish(s, v3, m33, q):
-    return [wp.array3d(dtype=v3), wp.array3d(dtype=s), wp.array2d(dtype=v3), wp.array(dtype=wp.int32), s,
+    return [wp.array3d(dtype=v3), wp.array3d(dtype=s), wp.array2d(dtype=v3), wp.array(dtype=wp.int32), int, s,
             wp.array2d(dtype=v3), wp.array2d(dtype=s)]  # fmt: skip
 
 
@@ -162,37 +164,52 @@ overload_all(centroid_grad_verts_kernel, _args_grad_verts)
 overload_all(centroid_grad_weights_kernel, _args_grad_weights)
 
 
+def n_chunks(n_rows: int, chunk: int = CHUNK) -> int:
+    """Number of chunks of ``chunk`` vertices covering ``n_rows`` (at least 1)."""
+    return max(1, (n_rows + chunk - 1) // chunk)
+
+
 def centroids_forward(verts: wp.array, weights: wp.array, n_verts: wp.array, centres: wp.array,
-                      denom: wp.array, eps: float = EPS, chunk: int = CHUNK) -> None:  # fmt: skip
-    """Write centres (B,K) vec3 and denom (B,K) float = Σ_i w_ik + ε. No tape recording."""
+                      denom: wp.array, eps: float = EPS, chunk: int = CHUNK, scratch=None,
+                      stream=None) -> None:  # fmt: skip
+    """Write centres (B,K) vec3 and denom (B,K) float = Σ_i w_ik + ε. No tape recording.
+
+    ``n_verts`` may be empty (size 0: all N valid); counts are clamped to [0, N].
+    ``scratch``: optional caller-owned (part_wv (B,C,K) vec3, part_w (B,C,K) float,
+    part_v (B,C) vec3) with C = :func:`n_chunks` (N, chunk); allocated here when None.
+    ``stream``: CUDA stream to launch on (None: the device's current stream). 2 launches.
+    """
     B, N = verts.shape
     K = weights.shape[2]
     s = scalar_of(verts)
     device = verts.device
-    n_chunks = max(1, (N + chunk - 1) // chunk)
-    part_wv = wp.empty((B, n_chunks, K), dtype=verts.dtype, device=device)
-    part_w = wp.empty((B, n_chunks, K), dtype=s, device=device)
-    part_v = wp.empty((B, n_chunks), dtype=verts.dtype, device=device)
-    wp.launch(centroid_partials_kernel, dim=(B, n_chunks, K), inputs=[verts, weights, n_verts, chunk],
-              outputs=[part_wv, part_w, part_v], device=device, record_tape=False)  # fmt: skip
-    wp.launch(centroid_finish_kernel, dim=(B, K), inputs=[part_wv, part_w, part_v, n_verts, s(eps)],
-              outputs=[centres, denom], device=device, record_tape=False)  # fmt: skip
+    if scratch is None:
+        c = n_chunks(N, chunk)
+        scratch = (wp.empty((B, c, K), dtype=verts.dtype, device=device), wp.empty((B, c, K), dtype=s, device=device),
+                   wp.empty((B, c), dtype=verts.dtype, device=device))  # fmt: skip
+    part_wv, part_w, part_v = scratch
+    launch(centroid_partials_kernel, (B, part_w.shape[1], K), [verts, weights, n_verts, chunk],
+           [part_wv, part_w, part_v], device, stream)  # fmt: skip
+    launch(centroid_finish_kernel, (B, K), [part_wv, part_w, part_v, n_verts, N, s(eps)], [centres, denom],
+           device, stream)  # fmt: skip
 
 
 def centroids_backward(adj_centres: wp.array, verts: wp.array, weights: wp.array, n_verts: wp.array,
                        centres: wp.array, denom: wp.array, adj_verts: wp.array | None = None,
-                       adj_weights: wp.array | None = None, eps: float = EPS) -> None:  # fmt: skip
-    """Accumulate dL/dverts (B,N) vec3 and dL/dweights (Bw,N,K) into the non-None adjoints."""
+                       adj_weights: wp.array | None = None, eps: float = EPS, stream=None) -> None:  # fmt: skip
+    """Accumulate dL/dverts (B,N) vec3 and dL/dweights (Bw,N,K) into the non-None adjoints.
+
+    One launch per requested adjoint.
+    """
     B, N = verts.shape
     K = weights.shape[2]
     s = scalar_of(verts)
     if adj_verts is not None:
-        wp.launch(centroid_grad_verts_kernel, dim=(B, N), inputs=[adj_centres, weights, denom, n_verts, s(eps)],
-                  outputs=[adj_verts], device=verts.device, record_tape=False)  # fmt: skip
+        launch(centroid_grad_verts_kernel, (B, N), [adj_centres, weights, denom, n_verts, s(eps)], [adj_verts],
+               verts.device, stream)  # fmt: skip
     if adj_weights is not None:
-        wp.launch(centroid_grad_weights_kernel, dim=(weights.shape[0], N, K),
-                  inputs=[adj_centres, verts, centres, denom, n_verts], outputs=[adj_weights],
-                  device=verts.device, record_tape=False)  # fmt: skip
+        launch(centroid_grad_weights_kernel, (weights.shape[0], N, K), [adj_centres, verts, centres, denom, n_verts],
+               [adj_weights], verts.device, stream)  # fmt: skip
 
 
 def part_centroids(verts: wp.array, weights: wp.array, n_verts: wp.array, centres: wp.array,

@@ -12,9 +12,15 @@ Arrays (batch first; ``Be`` is 1 for edges shared by the batch, else B):
 
     pred     (B, N)     vec3    predicted vertices x̂
     rest     (B, N)     vec3    reference vertices x
-    edges    (Be, E, 2) int32   local vertex indices (only valid edges are read)
-    n_edges  (B,)       int32   valid edges per mesh
+    edges    (Be, E, 2) int32 | int64   local vertex indices (only valid edges are read)
+    n_edges  (B,)       int32   valid edges per mesh, clamped to [0, E]; size 0 = all E valid
     out      (B, E)     float   residual per edge
+    bad      (1,) | (0,) int32  set to 1 where a valid edge has an index outside [0, N)
+
+A valid edge with an index outside [0, N) is never dereferenced: its residual is 0, it gets no
+gradient, and ``bad[0]`` (when ``bad`` has size 1) is set to 1, so the caller can report the
+error without checking the indices on the host (the torch op reads the flag only where that is
+free of a device sync: on CPU, or on CUDA in debug mode).
 
 The backward scatters each edge's gradient onto its two vertices with atomic adds (a vertex has
 a handful of edges, so contention is low; float results may vary in the last bits on GPU).
@@ -26,7 +32,7 @@ from typing import Any
 
 import warp as wp
 
-from ._common import active_tape, grad_or_none, or_empty, overload_all, with_grad
+from ._common import PRECISIONS, active_tape, grad_or_none, launch, or_empty, valid_count, with_grad
 
 wp.set_module_options({"enable_backward": False})
 
@@ -62,23 +68,35 @@ def _sign(x: Any):
     return zero
 
 
+@wp.func
+def _in_range(i: int, j: int, n: int):
+    """Both vertex indices in [0, n)."""
+    return i >= 0 and j >= 0 and i < n and j < n
+
+
 @wp.kernel
 def edge_residual_kernel(
     pred: wp.array2d(dtype=Any),
     rest: wp.array2d(dtype=Any),
-    edges: wp.array3d(dtype=wp.int32),
+    edges: wp.array3d(dtype=Any),
     n_edges: wp.array(dtype=wp.int32),
     squared: int,
     out: wp.array2d(dtype=Any),
+    bad: wp.array(dtype=wp.int32),
 ):
-    """Thread (b, e): out = |len(x̂_i − x̂_j) − len(x_i − x_j)|, 0 for padded edges."""
+    """Thread (b, e): out = |len(x̂_i − x̂_j) − len(x_i − x_j)|, 0 for padded (and bad) edges."""
     b, e = wp.tid()
-    if e >= n_edges[b]:
+    if e >= valid_count(n_edges, b, out.shape[1]):
         out[b, e] = out.dtype(0.0)
         return
     be = wp.min(b, edges.shape[0] - 1)
-    i = edges[be, e, 0]
-    j = edges[be, e, 1]
+    i = int(edges[be, e, 0])
+    j = int(edges[be, e, 1])
+    if not _in_range(i, j, pred.shape[1]):
+        out[b, e] = out.dtype(0.0)
+        if bad.shape[0] > 0:
+            bad[0] = 1
+        return
     r = _length_term(pred[b, i] - pred[b, j], squared) - _length_term(rest[b, i] - rest[b, j], squared)
     out[b, e] = wp.abs(r)
 
@@ -88,20 +106,22 @@ def edge_residual_grad_kernel(
     adj_out: wp.array2d(dtype=Any),
     pred: wp.array2d(dtype=Any),
     rest: wp.array2d(dtype=Any),
-    edges: wp.array3d(dtype=wp.int32),
+    edges: wp.array3d(dtype=Any),
     n_edges: wp.array(dtype=wp.int32),
     squared: int,
     adj_pred: wp.array2d(dtype=Any),
     adj_rest: wp.array2d(dtype=Any),
 ):
     """Thread (b, e): scatter g_e · sign(r) · (±∂len) onto both vertices of the edge, for the
-    non-empty adjoint arrays."""
+    non-empty adjoint arrays (bad edges are skipped)."""
     b, e = wp.tid()
-    if e >= n_edges[b]:
+    if e >= valid_count(n_edges, b, adj_out.shape[1]):
         return
     be = wp.min(b, edges.shape[0] - 1)
-    i = edges[be, e, 0]
-    j = edges[be, e, 1]
+    i = int(edges[be, e, 0])
+    j = int(edges[be, e, 1])
+    if not _in_range(i, j, pred.shape[1]):
+        return
     dp = pred[b, i] - pred[b, j]
     dr = rest[b, i] - rest[b, j]
     r = _length_term(dp, squared) - _length_term(dr, squared)
@@ -116,38 +136,40 @@ def edge_residual_grad_kernel(
         wp.atomic_add(adj_rest, b, j, gr)
 
 
-def _args_residual(s, v3, m33, q):
-    return [wp.array2d(dtype=v3), wp.array2d(dtype=v3), wp.array3d(dtype=wp.int32), wp.array(dtype=wp.int32), int,
-            wp.array2d(dtype=s)]  # fmt: skip
+def _declare_overloads():
+    a1 = wp.array(dtype=wp.int32)
+    for s, v3, _, _ in PRECISIONS:
+        v2 = wp.array2d(dtype=v3)
+        for index in (wp.int32, wp.int64):
+            e3 = wp.array3d(dtype=index)
+            wp.overload(edge_residual_kernel, [v2, v2, e3, a1, int, wp.array2d(dtype=s), a1])
+            wp.overload(edge_residual_grad_kernel, [wp.array2d(dtype=s), v2, v2, e3, a1, int, v2, v2])
 
 
-def _args_grad(s, v3, m33, q):
-    return [wp.array2d(dtype=s), wp.array2d(dtype=v3), wp.array2d(dtype=v3), wp.array3d(dtype=wp.int32),
-            wp.array(dtype=wp.int32), int, wp.array2d(dtype=v3), wp.array2d(dtype=v3)]  # fmt: skip
-
-
-overload_all(edge_residual_kernel, _args_residual)
-overload_all(edge_residual_grad_kernel, _args_grad)
+_declare_overloads()
 
 
 def edge_residual_forward(pred: wp.array, rest: wp.array, edges: wp.array, n_edges: wp.array,
-                          squared: bool, out: wp.array) -> None:  # fmt: skip
-    """Write the per-edge residuals out (B,E). No tape recording."""
+                          squared: bool, out: wp.array, bad: wp.array | None = None,
+                          stream=None) -> None:  # fmt: skip
+    """Write the per-edge residuals out (B,E); ``bad`` (1,) int32, if given, is set to 1 when a
+    valid edge holds an out-of-range index (never cleared here). No tape recording. 1 launch."""
     B, E = out.shape
-    wp.launch(edge_residual_kernel, dim=(B, E), inputs=[pred, rest, edges, n_edges, int(squared)],
-              outputs=[out], device=pred.device, record_tape=False)  # fmt: skip
+    launch(edge_residual_kernel, (B, E), [pred, rest, edges, n_edges, int(squared)],
+           [out, or_empty(bad, wp.int32, 1, pred.device)], pred.device, stream)  # fmt: skip
 
 
 def edge_residual_backward(adj_out: wp.array, pred: wp.array, rest: wp.array, edges: wp.array,
                            n_edges: wp.array, squared: bool, adj_pred: wp.array | None = None,
-                           adj_rest: wp.array | None = None) -> None:  # fmt: skip
-    """Accumulate dL/dpred and dL/drest (B,N) vec3 into the non-None adjoints, given adj_out (B,E)."""
+                           adj_rest: wp.array | None = None, stream=None) -> None:  # fmt: skip
+    """Accumulate dL/dpred and dL/drest (B,N) vec3 into the non-None adjoints, given adj_out (B,E).
+    1 launch."""
     if adj_pred is None and adj_rest is None:
         return
     B, E = adj_out.shape
-    wp.launch(edge_residual_grad_kernel, dim=(B, E), inputs=[adj_out, pred, rest, edges, n_edges, int(squared)],
-              outputs=[or_empty(adj_pred, pred.dtype, 2, pred.device), or_empty(adj_rest, rest.dtype, 2, pred.device)],
-              device=pred.device, record_tape=False)  # fmt: skip
+    launch(edge_residual_grad_kernel, (B, E), [adj_out, pred, rest, edges, n_edges, int(squared)],
+           [or_empty(adj_pred, pred.dtype, 2, pred.device), or_empty(adj_rest, rest.dtype, 2, pred.device)],
+           pred.device, stream)  # fmt: skip
 
 
 def edge_residuals(pred: wp.array, rest: wp.array, edges: wp.array, n_edges: wp.array,

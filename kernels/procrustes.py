@@ -46,6 +46,8 @@ from typing import Any
 
 import warp as wp
 
+from ._common import launch, valid_count
+
 EPS = 1e-6
 """Centroid regulariser: an empty part's centre is the mesh mean (same as the centroid op)."""
 
@@ -79,20 +81,27 @@ def _skew_regularised(a: Any, d: Any, tiny: Any):
 
 
 @wp.kernel(enable_backward=False)
-def mesh_mean_kernel(
-    points: wp.array2d(dtype=Any),
+def mesh_means_kernel(
+    x: wp.array2d(dtype=Any),
+    y: wp.array2d(dtype=Any),
     n_verts: wp.array(dtype=wp.int32),
-    means: wp.array(dtype=Any),
+    mean_x: wp.array(dtype=Any),
+    mean_y: wp.array(dtype=Any),
 ):
-    """means[b] = mean of points[b, :n_verts[b]] (zero when n_verts[b] = 0). Launch dim: (B,)."""
+    """mean_x[b], mean_y[b] = means of x[b, :n], y[b, :n] (zero when n = 0). Launch dim: (B,)."""
     b = wp.tid()
-    n = n_verts[b]
-    acc = type(means[b])()
+    n = valid_count(n_verts, b, x.shape[1])
+    ax = type(mean_x[b])()
+    ay = type(mean_y[b])()
     for i in range(n):
-        acc += points[b, i]
+        ax += x[b, i]
+        ay += y[b, i]
     if n > 0:
-        acc = acc / type(acc[0])(float(n))
-    means[b] = acc
+        inv = type(ax[0])(1.0) / type(ax[0])(float(n))
+        ax = ax * inv
+        ay = ay * inv
+    mean_x[b] = ax
+    mean_y[b] = ay
 
 
 @wp.kernel(enable_backward=False)
@@ -134,12 +143,12 @@ def procrustes_forward_kernel(
     """Per-part centroids, covariance, proper rotation and translation. Launch dim: (B, K).
 
     Inputs: x, y (B, N) vec3; w (Bw, N, K); n_verts (B,); mean_x, mean_y (B,) vec3 (from
-    :data:`mesh_mean_kernel`); eps (scalar). Outputs (B, K): rotations mat33, translations vec3,
+    :data:`mesh_means_kernel`); eps (scalar). Outputs (B, K): rotations mat33, translations vec3,
     centres_x / centres_y vec3, weight_sums scalar, and the SVD factors U (mat33), s (vec3,
     signed), V (mat33) of H that the adjoint reuses.
     """
     b, k = wp.tid()
-    n = n_verts[b]
+    n = valid_count(n_verts, b, x.shape[1])
     s = type(eps)(0.0)
     sx = type(mean_x[b])()
     sy = type(mean_y[b])()
@@ -246,7 +255,7 @@ def procrustes_adjoint_points_kernel(
     mirror for Y (the eps / n term is the mesh mean's share of the centroid).
     """
     b, i = wp.tid()
-    n = n_verts[b]
+    n = valid_count(n_verts, b, x.shape[1])
     if i >= n:
         return
     n_parts = adj_h.shape[1]
@@ -290,7 +299,7 @@ def procrustes_adjoint_weights_kernel(
         b1 = x.shape[0]
     acc = type(eps)(0.0)
     for b in range(b0, b1):
-        if i < n_verts[b]:
+        if i < valid_count(n_verts, b, x.shape[1]):
             dx = x[b, i] - centres_x[b, k]
             dy = y[b, i] - centres_y[b, k]
             inv = type(eps)(1.0) / (weight_sums[b, k] + eps)
@@ -307,7 +316,7 @@ def _register_overloads():
         a1v, a2v, a2m, a2s = wp.array(dtype=vec3), wp.array2d(dtype=vec3), wp.array2d(dtype=mat33), wp.array2d(dtype=scalar)
         a3s = wp.array3d(dtype=scalar)
         counts = wp.array(dtype=wp.int32)
-        wp.overload(mesh_mean_kernel, {"points": a2v, "n_verts": counts, "means": a1v})
+        wp.overload(mesh_means_kernel, {"x": a2v, "y": a2v, "n_verts": counts, "mean_x": a1v, "mean_y": a1v})
         wp.overload(one_hot_argmax_kernel, {"weights": a3s, "one_hot": a3s})
         wp.overload(
             procrustes_forward_kernel,
@@ -398,10 +407,9 @@ def _scalar_of(points: wp.array):
     return wp.float64 if points.dtype == wp.vec3d else wp.float32
 
 
-def launch_one_hot(weights: wp.array, one_hot: wp.array, device=None) -> None:
+def launch_one_hot(weights: wp.array, one_hot: wp.array, device=None, stream=None) -> None:
     """Hard parts: ``one_hot`` (Bw, N, K) = one-hot of the first argmax of ``weights`` (Bw, N, K)."""
-    wp.launch(one_hot_argmax_kernel, dim=weights.shape[:2], inputs=[weights], outputs=[one_hot],
-              device=device, record_tape=False)  # fmt: skip
+    launch(one_hot_argmax_kernel, weights.shape[:2], [weights], [one_hot], device or weights.device, stream)
 
 
 def launch_forward(
@@ -413,31 +421,28 @@ def launch_forward(
     eps: float = EPS,
     device=None,
     record_tape: bool = True,
+    stream=None,
 ) -> None:
-    """Fill ``state`` with the per-part Procrustes fit of ``y`` to ``x``.
+    """Fill ``state`` with the per-part Procrustes fit of ``y`` to ``x`` (2 launches).
 
     Args:
         x, y: (B, N) vec3 arrays (float32 or float64): source and target points.
         weights: (Bw, N, K) scalar array, Bw = 1 (shared) or B; soft weights (or a one-hot).
-        n_verts: (B,) int32: valid rows per mesh (rows ``i >= n_verts[b]`` are ignored).
+        n_verts: (B,) int32: valid rows per mesh (rows ``i >= n_verts[b]`` are ignored), clamped
+            to [0, N]; size 0 = all N valid.
         state: from :meth:`ProcrustesState.allocate` (B, K); ``state.weights_used`` is set to
             ``weights``.
         eps: centroid regulariser.
+        stream: CUDA stream to launch on (None: the device's current stream).
     """
     scalar = _scalar_of(x)
     batch, n_parts = state.rotations.shape
     state.weights_used = weights
-    kw = {"device": device, "record_tape": record_tape}
-    wp.launch(mesh_mean_kernel, dim=batch, inputs=[x, n_verts], outputs=[state.mean_x], **kw)
-    wp.launch(mesh_mean_kernel, dim=batch, inputs=[y, n_verts], outputs=[state.mean_y], **kw)
-    wp.launch(
-        procrustes_forward_kernel,
-        dim=(batch, n_parts),
-        inputs=[x, y, weights, n_verts, state.mean_x, state.mean_y, scalar(eps)],
-        outputs=[state.rotations, state.translations, state.centres, state.centres_y, state.weight_sums,
-                 state.svd_u, state.svd_s, state.svd_v],
-        **kw,
-    )  # fmt: skip
+    device = device or x.device
+    launch(mesh_means_kernel, batch, [x, y, n_verts], [state.mean_x, state.mean_y], device, stream, record_tape)
+    launch(procrustes_forward_kernel, (batch, n_parts), [x, y, weights, n_verts, state.mean_x, state.mean_y, scalar(eps)],
+           [state.rotations, state.translations, state.centres, state.centres_y, state.weight_sums,
+            state.svd_u, state.svd_s, state.svd_v], device, stream, record_tape)  # fmt: skip
 
 
 def launch_backward(
@@ -454,6 +459,8 @@ def launch_backward(
     eps: float = EPS,
     clamp: float = GRAD_CLAMP,
     device=None,
+    scratch=None,
+    stream=None,
 ) -> None:
     """Accumulate (+=) dL/dx, dL/dy, dL/dweights from dL/d(rotations, translations, centres).
 
@@ -465,41 +472,35 @@ def launch_backward(
             together; pass both or neither). adj_weights: (Bw, N, K) like the weights, or None
             (no weight gradient, e.g. hard parts).
         eps: the forward's regulariser. clamp: relative clamp of 1/(s_i + s_j).
+        scratch: optional caller-owned (adj_h (B, K) mat33, adj_cx, adj_cy (B, K) vec3);
+            allocated here when None.
+        stream: CUDA stream to launch on (None: the device's current stream).
+
+    Up to 3 launches.
     """
     scalar = _scalar_of(x)
     vec3, mat33 = _TYPES[scalar]
     batch, n_parts = adj_rotations.shape
-    adj_h = wp.empty((batch, n_parts), dtype=mat33, device=device)
-    adj_cx = wp.empty((batch, n_parts), dtype=vec3, device=device)
-    adj_cy = wp.empty((batch, n_parts), dtype=vec3, device=device)
-    kw = {"device": device, "record_tape": False}
-    wp.launch(
-        procrustes_adjoint_parts_kernel,
-        dim=(batch, n_parts),
-        inputs=[state.svd_u, state.svd_s, state.svd_v, state.centres, state.centres_y, state.mean_x, state.mean_y,
-                scalar(eps), scalar(clamp), adj_rotations, adj_translations, adj_centres],
-        outputs=[adj_h, adj_cx, adj_cy],
-        **kw,
-    )  # fmt: skip
-    common = [state.centres, state.centres_y, state.weight_sums, scalar(eps), adj_h, adj_cx, adj_cy]
+    device = device or x.device
     if adj_x is not None or adj_y is not None:
         if adj_x is None or adj_y is None:
             raise ValueError("launch_backward: pass both adj_x and adj_y, or neither")
-        wp.launch(
-            procrustes_adjoint_points_kernel,
-            dim=x.shape,
-            inputs=[x, y, state.weights_used, n_verts, *common],
-            outputs=[adj_x, adj_y],
-            **kw,
-        )
+    if scratch is None:
+        scratch = (wp.empty((batch, n_parts), dtype=mat33, device=device),
+                   wp.empty((batch, n_parts), dtype=vec3, device=device),
+                   wp.empty((batch, n_parts), dtype=vec3, device=device))  # fmt: skip
+    adj_h, adj_cx, adj_cy = scratch
+    launch(procrustes_adjoint_parts_kernel, (batch, n_parts),
+           [state.svd_u, state.svd_s, state.svd_v, state.centres, state.centres_y, state.mean_x, state.mean_y,
+            scalar(eps), scalar(clamp), adj_rotations, adj_translations, adj_centres],
+           [adj_h, adj_cx, adj_cy], device, stream)  # fmt: skip
+    common = [state.centres, state.centres_y, state.weight_sums, scalar(eps), adj_h, adj_cx, adj_cy]
+    if adj_x is not None:
+        launch(procrustes_adjoint_points_kernel, x.shape, [x, y, state.weights_used, n_verts, *common],
+               [adj_x, adj_y], device, stream)  # fmt: skip
     if adj_weights is not None:
-        wp.launch(
-            procrustes_adjoint_weights_kernel,
-            dim=adj_weights.shape,
-            inputs=[x, y, n_verts, *common],
-            outputs=[adj_weights],
-            **kw,
-        )
+        launch(procrustes_adjoint_weights_kernel, adj_weights.shape, [x, y, n_verts, *common], [adj_weights],
+               device, stream)  # fmt: skip
 
 
 def procrustes(

@@ -13,7 +13,7 @@ Arrays (batch first; ``Bw`` is 1 for weights shared by the batch, else B):
     rotations     (B, K)     mat33 | quat (xyzw, unit)
     centres       (B, K)     vec3       part centres C
     translations  (B, K)     vec3       part translations t
-    n_verts       (B,)       int32      valid vertices per mesh
+    n_verts       (B,)       int32      valid vertices per mesh, clamped to [0, N]; size 0 = all valid
     out           (B, N)     vec3       posed vertices; padded rows are set to zero
 
 All float arrays of one call share one precision (float32 or float64).
@@ -34,7 +34,7 @@ from typing import Any
 
 import warp as wp
 
-from ._common import PRECISIONS, active_tape, grad_or_none, or_empty, with_grad
+from ._common import PRECISIONS, active_tape, grad_or_none, launch, or_empty, valid_count, with_grad
 from .rotations import rotation_of, rotation_vjp
 
 wp.set_module_options({"enable_backward": False})
@@ -70,7 +70,7 @@ def blend_kernel(
     """Thread (b, i): out = (Σ_k w_ik R_k) v̄_i + Σ_k w_ik o_k; zero for padded rows."""
     b, i = wp.tid()
     v = rest[b, i]
-    if i >= n_verts[b]:
+    if i >= valid_count(n_verts, b, rest.shape[1]):
         out[b, i] = out.dtype()
         return
     wb = wp.min(b, weights.shape[0] - 1)
@@ -93,7 +93,7 @@ def blend_grad_rest_kernel(
 ):
     """Thread (b, i): adj_rest += (Σ_k w_ik R_k)ᵀ g_i."""
     b, i = wp.tid()
-    if i >= n_verts[b]:
+    if i >= valid_count(n_verts, b, adj_rest.shape[1]):
         return
     wb = wp.min(b, weights.shape[0] - 1)
     m = linear.dtype()
@@ -121,7 +121,7 @@ def blend_grad_weights_kernel(
         b_end = adj_out.shape[0]
     acc = adj_weights[bw, i, k]
     for b in range(b_begin, b_end):
-        if i < n_verts[b]:
+        if i < valid_count(n_verts, b, rest.shape[1]):
             acc += wp.dot(adj_out[b, i], linear[b, k] @ rest[b, i] + offset[b, k])
     adj_weights[bw, i, k] = acc
 
@@ -142,7 +142,7 @@ def affine_grad_partials_kernel(
     wb = wp.min(b, weights.shape[0] - 1)
     gl = part_linear.dtype()
     go = part_offset.dtype()
-    i_end = wp.min((c + 1) * chunk, n_verts[b])
+    i_end = wp.min((c + 1) * chunk, valid_count(n_verts, b, rest.shape[1]))
     for i in range(c * chunk, i_end):
         wg = weights[wb, i, k] * adj_out[b, i]
         gl += wp.outer(wg, rest[b, i])
@@ -204,23 +204,26 @@ def _mat_type(array: wp.array):
     return wp.mat33d if array.dtype == wp.vec3d else wp.mat33f
 
 
+def n_chunks(n_rows: int, chunk: int = CHUNK) -> int:
+    """Number of chunks of ``chunk`` vertices covering ``n_rows`` (at least 1)."""
+    return max(1, (n_rows + chunk - 1) // chunk)
+
+
 def part_affine(rotations: wp.array, centres: wp.array, translations: wp.array,
-                linear: wp.array, offset: wp.array) -> None:  # fmt: skip
+                linear: wp.array, offset: wp.array, stream=None) -> None:  # fmt: skip
     """Per-part affine transforms: linear (B,K) mat33 = R, offset (B,K) vec3 = C + t − R C.
 
     ``rotations`` (B,K) is mat33 or quat (xyzw). No tape recording (see :func:`lbs`).
     """
     B, K = centres.shape
-    wp.launch(part_affine_kernel, dim=(B, K), inputs=[rotations, centres, translations],
-              outputs=[linear, offset], device=centres.device, record_tape=False)  # fmt: skip
+    launch(part_affine_kernel, (B, K), [rotations, centres, translations], [linear, offset], centres.device, stream)
 
 
 def blend(rest: wp.array, weights: wp.array, linear: wp.array, offset: wp.array,
-          n_verts: wp.array, out: wp.array) -> None:  # fmt: skip
+          n_verts: wp.array, out: wp.array, stream=None) -> None:  # fmt: skip
     """Blend and apply the part transforms: out (B,N) vec3 = (Σ_k w R_k) v̄ + Σ_k w o_k."""
     B, N = rest.shape
-    wp.launch(blend_kernel, dim=(B, N), inputs=[rest, weights, linear, offset, n_verts],
-              outputs=[out], device=rest.device, record_tape=False)  # fmt: skip
+    launch(blend_kernel, (B, N), [rest, weights, linear, offset, n_verts], [out], rest.device, stream)
 
 
 def lbs_backward(
@@ -238,35 +241,36 @@ def lbs_backward(
     adj_centres: wp.array | None = None,
     adj_translations: wp.array | None = None,
     chunk: int = CHUNK,
+    scratch=None,
+    stream=None,
 ) -> None:
     """Accumulate the LBS gradients into the non-None adjoint arrays (same shapes as the inputs).
 
     ``adj_out`` (B,N) vec3 is dL/d(out); ``linear``/``offset`` are :func:`part_affine`'s outputs.
-    Cost: B·N·K for each of rest / weights / per-part gradients; no atomics.
+    ``scratch``: optional caller-owned (part_linear (B,C,K) mat33, part_offset (B,C,K) vec3),
+    C = :func:`n_chunks` (N, chunk), for the per-part gradients; allocated here when None.
+    Cost: B·N·K for each of rest / weights / per-part gradients; no atomics; up to 4 launches.
     """
     B, N = rest.shape
     K = weights.shape[2]
     device = rest.device
     if adj_rest is not None:
-        wp.launch(blend_grad_rest_kernel, dim=(B, N), inputs=[adj_out, weights, linear, n_verts],
-                  outputs=[adj_rest], device=device, record_tape=False)  # fmt: skip
+        launch(blend_grad_rest_kernel, (B, N), [adj_out, weights, linear, n_verts], [adj_rest], device, stream)
     if adj_weights is not None:
-        wp.launch(blend_grad_weights_kernel, dim=(weights.shape[0], N, K),
-                  inputs=[adj_out, rest, linear, offset, n_verts], outputs=[adj_weights],
-                  device=device, record_tape=False)  # fmt: skip
+        launch(blend_grad_weights_kernel, (weights.shape[0], N, K), [adj_out, rest, linear, offset, n_verts],
+               [adj_weights], device, stream)  # fmt: skip
     if adj_rotations is None and adj_centres is None and adj_translations is None:
         return
-    n_chunks = max(1, (N + chunk - 1) // chunk)
-    part_linear = wp.empty((B, n_chunks, K), dtype=_mat_type(rest), device=device)
-    part_offset = wp.empty((B, n_chunks, K), dtype=rest.dtype, device=device)
-    wp.launch(affine_grad_partials_kernel, dim=(B, n_chunks, K),
-              inputs=[adj_out, rest, weights, n_verts, chunk], outputs=[part_linear, part_offset],
-              device=device, record_tape=False)  # fmt: skip
-    wp.launch(affine_grad_finish_kernel, dim=(B, K),
-              inputs=[part_linear, part_offset, rotations, centres, linear],
-              outputs=[or_empty(adj_rotations, rotations.dtype, 2, device), or_empty(adj_centres, rest.dtype, 2, device),
-                       or_empty(adj_translations, rest.dtype, 2, device)],
-              device=device, record_tape=False)  # fmt: skip
+    if scratch is None:
+        c = n_chunks(N, chunk)
+        scratch = (wp.empty((B, c, K), dtype=_mat_type(rest), device=device),
+                   wp.empty((B, c, K), dtype=rest.dtype, device=device))  # fmt: skip
+    part_linear, part_offset = scratch
+    launch(affine_grad_partials_kernel, (B, part_linear.shape[1], K), [adj_out, rest, weights, n_verts, chunk],
+           [part_linear, part_offset], device, stream)  # fmt: skip
+    launch(affine_grad_finish_kernel, (B, K), [part_linear, part_offset, rotations, centres, linear],
+           [or_empty(adj_rotations, rotations.dtype, 2, device), or_empty(adj_centres, rest.dtype, 2, device),
+            or_empty(adj_translations, rest.dtype, 2, device)], device, stream)  # fmt: skip
 
 
 def lbs(

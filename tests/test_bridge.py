@@ -2,6 +2,7 @@
 
 from __future__ import annotations
 
+import numpy as np
 import pytest
 import roma
 import torch
@@ -161,3 +162,145 @@ def test_runs_on_current_cuda_stream():
     torch.cuda.current_stream().wait_stream(s)
     torch.testing.assert_close(out, want)
     torch.testing.assert_close(g, torch.autograd.grad(want.sum(), c)[0])
+
+
+# ---------------------------------------------------------------------------------------------
+# per-call overhead: launches, syncs, counts and edge checks without a host round trip
+
+
+class _CountLaunches:
+    """Counts ``wp.launch`` calls (the kernel files call it by attribute) while active."""
+
+    def __enter__(self):
+        self.count, self._orig = 0, wp.launch
+
+        def counting(*a, **kw):
+            self.count += 1
+            return self._orig(*a, **kw)
+
+        wp.launch = counting
+        return self
+
+    def __exit__(self, *exc):
+        wp.launch = self._orig
+
+
+def _op_calls(device):
+    rest, w, c, q, t = lbs_inputs(device, B=2, N=8, K=3)
+    y = rest + 0.1
+    edges = torch.tensor([[0, 1], [1, 2], [2, 3]], device=device)
+    return {
+        "part_centroids": (lambda x: ops.part_centroids(x, w), 2, 1),  # grad w.r.t. verts only
+        "lbs": (lambda x: ops.lbs(x, w, c, q, t), 2, 1),  # backward w.r.t. rest only: 1 launch
+        "edge_length_loss": (lambda x: ops.edge_length_loss(x, rest, edges), 1, 1),
+        "weighted_procrustes": (lambda x: ops.weighted_procrustes(x, y, w)[0], 2, 2),
+    }, rest
+
+
+@pytest.mark.parametrize("name", ["part_centroids", "lbs", "edge_length_loss", "weighted_procrustes"])
+def test_launches_per_call(device, name):
+    calls, rest = _op_calls(device)
+    fn, n_fwd, n_bwd = calls[name]
+    x = rest.clone().requires_grad_()
+    with _CountLaunches() as fwd:
+        out = fn(x)
+    with _CountLaunches() as bwd:
+        out.sum().backward()
+    assert (fwd.count, bwd.count) == (n_fwd, n_bwd)
+
+
+def test_lbs_backward_launches_only_what_is_needed(device):
+    rest, w, c, q, t = [a.clone().requires_grad_() for a in lbs_inputs(device)]
+    with _CountLaunches() as all_inputs:
+        ops.lbs(rest, w, c, q, t).sum().backward()
+    assert all_inputs.count == 2 + 4  # forward: transforms + blend; backward: rest, weights, 2 per-part passes
+
+
+def test_overloads_resolved_once_and_never_added(device):
+    import sfpt_kernels.centroids as kce
+
+    before = {k: len(k.overloads) for k in (kce.centroid_partials_kernel, kce.centroid_finish_kernel)}
+    for dtype in (torch.float32, F64):
+        v = torch.randn(2, 5, 3, dtype=dtype, device=device)
+        ops.part_centroids(v, torch.rand(5, 3, dtype=dtype, device=device))
+    assert {k: len(k.overloads) for k in before} == before  # the declared float32/float64 pair only
+
+
+@pytest.mark.skipif(not torch.cuda.is_available(), reason="needs CUDA")
+def test_no_host_sync_on_cuda():
+    rest, w, c, q, t = [a.requires_grad_() for a in lbs_inputs("cuda", B=2, N=8, K=3)]
+    n = torch.tensor([8, 5], device="cuda")
+    edges = torch.tensor([[0, 1], [1, 2], [2, 3]], device="cuda")
+    torch.cuda.synchronize()
+    torch.cuda.set_sync_debug_mode("error")
+    try:
+        cen = ops.part_centroids(rest, w, n)
+        rot, tr = ops.weighted_procrustes(rest, rest + 0.1, w, n)
+        posed = ops.lbs(rest, w, cen, rot, tr, n)
+        loss = ops.edge_length_loss(posed, rest, edges, n.clamp(max=3), reduction="mean") + posed.square().mean()
+        torch.autograd.grad(loss, (rest, w))
+    finally:
+        torch.cuda.set_sync_debug_mode("default")
+
+
+def test_debug_checks_switch():
+    previous = _bridge.set_debug_checks(True)
+    try:
+        assert _bridge.debug_checks() and _bridge.checks_are_free(torch.zeros(1, device="meta"))
+        _bridge.set_debug_checks(False)
+        assert not _bridge.checks_are_free(torch.zeros(1, device="meta"))
+        assert _bridge.checks_are_free(torch.zeros(1), None)
+    finally:
+        _bridge.set_debug_checks(previous)
+
+
+def test_kernels_clamp_counts_instead_of_reading_out_of_bounds():
+    """Unchecked counts (what a CUDA op passes without debug checks) are clamped to [0, N]."""
+    import sfpt_kernels.centroids as kce
+    import sfpt_kernels.skinning as ksk
+
+    rest, w, c, q, t = lbs_inputs("cpu", B=3, N=8, K=3)
+    wv = wp.from_torch(rest, dtype=wp.vec3d)
+    ww = wp.from_torch(w[None].contiguous())
+
+    def centres(counts):
+        out, denom = wp.zeros((3, 3), dtype=wp.vec3d), wp.zeros((3, 3), dtype=wp.float64)
+        kce.centroids_forward(wv, ww, counts, out, denom)
+        return out.numpy()
+
+    def posed(counts):
+        out = wp.zeros((3, 8), dtype=wp.vec3d)
+        ksk.lbs(wv, ww, wp.from_torch(c, dtype=wp.vec3d), wp.from_torch(q, dtype=wp.quatd),
+                wp.from_torch(t, dtype=wp.vec3d), counts, out)  # fmt: skip
+        return out.numpy()
+
+    wild = wp.array([8 + 1000, -5, 4], dtype=wp.int32)
+    clamped = wp.array([8, 0, 4], dtype=wp.int32)
+    all_valid = wp.empty(0, dtype=wp.int32)  # size 0 = every row valid
+    for f in (centres, posed):
+        torch.testing.assert_close(torch.from_numpy(f(wild)), torch.from_numpy(f(clamped)))
+        torch.testing.assert_close(torch.from_numpy(f(all_valid)), torch.from_numpy(f(wp.full(3, 8, dtype=wp.int32))))
+    assert np.all(posed(wild)[1] == 0)
+
+
+def test_edge_kernel_skips_and_flags_out_of_range_edges():
+    import sfpt_kernels.edges as ked
+
+    pred, rest = (torch.randn(1, 4, 3, dtype=F64) for _ in range(2))
+    edges = torch.tensor([[[0, 1], [2, 9], [-1, 3], [2, 3]]], dtype=torch.int64)
+    wp_p, wp_r = wp.from_torch(pred, dtype=wp.vec3d), wp.from_torch(rest, dtype=wp.vec3d)
+    out, bad = wp.zeros((1, 4), dtype=wp.float64), wp.zeros(1, dtype=wp.int32)
+    ked.edge_residual_forward(wp_p, wp_r, wp.from_torch(edges), wp.empty(0, dtype=wp.int32), False, out, bad)
+    want = reference.edge_length_loss(pred, rest, torch.tensor([[0, 1], [0, 0], [0, 0], [2, 3]]))
+    want[:, 1:3] = 0
+    torch.testing.assert_close(torch.from_numpy(out.numpy()), want)
+    assert bad.numpy()[0] == 1
+    adj = wp.zeros((1, 4), dtype=wp.vec3d)
+    ked.edge_residual_backward(wp.ones((1, 4), dtype=wp.float64), wp_p, wp_r, wp.from_torch(edges),
+                               wp.empty(0, dtype=wp.int32), False, adj_pred=adj)  # fmt: skip
+    assert np.isfinite(adj.numpy()).all()  # no write outside the 4 vertices, bad edges ignored
+    good = torch.tensor([[[0, 1], [2, 3]]], dtype=torch.int32)
+    adj_good = wp.zeros((1, 4), dtype=wp.vec3d)
+    ked.edge_residual_backward(wp.ones((1, 2), dtype=wp.float64), wp_p, wp_r, wp.from_torch(good),
+                               wp.empty(0, dtype=wp.int32), False, adj_pred=adj_good)  # fmt: skip
+    np.testing.assert_allclose(adj.numpy(), adj_good.numpy())

@@ -2,26 +2,37 @@
 
 Every op follows the same pattern::
 
-    with launch_scope(verts):                      # Warp device + torch's current CUDA stream
-        wv = to_warp(verts, "vec3")                # zero-copy view, no Warp gradient attached
-        out = torch.empty(..., device=verts.device, dtype=verts.dtype)
-        sfpt_kernels.xxx.launch(..., to_warp(out, "vec3"))
+    stream = warp_stream(verts.device)             # torch's current CUDA stream (None on CPU)
+    wv = to_warp(verts, "vec3")                    # zero-copy view, no Warp gradient attached
+    out = torch.empty(..., device=verts.device, dtype=verts.dtype)
+    sfpt_kernels.xxx.launch(..., to_warp(out, "vec3"), stream=stream)
 
 and its ``backward`` is decorated with :func:`once_differentiable` so that a double
 backward raises a clear error instead of silently returning wrong second derivatives.
 
 Views are made with ``requires_grad=False``: gradients are passed to the explicit adjoint
 kernels as ordinary arrays, so nothing is ever written into a torch leaf's ``.grad`` by Warp.
+
+Per-call cost is kept to the launches themselves: no device/stream scopes, no Warp
+allocations (outputs and scratch come from torch's allocator, on torch's stream), no
+device-to-host syncs. Value checks that would need a sync on CUDA (counts in range, edge
+indices in range) run only where they are free (tensors on the CPU) or when debug checks are
+on (:func:`set_debug_checks`, or the environment variable ``SFPT_DEBUG_CHECKS=1``); the
+kernels clamp counts and skip out-of-range edges, so unchecked input is never read out of
+bounds.
 """
 
 from __future__ import annotations
 
 import contextlib
 import functools
+import os
 from collections.abc import Iterator
 
 import torch
 import warp as wp
+
+from sfpt_kernels._common import ArrayView, empty_counts
 
 wp.init()  # idempotent; wp.from_torch needs the runtime
 
@@ -37,6 +48,7 @@ _WARP_DTYPES = {
     (torch.float32, "quat"): wp.quatf,
     (torch.float64, "quat"): wp.quatd,
     (torch.int32, "scalar"): wp.int32,
+    (torch.int64, "scalar"): wp.int64,
 }
 _TRAILING = {"scalar": (), "vec3": (3,), "mat33": (3, 3), "quat": (4,)}
 
@@ -81,36 +93,128 @@ def to_warp(t: torch.Tensor, kind: str = "scalar") -> wp.array:
     return wp.from_torch(t, dtype=warp_dtype(t.dtype, kind), requires_grad=False)
 
 
-def counts_or_full(n: torch.Tensor | None, batch: int, full: int, device: torch.device, name: str) -> torch.Tensor:
-    """Per-mesh counts as a contiguous int32 (B,) tensor on ``device``; ``None`` -> all ``full`` valid.
+_VIEW_DEVICES: dict[torch.device, wp.Device] = {}
 
-    Raises ValueError if the shape is not (B,) or a count is outside [0, full].
+
+def to_view(t: torch.Tensor, kind: str = "scalar") -> ArrayView:
+    """Zero-copy :class:`sfpt_kernels._common.ArrayView` of ``t`` for the kernel launch functions.
+
+    Same meaning of ``kind`` as :func:`to_warp`, about half its cost (a Warp array descriptor
+    instead of a ``wp.array``); the view keeps ``t`` (or its contiguous copy) alive. The ops use
+    views internally; :func:`to_warp` is for code that wants a real ``wp.array``.
+    """
+    trailing = _TRAILING[kind]
+    if trailing and tuple(t.shape[-len(trailing):]) != trailing:
+        raise ValueError(f"cannot view a tensor of shape {tuple(t.shape)} as {kind} (needs trailing {trailing})")
+    t = t.detach()
+    if not t.is_contiguous():
+        t = t.contiguous()
+    dtype = warp_dtype(t.dtype, kind)
+    device = _VIEW_DEVICES.get(t.device)
+    if device is None:
+        device = _VIEW_DEVICES[t.device] = warp_device(t.device)
+    shape = tuple(t.shape[: t.dim() - len(trailing)]) or (1,)
+    return ArrayView(wp.from_torch(t, dtype=dtype, requires_grad=False, return_ctype=True), dtype, shape, device)
+
+
+_DEBUG_CHECKS = os.environ.get("SFPT_DEBUG_CHECKS", "").strip() not in ("", "0")
+
+
+def set_debug_checks(enabled: bool) -> bool:
+    """Turn on/off the value checks that cost a device sync on CUDA; returns the previous setting.
+
+    Off by default (or ``SFPT_DEBUG_CHECKS=1`` in the environment). On CPU the checks always run.
+    """
+    global _DEBUG_CHECKS
+    previous, _DEBUG_CHECKS = _DEBUG_CHECKS, bool(enabled)
+    return previous
+
+
+def debug_checks() -> bool:
+    """Whether the sync-costing value checks are on (see :func:`set_debug_checks`)."""
+    return _DEBUG_CHECKS
+
+
+def checks_are_free(*tensors: torch.Tensor | None) -> bool:
+    """True where value checks of ``tensors`` need no device sync (all on the CPU) or debug is on."""
+    return _DEBUG_CHECKS or all(t is None or t.device.type == "cpu" for t in tensors)
+
+
+def counts_or_none(n, batch: int, full: int, device: torch.device, name: str) -> torch.Tensor | None:
+    """Per-mesh counts as a contiguous int32 (B,) tensor on ``device``, or None (all ``full`` valid).
+
+    Raises ValueError if the shape is not (B,), the dtype is not an integer, or (where that is
+    free of a sync, see :func:`checks_are_free`) a count is outside [0, full]. Unchecked counts
+    are clamped to [0, full] by the kernels.
     """
     if n is None:
-        return torch.full((batch,), full, dtype=torch.int32, device=device)
+        return None
     n = torch.as_tensor(n)
     if n.shape != (batch,):
         raise ValueError(f"{name} must have shape ({batch},), got {tuple(n.shape)}")
     if n.dtype.is_floating_point or n.dtype.is_complex or n.dtype == torch.bool:
         raise ValueError(f"{name} must be an integer tensor, got {n.dtype}")
-    if batch and (int(n.min()) < 0 or int(n.max()) > full):
-        raise ValueError(f"{name} must lie in [0, {full}], got values in [{int(n.min())}, {int(n.max())}]")
+    if batch and checks_are_free(n):
+        lo, hi = (int(v) for v in torch.aminmax(n))
+        if lo < 0 or hi > full:
+            raise ValueError(f"{name} must lie in [0, {full}], got values in [{lo}, {hi}]")
     return n.to(device=device, dtype=torch.int32).contiguous()
+
+
+def counts_or_full(n: torch.Tensor | None, batch: int, full: int, device: torch.device, name: str) -> torch.Tensor:
+    """Per-mesh counts as a contiguous int32 (B,) tensor on ``device``; ``None`` -> all ``full`` valid.
+
+    Same checks as :func:`counts_or_none`.
+    """
+    n = counts_or_none(n, batch, full, device, name)
+    return torch.full((batch,), full, dtype=torch.int32, device=device) if n is None else n
+
+
+def counts_view(n: torch.Tensor | None, device: torch.device) -> wp.array | ArrayView:
+    """View of counts from :func:`counts_or_none`; None -> a size-0 array ("all valid" to the kernels)."""
+    if n is None:
+        return empty_counts(warp_device(device))
+    return to_view(n)
+
+
+_STREAMS: dict[tuple[int, int], wp.Stream] = {}
+
+
+def warp_stream(device: torch.device) -> wp.Stream | None:
+    """Warp wrapper of torch's current CUDA stream on ``device`` (cached per stream); None on CPU.
+
+    Pass it as ``stream=`` to the launches: they then run in order with the surrounding torch work
+    without a ``wp.ScopedStream`` / ``wp.ScopedDevice`` per call (and without registering a new
+    Warp stream object, an event create + destroy, each call).
+    """
+    if device.type != "cuda":
+        return None
+    ts = torch.cuda.current_stream(device)
+    key = (ts.device_index, ts.cuda_stream)
+    stream = _STREAMS.get(key)
+    if stream is None:
+        stream = _STREAMS[key] = wp.stream_from_torch(ts)  # keeps a reference to the torch stream
+    return stream
 
 
 @contextlib.contextmanager
 def launch_scope(t: torch.Tensor) -> Iterator[wp.Device]:
-    """Context for Warp launches on ``t``'s device: yields the Warp device.
+    """Context for Warp launches on ``t``'s device that do not take ``stream=``: yields the Warp device.
 
-    On CUDA, Warp launches go to torch's *current* stream of that device (so they are ordered with
-    the surrounding torch work without extra synchronisation); on CPU nothing is needed.
+    On CUDA, launches inside go to torch's *current* stream of that device; on CPU nothing is
+    needed. The ops pass :func:`warp_stream` to the launches instead (cheaper).
     """
     device = warp_device(t.device)
     if device.is_cuda:
-        with wp.ScopedDevice(device), wp.ScopedStream(wp.stream_from_torch(t.device), sync_enter=False):
+        with wp.ScopedDevice(device), wp.ScopedStream(warp_stream(t.device), sync_enter=False):
             yield device
     else:
         yield device
+
+
+def needs_grad(*tensors: torch.Tensor | None) -> bool:
+    """Whether autograd will need a backward: grad mode on and some tensor requires grad."""
+    return torch.is_grad_enabled() and any(t is not None and t.requires_grad for t in tensors)
 
 
 def check_same(tensors: dict[str, torch.Tensor], op: str) -> tuple[torch.device, torch.dtype]:

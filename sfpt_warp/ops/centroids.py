@@ -6,21 +6,33 @@ import torch
 
 from sfpt_kernels import centroids as K
 
-from ._bridge import check_same, counts_or_full, launch_scope, once_differentiable, to_warp
+from ._bridge import (check_same, counts_or_none, counts_view, needs_grad, once_differentiable, to_view,
+                      warp_stream)  # fmt: skip
 from ._checks import check_shape, weights_3d
 
 _OP = "part_centroids"
 
 
+def _forward(verts, weights3, n_verts, eps: float):
+    """Centres (B, K, 3) and denominators (B, K): 2 launches, torch-allocated outputs and scratch."""
+    B, N, _ = verts.shape
+    n_parts = weights3.shape[2]
+    like = {"device": verts.device, "dtype": verts.dtype}
+    centres = torch.empty(B, n_parts, 3, **like)
+    denom = torch.empty(B, n_parts, **like)
+    c = K.n_chunks(N)
+    scratch = (to_view(torch.empty(B, c, n_parts, 3, **like), "vec3"), to_view(torch.empty(B, c, n_parts, **like)),
+               to_view(torch.empty(B, c, 3, **like), "vec3"))  # fmt: skip
+    K.centroids_forward(to_view(verts, "vec3"), to_view(weights3), counts_view(n_verts, verts.device),
+                        to_view(centres, "vec3"), to_view(denom), eps, scratch=scratch,
+                        stream=warp_stream(verts.device))  # fmt: skip
+    return centres, denom
+
+
 class _PartCentroids(torch.autograd.Function):
     @staticmethod
     def forward(ctx, verts, weights3, n_verts, eps: float):
-        B, _, _ = verts.shape
-        centres = torch.empty(B, weights3.shape[2], 3, device=verts.device, dtype=verts.dtype)
-        denom = torch.empty(B, weights3.shape[2], device=verts.device, dtype=verts.dtype)
-        with launch_scope(verts):
-            K.centroids_forward(to_warp(verts, "vec3"), to_warp(weights3), to_warp(n_verts),
-                                to_warp(centres, "vec3"), to_warp(denom), eps)  # fmt: skip
+        centres, denom = _forward(verts, weights3, n_verts, eps)
         ctx.save_for_backward(verts, weights3, n_verts, centres, denom)
         ctx.eps = eps
         return centres
@@ -32,13 +44,12 @@ class _PartCentroids(torch.autograd.Function):
         need_v, need_w = ctx.needs_input_grad[0], ctx.needs_input_grad[1]
         adj_v = torch.zeros_like(verts) if need_v else None
         adj_w = torch.zeros_like(weights3) if need_w else None
-        with launch_scope(verts):
-            K.centroids_backward(
-                to_warp(grad_centres.contiguous(), "vec3"), to_warp(verts, "vec3"), to_warp(weights3),
-                to_warp(n_verts), to_warp(centres, "vec3"), to_warp(denom),
-                None if adj_v is None else to_warp(adj_v, "vec3"), None if adj_w is None else to_warp(adj_w),
-                ctx.eps,
-            )  # fmt: skip
+        K.centroids_backward(
+            to_view(grad_centres.contiguous(), "vec3"), to_view(verts, "vec3"), to_view(weights3),
+            counts_view(n_verts, verts.device), to_view(centres, "vec3"), to_view(denom),
+            None if adj_v is None else to_view(adj_v, "vec3"), None if adj_w is None else to_view(adj_w),
+            ctx.eps, stream=warp_stream(verts.device),
+        )  # fmt: skip
         return adj_v, adj_w, None, None
 
 
@@ -54,5 +65,7 @@ def part_centroids(verts: torch.Tensor, weights: torch.Tensor, n_verts: torch.Te
     B, N, _ = verts.shape
     w3 = weights_3d(_OP, weights, B, N)
     check_same({"verts": verts, "weights": w3}, _OP)
-    n = counts_or_full(n_verts, B, N, verts.device, f"{_OP}: n_verts")
+    n = counts_or_none(n_verts, B, N, verts.device, f"{_OP}: n_verts")
+    if not needs_grad(verts, w3):
+        return _forward(verts.contiguous(), w3, n, float(eps))[0]
     return _PartCentroids.apply(verts.contiguous(), w3, n, float(eps))

@@ -12,7 +12,8 @@ import torch
 from sfpt_kernels import procrustes as K
 
 from ..errors import InputError
-from ._bridge import check_same, counts_or_full, launch_scope, once_differentiable, to_warp
+from ._bridge import (check_same, counts_or_none, counts_view, needs_grad, once_differentiable, to_view,
+                      warp_stream)  # fmt: skip
 
 _OP = "weighted_procrustes"
 
@@ -35,25 +36,29 @@ _KINDS = {"rotations": "mat33", "svd_u": "mat33", "svd_v": "mat33", "weight_sums
 
 
 def _warp_state(t: dict[str, torch.Tensor | None], weights_used: torch.Tensor) -> K.ProcrustesState:
-    views = {name: None if v is None else to_warp(v, _KINDS.get(name, "vec3")) for name, v in t.items()}
-    return K.ProcrustesState(**views, weights_used=to_warp(weights_used))
+    views = {name: None if v is None else to_view(v, _KINDS.get(name, "vec3")) for name, v in t.items()}
+    return K.ProcrustesState(**views, weights_used=to_view(weights_used))
+
+
+def _forward(X, Y, weights3, n_verts, hard: bool, eps: float):
+    """The forward state (dict of tensors) and the weights used (one-hot if ``hard``): 2-3 launches."""
+    batch, _, _ = X.shape
+    state = _state_tensors(batch, weights3.shape[2], X)
+    stream = warp_stream(X.device)
+    if hard:
+        used = torch.empty_like(weights3)
+        K.launch_one_hot(to_view(weights3), to_view(used), stream=stream)
+    else:
+        used = weights3
+    K.launch_forward(to_view(X, "vec3"), to_view(Y, "vec3"), to_view(used), counts_view(n_verts, X.device),
+                     _warp_state(state, used), eps=eps, record_tape=False, stream=stream)  # fmt: skip
+    return state, used
 
 
 class _WeightedProcrustes(torch.autograd.Function):
     @staticmethod
     def forward(ctx, X, Y, weights3, n_verts, hard: bool, eps: float):
-        batch, _, _ = X.shape
-        n_parts = weights3.shape[2]
-        state = _state_tensors(batch, n_parts, X)
-        with launch_scope(X) as device:
-            wx, wy, wn = to_warp(X, "vec3"), to_warp(Y, "vec3"), to_warp(n_verts)
-            if hard:
-                used = torch.empty_like(weights3)
-                K.launch_one_hot(to_warp(weights3), to_warp(used), device=device)
-            else:
-                used = weights3
-            K.launch_forward(wx, wy, to_warp(used), wn, _warp_state(state, used), eps=eps, device=device,
-                             record_tape=False)  # fmt: skip
+        state, used = _forward(X, Y, weights3, n_verts, hard, eps)
         # the output "centres" goes through save_for_backward (no reference cycle via ctx)
         ctx.save_for_backward(X, Y, used, n_verts, state["centres"])
         ctx.state = {k: v for k, v in state.items() if k not in ("rotations", "translations", "centres")}
@@ -72,14 +77,17 @@ class _WeightedProcrustes(torch.autograd.Function):
         if need_xy or need_w:
             # the adjoint reads the intermediates only (rotations / translations are not needed)
             ws = _warp_state({"rotations": None, "translations": None, "centres": centres, **ctx.state}, used)
-            with launch_scope(X) as device:
-                K.launch_backward(
-                    to_warp(X, "vec3"), to_warp(Y, "vec3"), to_warp(n_verts), ws,
-                    to_warp(g_rot.contiguous(), "mat33"), to_warp(g_trans.contiguous(), "vec3"),
-                    to_warp(g_centres.contiguous(), "vec3"),
-                    to_warp(gx, "vec3") if need_xy else None, to_warp(gy, "vec3") if need_xy else None,
-                    to_warp(gw) if need_w else None, eps=ctx.eps, device=device,
-                )  # fmt: skip
+            bk = tuple(centres.shape[:2])
+            scratch = (to_view(torch.empty(*bk, 3, 3, device=X.device, dtype=X.dtype), "mat33"),
+                       to_view(torch.empty(*bk, 3, device=X.device, dtype=X.dtype), "vec3"),
+                       to_view(torch.empty(*bk, 3, device=X.device, dtype=X.dtype), "vec3"))  # fmt: skip
+            K.launch_backward(
+                to_view(X, "vec3"), to_view(Y, "vec3"), counts_view(n_verts, X.device), ws,
+                to_view(g_rot.contiguous(), "mat33"), to_view(g_trans.contiguous(), "vec3"),
+                to_view(g_centres.contiguous(), "vec3"),
+                to_view(gx, "vec3") if need_xy else None, to_view(gy, "vec3") if need_xy else None,
+                to_view(gw) if need_w else None, eps=ctx.eps, scratch=scratch, stream=warp_stream(X.device),
+            )  # fmt: skip
         return (
             gx if ctx.needs_input_grad[0] else None,
             gy if ctx.needs_input_grad[1] else None,
@@ -138,13 +146,16 @@ def weighted_procrustes(
     """
     batch, n, _ = _check_inputs(X, Y, weights)
     try:
-        counts = counts_or_full(n_verts, batch, n, X.device, "n_verts")
+        counts = counts_or_none(n_verts, batch, n, X.device, "n_verts")
     except ValueError as e:
         raise InputError(f"{_OP}: {e}") from None
     weights3 = weights if weights.dim() == 3 else weights.unsqueeze(0)
-    rotations, translations, centres = _WeightedProcrustes.apply(
-        X.contiguous(), Y.contiguous(), weights3.contiguous(), counts, bool(hard), float(eps)
-    )
+    args = (X.contiguous(), Y.contiguous(), weights3.contiguous(), counts, bool(hard), float(eps))
+    if needs_grad(*args[:3]):
+        rotations, translations, centres = _WeightedProcrustes.apply(*args)
+    else:
+        state, _ = _forward(*args)
+        rotations, translations, centres = state["rotations"], state["translations"], state["centres"]
     if return_centres:
         return rotations, translations, centres
     return rotations, translations

@@ -7,7 +7,8 @@ import torch
 from sfpt_kernels import skinning as K
 
 from ..reference.rotations import quat_to_matrix
-from ._bridge import check_same, counts_or_full, launch_scope, once_differentiable, to_warp
+from ._bridge import (check_same, counts_or_none, counts_view, needs_grad, once_differentiable, to_view,
+                      warp_stream)  # fmt: skip
 from ._checks import check_shape, weights_3d
 
 _OP = "lbs"
@@ -16,24 +17,34 @@ __all__ = ["lbs", "quat_to_matrix"]
 
 
 def _opt(t: torch.Tensor | None, kind: str):
-    return None if t is None else to_warp(t, kind)
+    return None if t is None else to_view(t, kind)
+
+
+def _rot_kind(rotations: torch.Tensor) -> str:
+    return "quat" if rotations.shape[-1] == 4 else "mat33"
+
+
+def _forward(rest, weights3, centres, rotations, translations, n_verts):
+    """Posed vertices and the per-part affine transforms (linear (B,K,3,3), offset (B,K,3)): 2 launches."""
+    B, K_ = centres.shape[:2]
+    like = {"device": rest.device, "dtype": rest.dtype}
+    linear = torch.empty(B, K_, 3, 3, **like)
+    offset = torch.empty(B, K_, 3, **like)
+    out = torch.empty_like(rest)
+    stream = warp_stream(rest.device)
+    wl, wo = to_view(linear, "mat33"), to_view(offset, "vec3")
+    K.part_affine(to_view(rotations, _rot_kind(rotations)), to_view(centres, "vec3"), to_view(translations, "vec3"),
+                  wl, wo, stream=stream)  # fmt: skip
+    K.blend(to_view(rest, "vec3"), to_view(weights3), wl, wo, counts_view(n_verts, rest.device),
+            to_view(out, "vec3"), stream=stream)  # fmt: skip
+    return out, linear, offset
 
 
 class _LBS(torch.autograd.Function):
     @staticmethod
     def forward(ctx, rest, weights3, centres, rotations, translations, n_verts):
-        B, K_ = centres.shape[:2]
-        rot_kind = "quat" if rotations.shape[-1] == 4 else "mat33"
-        linear = torch.empty(B, K_, 3, 3, device=rest.device, dtype=rest.dtype)
-        offset = torch.empty(B, K_, 3, device=rest.device, dtype=rest.dtype)
-        out = torch.empty_like(rest)
-        with launch_scope(rest):
-            K.part_affine(to_warp(rotations, rot_kind), to_warp(centres, "vec3"), to_warp(translations, "vec3"),
-                          to_warp(linear, "mat33"), to_warp(offset, "vec3"))  # fmt: skip
-            K.blend(to_warp(rest, "vec3"), to_warp(weights3), to_warp(linear, "mat33"), to_warp(offset, "vec3"),
-                    to_warp(n_verts), to_warp(out, "vec3"))  # fmt: skip
+        out, linear, offset = _forward(rest, weights3, centres, rotations, translations, n_verts)
         ctx.save_for_backward(rest, weights3, centres, rotations, n_verts, linear, offset)
-        ctx.rot_kind = rot_kind
         return out
 
     @staticmethod
@@ -41,21 +52,26 @@ class _LBS(torch.autograd.Function):
     def backward(ctx, grad_out):
         rest, weights3, centres, rotations, n_verts, linear, offset = ctx.saved_tensors
         need = ctx.needs_input_grad
+        rot_kind = _rot_kind(rotations)
 
         def zeros(i, t):
             return torch.zeros_like(t) if need[i] else None
 
         adj_rest, adj_w, adj_c = zeros(0, rest), zeros(1, weights3), zeros(2, centres)
         adj_r, adj_t = zeros(3, rotations), zeros(4, centres)  # translations have centres' shape
-        with launch_scope(rest):
-            K.lbs_backward(
-                to_warp(grad_out.contiguous(), "vec3"), to_warp(rest, "vec3"), to_warp(weights3),
-                to_warp(rotations, ctx.rot_kind), to_warp(centres, "vec3"), to_warp(linear, "mat33"),
-                to_warp(offset, "vec3"), to_warp(n_verts),
-                adj_rest=_opt(adj_rest, "vec3"), adj_weights=_opt(adj_w, "scalar"),
-                adj_rotations=_opt(adj_r, ctx.rot_kind), adj_centres=_opt(adj_c, "vec3"),
-                adj_translations=_opt(adj_t, "vec3"),
-            )  # fmt: skip
+        scratch = None
+        if adj_c is not None or adj_r is not None or adj_t is not None:
+            bck = (rest.shape[0], K.n_chunks(rest.shape[1]), weights3.shape[2])  # (B, chunks, K)
+            like = {"device": rest.device, "dtype": rest.dtype}
+            scratch = (to_view(torch.empty(*bck, 3, 3, **like), "mat33"), to_view(torch.empty(*bck, 3, **like), "vec3"))
+        K.lbs_backward(
+            to_view(grad_out.contiguous(), "vec3"), to_view(rest, "vec3"), to_view(weights3),
+            to_view(rotations, rot_kind), to_view(centres, "vec3"), to_view(linear, "mat33"),
+            to_view(offset, "vec3"), counts_view(n_verts, rest.device),
+            adj_rest=_opt(adj_rest, "vec3"), adj_weights=_opt(adj_w, "scalar"),
+            adj_rotations=_opt(adj_r, rot_kind), adj_centres=_opt(adj_c, "vec3"),
+            adj_translations=_opt(adj_t, "vec3"), scratch=scratch, stream=warp_stream(rest.device),
+        )  # fmt: skip
         return adj_rest, adj_w, adj_c, adj_r, adj_t, None
 
 
@@ -81,6 +97,8 @@ def lbs(rest: torch.Tensor, weights: torch.Tensor, centres: torch.Tensor, rotati
         check_shape(_OP, "rotations", rotations, (B, K_, 3, 3))
     check_same({"rest": rest, "weights": w3, "centres": centres, "rotations": rotations,
                 "translations": translations}, _OP)  # fmt: skip
-    n = counts_or_full(n_verts, B, N, rest.device, f"{_OP}: n_verts")
-    return _LBS.apply(rest.contiguous(), w3, centres.contiguous(), rotations.contiguous(),
-                      translations.contiguous(), n)  # fmt: skip
+    n = counts_or_none(n_verts, B, N, rest.device, f"{_OP}: n_verts")
+    args = (rest.contiguous(), w3, centres.contiguous(), rotations.contiguous(), translations.contiguous(), n)
+    if not needs_grad(*args[:5]):
+        return _forward(*args)[0]
+    return _LBS.apply(*args)
