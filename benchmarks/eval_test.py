@@ -13,8 +13,8 @@ settings as the test set), to tell under-training (train ~ test) from poor gener
 Writes into ``--out`` the harness report (results.md/json, PNGs) plus ``targets.md`` /
 ``targets.json`` (each project target: value, threshold, met / missed) and ``breakdown.md``
 (per body kind / clip source / character pair). The case pictures are copied to
-``<images>/results_<dataset>.png``. ``--time-data N`` also times the training data path
-(sampling + collation of N batches of the GPU config) on this machine.
+``<images>/results_<dataset>.png``. Also a self-transfer diagnostic (``diag-self-*``: targets
+onto themselves, see :func:`self_pairs`).
 """
 
 from __future__ import annotations
@@ -35,7 +35,6 @@ from sfpt_warp.evaluate.datasets import ANIMAL_TEST_GROUPS, HUMANOID_TEST_GROUPS
 from sfpt_warp.evaluate.network import SFPTMethod
 from sfpt_warp.evaluate.report import markdown_tables
 
-ROOT = Path(__file__).resolve().parents[1]
 BASELINES = ("rest", "nn_disp", "rotfield")
 HUMANOID_SETS = ("anny-test", "anny-test-stylized", "test-humanoids")
 
@@ -133,36 +132,17 @@ def breakdown(res, samples: dict[str, list], methods: list[str]) -> str:
     return "\n".join(lines)
 
 
-# --------------------------------------------------------------------------- training data timing
-def time_training_data(n_batches: int, config: Path, bank: str | None) -> dict:
-    """Seconds per training batch spent making data on this machine (sampling + collation).
+# --------------------------------------------------------------------------- self-transfer
+def self_pairs(samples: list, n: int) -> list:
+    """The targets of the first ``n`` cases transferred onto themselves (source = target, same
+    pose). Every correspondence baseline is exact here (nn_disp = 0); the network's error
+    measures how well it reads and re-poses *that kind of mesh*, without any shape transfer."""
+    from sfpt_warp.data.sample import PairSample
 
-    Uses the training config's sources on the train split, like ``sfpt_warp.train`` does (one
-    process, synchronous, before every step).
-    """
-    import torch
-
-    from sfpt_warp.batch import collate_pairs
-    from sfpt_warp.train import build_sources, sample_batch
-
-    cfg = json.loads(config.read_text())
-    if bank:
-        for spec in cfg["sources"].values():
-            spec.setdefault("bank", bank)
-    sources = build_sources(cfg["sources"], "train", cfg["seed"], torch.device("cpu"))
-    t_sample = t_collate = 0.0
-    sample_batch(sources, cfg["mix"], cfg["batch_size"], cfg["seed"], 0, 10**6)  # warm-up
-    for step in range(n_batches):
-        t0 = time.perf_counter()
-        samples = sample_batch(sources, cfg["mix"], cfg["batch_size"], cfg["seed"], 0, step)
-        t1 = time.perf_counter()
-        collate_pairs(samples, "cpu")
-        t2 = time.perf_counter()
-        t_sample += t1 - t0
-        t_collate += t2 - t1
-    per = (t_sample + t_collate) / n_batches
-    return {"batches": n_batches, "batch_size": cfg["batch_size"], "sample_s_per_batch": t_sample / n_batches,
-            "collate_s_per_batch": t_collate / n_batches, "data_samples_per_s": cfg["batch_size"] / per}
+    out = []
+    for s in samples[:n]:
+        out.append(PairSample(s.tgt, s.tgt_posed, s.tgt, s.tgt_posed, {**s.meta, "id": f"self:{s.meta['id']}"}))
+    return out
 
 
 # --------------------------------------------------------------------------- main
@@ -181,6 +161,10 @@ def build_datasets(a) -> dict[str, list]:
         sets["test-humanoids"] = character_pairs(HUMANOID_TEST_GROUPS, a.n_humanoid, a.shared_dir, a.seed)
     if a.n_animal:
         sets["test-animals"] = character_pairs(ANIMAL_TEST_GROUPS, a.n_animal, a.shared_dir, a.seed)
+    if a.n_self:
+        for d, name in (("anny-test", "diag-self-anny"), ("test-humanoids", "diag-self-humanoids")):
+            if d in sets:
+                sets[name] = self_pairs(sets[d], a.n_self)
     if a.n_diag:
         sets["diag-anny-val"] = anny_split_pairs(a.n_diag, "val", "ordinary", **common)
         sets["diag-anny-train"] = anny_split_pairs(a.n_diag, "train", "ordinary", **common)
@@ -218,9 +202,10 @@ def main(argv=None) -> int:
     p.add_argument("--n-humanoid", type=int, default=48)
     p.add_argument("--n-animal", type=int, default=48)
     p.add_argument("--n-diag", type=int, default=32, help="anny val and train cases each (0 = none)")
+    p.add_argument("--n-self", type=int, default=16,
+                   help="self-transfer cases of anny-test and test-humanoids targets each (0 = none)")
     p.add_argument("--batch-size", type=int, default=8)
     p.add_argument("--seed", type=int, default=0)
-    p.add_argument("--time-data", type=int, default=0, help="also time N training data batches")
     a = p.parse_args(argv)
     if a.shared_dir is None:
         p.error("no shared folder: pass --shared-dir or set SFPT_SHARED_DIR")
@@ -234,7 +219,8 @@ def main(argv=None) -> int:
     names = [m.name for m in methods]
     (out / "targets.json").write_text(json.dumps(targets, indent=1))
     (out / "targets.md").write_text(targets_markdown(targets))
-    (out / "breakdown.md").write_text(breakdown(res, sets, names))
+    # self-transfer cases keep their original case's meta: not broken down
+    (out / "breakdown.md").write_text(breakdown(res, {k: v for k, v in sets.items() if not k.startswith("diag-self")}, names))
     if a.images:
         for f in copy_images(out, Path(a.images), res.datasets):
             print("picture:", f)
@@ -242,10 +228,6 @@ def main(argv=None) -> int:
     print(targets_markdown(targets))
     secs = {s["dataset"]: s["seconds_mean"] for s in res.summary if s["method"] == "sfpt"}
     print("sfpt s/case:", {k: round(v, 3) for k, v in secs.items()})
-    if a.time_data:
-        t = time_training_data(a.time_data, ROOT / "configs" / "train_gpu.json", a.bank)
-        (out / "data_timing.json").write_text(json.dumps(t, indent=1))
-        print("training data path on this machine:", t)
     print(f"total {time.perf_counter() - t_start:.0f} s; report in {out}")
     return 0
 
