@@ -156,13 +156,20 @@ def test_input_kinds_agree(chars, tmp_path):
         pt.prepare(trimesh.Scene([trimesh.creation.box()]))
 
 
-def test_weights_loading(tmp_path, chars):
-    """from_pretrained: bundled weights missing -> clear error; a file (state_dict or a training
-    checkpoint with 'model.' keys) -> the same parameters; bad files -> InputError naming them."""
+def test_weights_loading(tmp_path, chars, monkeypatch):
+    """from_pretrained: the bundled weights load (when shipped), missing ones give a clear error;
+    a file (state_dict or a training checkpoint with 'model.' keys) -> the same parameters; bad
+    files -> InputError naming them."""
+    import sfpt_warp.transfer as tr
+
     model = seeded_model(3)
-    if not DEFAULT_WEIGHTS.is_file():
-        with pytest.raises(InputError, match="bundled weights .* missing.*--weights"):
-            PoseTransfer.from_pretrained()
+    if DEFAULT_WEIGHTS.is_file():
+        shipped = PoseTransfer.from_pretrained(device="cpu")
+        assert not shipped.model.training and shipped.model.num_parts == 40
+    monkeypatch.setattr(tr, "DEFAULT_WEIGHTS", tmp_path / "absent" / "sfpt_default.safetensors")
+    with pytest.raises(InputError, match="bundled weights .* missing.*--weights"):
+        PoseTransfer.from_pretrained()
+    monkeypatch.undo()
     path = save_weights(model, tmp_path / "w.safetensors")
     pt = PoseTransfer.from_pretrained(path, device="cpu")
     assert pt.device == torch.device("cpu") and not pt.model.training
