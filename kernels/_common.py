@@ -107,12 +107,15 @@ def _arg_type(value):
     return type(value)
 
 
-def _unwrap(value):
+def unwrap(value):
+    """What ``wp.launch`` takes for a launch argument: an :class:`ArrayView`'s descriptor, else the value."""
     return value.descriptor if isinstance(value, ArrayView) else value
 
 
-def launch(kernel, dim, inputs, outputs, device=None, stream=None, record_tape: bool = False) -> None:
-    """``wp.launch(kernel, ...)`` (not recorded on a tape unless ``record_tape``), on ``stream`` if given.
+def launch(kernel, dim, inputs, outputs, device=None, stream=None, record_tape: bool = False,
+           block_dim: int | None = None) -> None:  # fmt: skip
+    """``wp.launch(kernel, ...)`` (not recorded on a tape unless ``record_tape``), on ``stream`` if given;
+    ``wp.launch_tiled`` with thread blocks of ``block_dim`` when that is given.
 
     Arrays may be ``wp.array`` or :class:`ArrayView`. For a generic kernel the concrete overload
     matching the argument types is resolved once and cached: Warp otherwise re-infers it from
@@ -126,8 +129,12 @@ def launch(kernel, dim, inputs, outputs, device=None, stream=None, record_tape: 
             types = [_arg_type(a) for a in (*inputs, *outputs)]
             ovl = _OVERLOADS[key] = kernel.get_overload(types) or kernel.add_overload(types)
         kernel = ovl
-    wp.launch(kernel, dim=dim, inputs=[_unwrap(a) for a in inputs], outputs=[_unwrap(a) for a in outputs],
-              device=device, stream=stream, record_tape=record_tape)  # fmt: skip
+    kw = {"dim": dim, "inputs": [unwrap(a) for a in inputs], "outputs": [unwrap(a) for a in outputs],
+          "device": device, "stream": stream, "record_tape": record_tape}  # fmt: skip
+    if block_dim is None:
+        wp.launch(kernel, **kw)
+    else:
+        wp.launch_tiled(kernel, block_dim=block_dim, **kw)
 
 
 def empty_counts(device) -> wp.array:

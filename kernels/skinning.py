@@ -40,6 +40,7 @@ from .rotations import rotation_of, rotation_vjp
 wp.set_module_options({"enable_backward": False})
 
 CHUNK = 256  # vertices per partial sum in the backward reductions
+TILE = 64  # vertices per thread block of the tiled blend (CUDA forward)
 
 
 @wp.kernel
@@ -179,6 +180,63 @@ def affine_grad_finish_kernel(
         adj_rotations[b, k] = adj_rotations[b, k] + rotation_vjp(rotations[b, k], gl - wp.outer(go, c_k))
 
 
+def _make_blend_tiled_kernel(n_parts: int):
+    """Tiled blend for K = ``n_parts`` parts (a compile-time constant of the tile shape).
+
+    Thread block (b, t) of ``TILE`` threads: the block first copies the weight rows of its TILE
+    vertices, a contiguous (TILE, K) slab, into shared memory with one cooperative ``tile_load``
+    (consecutive threads read consecutive words: coalesced), then each thread blends one vertex
+    from shared memory exactly as :func:`blend_kernel` does. In :func:`blend_kernel` each thread
+    reads its own row of K weights, so a warp's load touches 32 rows K·4 bytes apart: 32
+    separate cache lines per instruction for 4 useful bytes each. Launch dim (B, ceil(N/TILE))
+    with block_dim = TILE (on CPU block_dim is 1 and the thread loops over the tile's rows).
+    """
+
+    @wp.kernel(enable_backward=False, module="unique")
+    def blend_tiled_kernel(
+        rest: wp.array2d(dtype=Any),
+        weights: wp.array3d(dtype=Any),
+        linear: wp.array2d(dtype=Any),
+        offset: wp.array2d(dtype=Any),
+        n_verts: wp.array(dtype=wp.int32),
+        out: wp.array2d(dtype=Any),
+    ):
+        b, t, lane = wp.tid()
+        wb = wp.min(b, weights.shape[0] - 1)
+        i0 = t * TILE
+        w = wp.tile_load(weights[wb], shape=(TILE, n_parts), offset=(i0, 0), storage="shared")
+        n_rows = rest.shape[1]
+        n = valid_count(n_verts, b, n_rows)
+        for r in range(lane, TILE, wp.block_dim()):
+            i = i0 + r
+            if i < n_rows:
+                if i >= n:
+                    out[b, i] = out.dtype()
+                else:
+                    m = linear.dtype()
+                    o = offset.dtype()
+                    for k in range(n_parts):
+                        wk = w[r, k]
+                        m += wk * linear[b, k]
+                        o += wk * offset[b, k]
+                    out[b, i] = m @ rest[b, i] + o
+
+    for s, v3, m33, _ in PRECISIONS:
+        v2, m2 = wp.array2d(dtype=v3), wp.array2d(dtype=m33)
+        wp.overload(blend_tiled_kernel, [v2, wp.array3d(dtype=s), m2, v2, wp.array(dtype=wp.int32), v2])
+    return blend_tiled_kernel
+
+
+_BLEND_TILED: dict = {}
+
+
+def blend_tiled_kernel(n_parts: int):
+    """The tiled blend kernel for K = ``n_parts`` (float32 and float64 overloads; built once, cached)."""
+    if n_parts not in _BLEND_TILED:
+        _BLEND_TILED[n_parts] = _make_blend_tiled_kernel(n_parts)
+    return _BLEND_TILED[n_parts]
+
+
 def _declare_overloads():
     for s, v3, m33, q in PRECISIONS:
         a1 = wp.array(dtype=wp.int32)
@@ -220,10 +278,23 @@ def part_affine(rotations: wp.array, centres: wp.array, translations: wp.array,
 
 
 def blend(rest: wp.array, weights: wp.array, linear: wp.array, offset: wp.array,
-          n_verts: wp.array, out: wp.array, stream=None) -> None:  # fmt: skip
-    """Blend and apply the part transforms: out (B,N) vec3 = (Σ_k w R_k) v̄ + Σ_k w o_k."""
+          n_verts: wp.array, out: wp.array, stream=None, tiled: bool | None = None) -> None:  # fmt: skip
+    """Blend and apply the part transforms: out (B,N) vec3 = (Σ_k w R_k) v̄ + Σ_k w o_k. 1 launch.
+
+    ``tiled``: use :func:`blend_tiled_kernel` (coalesced weight reads through shared memory);
+    default: on CUDA while a (TILE, K) weight tile fits in 48 KiB of shared memory (on CPU it
+    would only add a copy of the weights).
+    """
     B, N = rest.shape
-    launch(blend_kernel, (B, N), [rest, weights, linear, offset, n_verts], [out], rest.device, stream)
+    device = rest.device
+    if tiled is None:
+        itemsize = 8 if rest.dtype == wp.vec3d else 4
+        tiled = device.is_cuda and TILE * weights.shape[2] * itemsize <= 48 * 1024
+    if not tiled:
+        launch(blend_kernel, (B, N), [rest, weights, linear, offset, n_verts], [out], device, stream)
+        return
+    launch(blend_tiled_kernel(weights.shape[2]), (B, (N + TILE - 1) // TILE), [rest, weights, linear, offset, n_verts],
+           [out], device, stream, block_dim=TILE)  # fmt: skip
 
 
 def lbs_backward(

@@ -178,3 +178,28 @@ def test_bad_shapes_raise(device):
         ops.lbs(rest, w, c, r[..., :2], t)
     with pytest.raises(ValueError, match="dtype"):
         ops.lbs(rest, w.float(), c, r, t)
+
+
+@pytest.mark.parametrize("shared", [False, True])
+def test_tiled_blend_matches_reference(device, shared):
+    """The shared-memory tiled blend (the CUDA default) agrees with the reference, on CPU too,
+    over several tiles with a partial last tile and padded meshes."""
+    B, N, K = 3, 2 * ksk.TILE + 13, 7
+    rest, w, c, r, t = random_inputs(B=B, N=N, K=K, device=device, shared=shared)
+    n = torch.tensor([N, ksk.TILE - 5, 0], dtype=torch.int32, device=device)
+    from sfpt_warp.ops import _bridge as br
+
+    w3 = (w[None] if shared else w).contiguous()
+    linear = torch.empty(B, K, 3, 3, dtype=F64, device=device)
+    offset = torch.empty(B, K, 3, dtype=F64, device=device)
+    ksk.part_affine(br.to_warp(r, "mat33"), br.to_warp(c, "vec3"), br.to_warp(t, "vec3"),
+                    br.to_warp(linear, "mat33"), br.to_warp(offset, "vec3"))  # fmt: skip
+    outs = {}
+    for tiled in (False, True):
+        out = torch.full_like(rest, float("nan"))
+        ksk.blend(br.to_warp(rest, "vec3"), br.to_warp(w3), br.to_warp(linear, "mat33"), br.to_warp(offset, "vec3"),
+                  br.to_warp(n), br.to_warp(out, "vec3"), stream=br.warp_stream(rest.device), tiled=tiled)  # fmt: skip
+        outs[tiled] = out
+    want = reference.lbs(rest, w, c, r, t, n)
+    torch.testing.assert_close(outs[True], want, atol=1e-12, rtol=1e-12)
+    torch.testing.assert_close(outs[True], outs[False], atol=1e-13, rtol=1e-13)
