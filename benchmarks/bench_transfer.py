@@ -1,0 +1,72 @@
+"""Time one pose transfer onto a ~5k-vertex target, warm, with the stage breakdown.
+
+    python benchmarks/bench_transfer.py [--device cpu|cuda] [--reps 5] [--refine]
+
+The target is a bundled demo body subdivided once (4,904 vertices, 9,816 faces), so the network
+sees it decimated to <= 5,000 faces; the source is the bundled source body (1,229 vertices).
+First-use costs (Warp kernel compilation, model load) are reported separately. Prints a table.
+"""
+
+from __future__ import annotations
+
+import argparse
+import platform
+import statistics
+import time
+import warnings
+
+import numpy as np
+import torch
+import trimesh
+
+from sfpt_warp.demo import ASSETS_DIR
+from sfpt_warp.transfer import PoseTransfer
+
+
+def _sync(device: str) -> None:
+    if device.startswith("cuda"):
+        torch.cuda.synchronize()
+
+
+def main(argv=None) -> int:
+    ap = argparse.ArgumentParser(description=__doc__, formatter_class=argparse.RawDescriptionHelpFormatter)
+    ap.add_argument("--device", default="cuda" if torch.cuda.is_available() else "cpu")
+    ap.add_argument("--reps", type=int, default=5)
+    ap.add_argument("--refine", action="store_true")
+    a = ap.parse_args(argv)
+    warnings.filterwarnings("ignore", message=".*decimated to")  # expected: the target is above 5k faces
+    src_rest = trimesh.load(ASSETS_DIR / "source_rest.ply", process=False)
+    src_pose = trimesh.load(ASSETS_DIR / "source_arms_up.ply", process=False)
+    tgt = trimesh.load(ASSETS_DIR / "target_heavy.ply", process=False).subdivide()
+    t0 = time.perf_counter()
+    pt = PoseTransfer.from_pretrained(device=a.device)
+    t_load = time.perf_counter() - t0
+    t0 = time.perf_counter()
+    pt.transfer(src_rest, src_pose, tgt, refine=a.refine)
+    _sync(a.device)
+    t_first = time.perf_counter() - t0
+    # warm: the target's preparation (weld, decimate, closest-point map back) is part of a transfer
+    warm, stages = [], {"prepare target": [], "network + LBS + map back": []}
+    for _ in range(a.reps):
+        t0 = time.perf_counter()
+        pt.transfer(src_rest, src_pose, tgt, refine=a.refine)
+        _sync(a.device)
+        warm.append(time.perf_counter() - t0)
+        t1 = time.perf_counter()
+        pt.prepare(tgt)
+        stages["prepare target"].append(time.perf_counter() - t1)
+    med = statistics.median(warm)
+    stages["network + LBS + map back"] = [w - p for w, p in zip(warm, stages["prepare target"])]
+    dev = torch.cuda.get_device_name() if a.device.startswith("cuda") else f"{platform.machine()} CPU ({torch.get_num_threads()} threads)"
+    print(f"## One transfer, {len(tgt.vertices)}-vertex target, on {dev}{' with refinement' if a.refine else ''}\n")
+    print("| what | ms |\n|---|---:|")
+    print(f"| model load (first use) | {1e3 * t_load:.0f} |")
+    print(f"| first transfer (kernel load included) | {1e3 * t_first:.0f} |")
+    print(f"| **warm transfer, median of {a.reps}** | **{1e3 * med:.0f}** |")
+    for k, v in stages.items():
+        print(f"| ... of which {k} | {1e3 * statistics.median(v):.0f} |")
+    return 0
+
+
+if __name__ == "__main__":
+    raise SystemExit(main())
