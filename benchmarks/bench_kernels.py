@@ -4,8 +4,13 @@ Forward+backward of each op and of the fused step "centroids -> Procrustes -> LB
 K = 40, side by side in one run, medians of repeated timings. Prints tables and writes them to
 ``docs/benchmarks/kernels_<device>.md`` (collected into docs/benchmarks.md by hand).
 
-    python benchmarks/bench_kernels.py --device cpu            # this CPU: a reduced grid
-    python benchmarks/bench_kernels.py --device cuda           # the GPU: the full grid
+    python benchmarks/bench_kernels.py --device cpu            # this CPU: overhead, inference, a reduced grid
+    python benchmarks/bench_kernels.py --device cuda           # the GPU: the full grid + LBS bandwidth
+    python benchmarks/bench_kernels.py --overhead              # only per-call overhead (B=1, N=100, 200 calls)
+    python benchmarks/bench_kernels.py --inference             # only forward-only B=1 (dense and top-k LBS)
+
+On CPU torch gets 1 intra-op thread by default (``--torch-threads``), like Warp's CPU backend:
+with 2 threads on a loaded 2-core machine torch's parallel kernels stall (a 74 µs LBS took 15 ms).
 
 Rows that would not fit in memory or time are skipped and marked.
 """
@@ -13,6 +18,7 @@ Rows that would not fit in memory or time are skipped and marked.
 from __future__ import annotations
 
 import argparse
+import os
 import platform
 import statistics
 import sys
@@ -21,6 +27,7 @@ from pathlib import Path
 
 import numpy as np
 import torch
+import warp as wp
 
 from sfpt_warp import ops, reference
 
@@ -94,6 +101,97 @@ def op_fns(lib, X, Y, W, edges, R, t):
         "edge_loss": lambda: lib.edge_length_loss(Y, X, edges, reduction="sum"),
         "fused": lambda: fused_step(lib, X, Y, W, edges),
     }
+
+
+def affine_rows(rotations, centres, translations):
+    """Per-part affine transforms [R | C + t − R C] as rows of 12: (B, K, 12)."""
+    offset = centres + translations - (rotations @ centres[..., None]).squeeze(-1)
+    return torch.cat([rotations, offset[..., None]], -1).reshape(*centres.shape[:2], 12)
+
+
+def apply_blended(rest, M):
+    """v' = M[:, :3] v + M[:, 3] for per-vertex blended transforms M (B, N, 12)."""
+    M = M.view(*rest.shape[:2], 3, 4)
+    return (M[..., :3] * rest[:, :, None, :]).sum(-1) + M[..., 3]
+
+
+def torch_lbs_blend_first(rest, weights, centres, rotations, translations):
+    """Best dense torch LBS found: blend the transforms first, (N, K) @ (K, 12), then apply."""
+    return apply_blended(rest, torch.matmul(weights, affine_rows(rotations, centres, translations)))
+
+
+def torch_lbs_sparse_csr(rest, weights_csr, centres, rotations, translations):
+    """Best sparse torch LBS found (B = 1): CSR (N, K) top-k weights @ (K, 12), then apply."""
+    A = affine_rows(rotations, centres, translations)[0]
+    return apply_blended(rest, (weights_csr @ A)[None])
+
+
+def torch_lbs_sparse_bag(rest, idx, w, centres, rotations, translations):
+    """Sparse torch LBS with ``embedding_bag`` (weighted sum of k gathered transform rows)."""
+    B, N, k = idx.shape
+    A = affine_rows(rotations, centres, translations)
+    flat = (idx.long() + torch.arange(B, device=idx.device)[:, None, None] * A.shape[1]).reshape(-1, k)
+    M = torch.nn.functional.embedding_bag(flat, A.reshape(-1, 12), per_sample_weights=w.reshape(-1, k), mode="sum")
+    return apply_blended(rest, M.view(B, N, 12))
+
+
+def torch_centroids_matmul(verts, weights):
+    """Best dense torch centroids found (all rows valid): (K, N) @ (N, 3), regularised like the op."""
+    num = torch.matmul(weights.transpose(-1, -2), verts) + 1e-6 * verts.mean(1, keepdim=True)
+    return num / (weights.sum(-2) + 1e-6)[..., None]
+
+
+def inference_rows(device: str, reps: int, N: int = 5000, k: int = 8) -> list[str]:
+    """Forward only (no grad), B = 1: LBS and centroids + LBS, dense and top-k, Warp vs torch."""
+    X, _, W, _, ang = make_case(1, N, device)
+    R = rot_from_axis_angle(ang)
+    t = 0.01 * torch.ones(1, K, 3, device=device)
+    idx, wk = ops.topk_weights(W, k)
+    W_csr = torch.zeros_like(W[0]).scatter_(-1, idx[0].long(), wk[0]).to_sparse_csr()
+    C = ops.part_centroids(X, W)
+    cases = {
+        "lbs, dense": {
+            "warp": lambda: ops.lbs(X, W, C, R, t),
+            "torch reference (einsum)": lambda: reference.lbs(X, W, C, R, t),
+            "torch blend-first (matmul)": lambda: torch_lbs_blend_first(X, W, C, R, t),
+        },
+        f"lbs, top-{k}": {
+            "warp": lambda: ops.lbs_sparse(X, idx, wk, C, R, t),
+            "torch CSR matmul": lambda: torch_lbs_sparse_csr(X, W_csr, C, R, t),
+            "torch embedding_bag": lambda: torch_lbs_sparse_bag(X, idx, wk, C, R, t),
+        },
+        "centroids": {
+            "warp": lambda: ops.part_centroids(X, W),
+            "torch reference (einsum)": lambda: reference.part_centroids(X, W),
+            "torch matmul": lambda: torch_centroids_matmul(X, W),
+        },
+        "centroids + lbs, dense": {
+            "warp": lambda: ops.lbs(X, W, ops.part_centroids(X, W), R, t),
+            "torch best (matmul + blend-first)": lambda: torch_lbs_blend_first(X, W, torch_centroids_matmul(X, W), R, t),
+        },
+        f"centroids + lbs, top-{k}": {
+            "warp": lambda: ops.lbs_sparse(X, idx, wk, ops.part_centroids(X, W), R, t),
+            "torch best (matmul + CSR)": lambda: torch_lbs_sparse_csr(X, W_csr, torch_centroids_matmul(X, W), R, t),
+        },
+    }
+    with torch.no_grad():
+        err = (ops.lbs_sparse(X, idx, wk, C, R, t) - ops.lbs(X, W, C, R, t)).norm(dim=-1)
+        for fns in cases.values():  # every formulation computes the same thing
+            outs = [f() for f in fns.values()]
+            for o in outs[1:]:
+                torch.testing.assert_close(o, outs[0], atol=1e-4, rtol=1e-4)
+        rows = [f"B = 1, N = {N}, K = {K}, top-k k = {k} (renormalised), float32, no grad, median ms; "
+                f"ratio = best torch / Warp (> 1: Warp faster). Top-{k} vs dense LBS on these weights: "
+                f"max vertex error {err.max():.4f}, mean {err.mean():.4f} (unit-cube mesh).", "",
+                "| case | warp ms | torch variants (ms) | best torch / warp |", "|---|---:|---|---:|"]
+        for name, fns in cases.items():
+            times = {lname: timeit(f, device, reps, warmup=3) for lname, f in fns.items()}
+            w = times.pop("warp")
+            best = min(times.values())
+            variants = ", ".join(f"{n} {v:.3f}" for n, v in times.items())
+            rows.append(f"| {name} | {w:.3f} | {variants} | {best / w:.2f} |")
+            print(rows[-1], flush=True)
+    return rows
 
 
 class RefLib:
@@ -187,6 +285,16 @@ def overhead_rows(device: str, reps: int, B: int = 1, N: int = 100) -> list[str]
     return rows
 
 
+def _cpu_name() -> str:
+    try:
+        for line in Path("/proc/cpuinfo").read_text().splitlines():
+            if line.startswith("model name"):
+                return f"{line.split(':', 1)[1].strip()} x{os.cpu_count()}"
+    except OSError:
+        pass
+    return f"{platform.processor() or platform.machine()} CPU x{os.cpu_count()}"
+
+
 def main(argv=None) -> int:
     ap = argparse.ArgumentParser(description=__doc__, formatter_class=argparse.RawDescriptionHelpFormatter)
     ap.add_argument("--device", default="cuda" if torch.cuda.is_available() else "cpu")
@@ -194,6 +302,7 @@ def main(argv=None) -> int:
     ap.add_argument("--no-compile", action="store_true", help="skip the torch.compile column")
     ap.add_argument("--out", default=None, help="markdown output (default docs/benchmarks/kernels_<device>.md)")
     ap.add_argument("--overhead", action="store_true", help="only the per-call overhead table (B=1, N=100)")
+    ap.add_argument("--inference", action="store_true", help="only the forward-only B=1 table (dense and top-k)")
     ap.add_argument("--torch-threads", type=int, default=None,
                     help="torch intra-op threads (default on CPU: 1, like Warp's CPU backend)")
     ap.add_argument("--grid", default=None, help="B:N pairs, e.g. 1:2500,64:5000 (default depends on device)")
@@ -202,7 +311,7 @@ def main(argv=None) -> int:
     if args.torch_threads or dev == "cpu":
         torch.set_num_threads(args.torch_threads or 1)
     if dev == "cpu":
-        grid = [(1, 2500), (1, 5000), (16, 2500), (16, 5000), (1, 20000)]
+        grid = [(1, 2500), (1, 5000), (16, 5000)]
     else:
         grid = [(b, n) for b in (1, 16, 64, 256) for n in (2500, 5000, 20000)]
     if args.grid:
@@ -211,17 +320,27 @@ def main(argv=None) -> int:
         card = torch.cuda.get_device_name()
         torch.backends.cuda.matmul.allow_tf32 = False
     else:
-        card = f"{platform.processor() or platform.machine()} CPU, {torch.get_num_threads()} torch threads"
-    if args.overhead:
-        rows = overhead_rows(dev, reps=200)
-        print("\n".join(rows))
-        return 0
+        card = _cpu_name()
+    machine = "2-core shared CPU, noisy" if dev == "cpu" else card
+    head = [f"# Kernels on {card} ({dev}; {machine})", "",
+            f"torch {torch.__version__} ({torch.get_num_threads()} intra-op thread(s)), warp {wp.__version__}, K = {K}.", ""]
+    sections = []
+    if args.overhead or (dev == "cpu" and not args.inference):
+        print("## per-call overhead", flush=True)
+        sections += ["## Per-call overhead (B = 1, N = 100)", "",
+                     "Median µs of 200 calls; forward under no_grad, forward+backward w.r.t. every float input.", "",
+                     *overhead_rows(dev, reps=200), ""]
+    if args.inference or (dev == "cpu" and not args.overhead):
+        print("## inference", flush=True)
+        sections += ["## Inference: forward only, B = 1", "", *inference_rows(dev, max(args.reps, 30)), ""]
+    if args.overhead or args.inference:
+        return _write(args, dev, head + sections)
     libs = {"warp": ops, "torch": RefLib(False)}
     if not args.no_compile:
         libs["torch.compile"] = RefLib(True)
 
-    lines = [f"## Kernels on {card} ({dev})", "",
-             f"torch {torch.__version__}, K = {K}, float32, forward+backward (gradients w.r.t. every float input), "
+    lines = [f"## Forward + backward ({card}, {dev})", "",
+             f"K = {K}, float32, forward+backward (gradients w.r.t. every float input), "
              f"median ms; `x` columns = time / Warp time (> 1: Warp faster).", "",
              "| op | B | N | warp ms | torch ms | compile ms | torch/warp | compile/warp |",
              "|---|---:|---:|---:|---:|---:|---:|---:|"]
@@ -270,6 +389,10 @@ def main(argv=None) -> int:
                  f"**{gbs:.0f} GB/s = {100 * gbs / bw:.0f} % of copy bandwidth**."]
         lines += extra
         print("\n".join(extra))
+    return _write(args, dev, head + sections + lines)
+
+
+def _write(args, dev: str, lines: list[str]) -> int:
     out = Path(args.out or f"docs/benchmarks/kernels_{'cuda' if dev.startswith('cuda') else 'cpu'}.md")
     out.parent.mkdir(parents=True, exist_ok=True)
     out.write_text("\n".join(lines) + "\n")

@@ -12,6 +12,10 @@ PRECISIONS = (
 )
 
 
+# packed 3×4 affine transforms [R | o] (12 numbers, row-major), per float precision
+VEC12 = {wp.float32: wp.types.vector(length=12, dtype=wp.float32), wp.float64: wp.types.vector(length=12, dtype=wp.float64)}
+
+
 def overload_all(kernel, make_args) -> None:
     """Declare ``kernel``'s float32 and float64 overloads up front.
 

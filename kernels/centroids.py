@@ -52,16 +52,28 @@ def centroid_partials_kernel(
     swv = part_wv.dtype()
     sw = part_w.dtype(0.0)
     sv = part_v.dtype()
+    i_begin = c * chunk
     i_end = wp.min((c + 1) * chunk, valid_count(n_verts, b, verts.shape[1]))
-    for i in range(c * chunk, i_end):
+    # two independent accumulator sets (even / odd rows): the sums are latency-bound otherwise
+    swv1 = part_wv.dtype()
+    sw1 = part_w.dtype(0.0)
+    i_pairs = i_begin + ((wp.max(i_end - i_begin, 0) // 2) * 2)
+    for i in range(i_begin, i_pairs, 2):
+        w0 = weights[wb, i, k]
+        w1 = weights[wb, i + 1, k]
+        swv += w0 * verts[b, i]
+        swv1 += w1 * verts[b, i + 1]
+        sw += w0
+        sw1 += w1
+    for i in range(i_pairs, i_end):
         w = weights[wb, i, k]
-        v = verts[b, i]
-        swv += w * v
+        swv += w * verts[b, i]
         sw += w
-        sv += v
-    part_wv[b, c, k] = swv
-    part_w[b, c, k] = sw
-    if k == 0:
+    part_wv[b, c, k] = swv + swv1
+    part_w[b, c, k] = sw + sw1
+    if k == 0:  # the plain vertex sum once per chunk, not once per part
+        for i in range(c * chunk, i_end):
+            sv += verts[b, i]
         part_v[b, c] = sv
 
 

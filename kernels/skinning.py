@@ -34,7 +34,7 @@ from typing import Any
 
 import warp as wp
 
-from ._common import PRECISIONS, active_tape, grad_or_none, launch, or_empty, valid_count, with_grad
+from ._common import PRECISIONS, VEC12, active_tape, grad_or_none, launch, or_empty, scalar_of, valid_count, with_grad
 from .rotations import rotation_of, rotation_vjp
 
 wp.set_module_options({"enable_backward": False})
@@ -50,38 +50,54 @@ def part_affine_kernel(
     translations: wp.array2d(dtype=Any),
     linear: wp.array2d(dtype=Any),
     offset: wp.array2d(dtype=Any),
+    affine: wp.array2d(dtype=Any),
 ):
-    """Thread (b, k): linear = R, offset = C + t − R C."""
+    """Thread (b, k): linear = R, offset = o = C + t − R C, affine = [R | o] as 12 numbers, row-major."""
     b, k = wp.tid()
     r = rotation_of(rotations[b, k])
     c = centres[b, k]
+    o = c + translations[b, k] - r @ c
     linear[b, k] = r
-    offset[b, k] = c + translations[b, k] - r @ c
+    offset[b, k] = o
+    a = affine.dtype()
+    for row in range(3):
+        a[4 * row] = r[row, 0]
+        a[4 * row + 1] = r[row, 1]
+        a[4 * row + 2] = r[row, 2]
+        a[4 * row + 3] = o[row]
+    affine[b, k] = a
+
+
+@wp.func
+def apply_affine(a: Any, v: Any):
+    """[R | o] v = R v + o for a packed 3×4 affine ``a`` (12 numbers, row-major) and a vec3 ``v``."""
+    return type(v)(
+        a[0] * v[0] + a[1] * v[1] + a[2] * v[2] + a[3],
+        a[4] * v[0] + a[5] * v[1] + a[6] * v[2] + a[7],
+        a[8] * v[0] + a[9] * v[1] + a[10] * v[2] + a[11],
+    )
 
 
 @wp.kernel
 def blend_kernel(
     rest: wp.array2d(dtype=Any),
     weights: wp.array3d(dtype=Any),
-    linear: wp.array2d(dtype=Any),
-    offset: wp.array2d(dtype=Any),
+    affine: wp.array2d(dtype=Any),
     n_verts: wp.array(dtype=wp.int32),
     out: wp.array2d(dtype=Any),
 ):
-    """Thread (b, i): out = (Σ_k w_ik R_k) v̄_i + Σ_k w_ik o_k; zero for padded rows."""
+    """Thread (b, i): out = (Σ_k w_ik [R_k | o_k]) [v̄_i; 1]; zero for padded rows.
+
+    The blend is one 12-wide multiply-add per part on packed affines (vectorised on CPU)."""
     b, i = wp.tid()
-    v = rest[b, i]
     if i >= valid_count(n_verts, b, rest.shape[1]):
         out[b, i] = out.dtype()
         return
     wb = wp.min(b, weights.shape[0] - 1)
-    m = linear.dtype()
-    o = offset.dtype()
+    a = affine.dtype()
     for k in range(weights.shape[2]):
-        w = weights[wb, i, k]
-        m += w * linear[b, k]
-        o += w * offset[b, k]
-    out[b, i] = m @ v + o
+        a += weights[wb, i, k] * affine[b, k]
+    out[b, i] = apply_affine(a, rest[b, i])
 
 
 @wp.kernel
@@ -196,8 +212,7 @@ def _make_blend_tiled_kernel(n_parts: int):
     def blend_tiled_kernel(
         rest: wp.array2d(dtype=Any),
         weights: wp.array3d(dtype=Any),
-        linear: wp.array2d(dtype=Any),
-        offset: wp.array2d(dtype=Any),
+        affine: wp.array2d(dtype=Any),
         n_verts: wp.array(dtype=wp.int32),
         out: wp.array2d(dtype=Any),
     ):
@@ -213,17 +228,14 @@ def _make_blend_tiled_kernel(n_parts: int):
                 if i >= n:
                     out[b, i] = out.dtype()
                 else:
-                    m = linear.dtype()
-                    o = offset.dtype()
+                    a = affine.dtype()
                     for k in range(n_parts):
-                        wk = w[r, k]
-                        m += wk * linear[b, k]
-                        o += wk * offset[b, k]
-                    out[b, i] = m @ rest[b, i] + o
+                        a += w[r, k] * affine[b, k]
+                    out[b, i] = apply_affine(a, rest[b, i])
 
-    for s, v3, m33, _ in PRECISIONS:
-        v2, m2 = wp.array2d(dtype=v3), wp.array2d(dtype=m33)
-        wp.overload(blend_tiled_kernel, [v2, wp.array3d(dtype=s), m2, v2, wp.array(dtype=wp.int32), v2])
+    for s, v3, _, _ in PRECISIONS:
+        v2 = wp.array2d(dtype=v3)
+        wp.overload(blend_tiled_kernel, [v2, wp.array3d(dtype=s), wp.array2d(dtype=VEC12[s]), wp.array(dtype=wp.int32), v2])
     return blend_tiled_kernel
 
 
@@ -243,18 +255,151 @@ def _declare_overloads():
         for rot in (m33, q):
             r2 = wp.array2d(dtype=rot)
             wp.overload(part_affine_kernel, [r2, wp.array2d(dtype=v3), wp.array2d(dtype=v3),
-                                             wp.array2d(dtype=m33), wp.array2d(dtype=v3)])  # fmt: skip
+                                             wp.array2d(dtype=m33), wp.array2d(dtype=v3),
+                                             wp.array2d(dtype=VEC12[s])])  # fmt: skip
             wp.overload(affine_grad_finish_kernel, [wp.array3d(dtype=m33), wp.array3d(dtype=v3), r2,
                                                     wp.array2d(dtype=v3), wp.array2d(dtype=m33), r2,
                                                     wp.array2d(dtype=v3), wp.array2d(dtype=v3)])  # fmt: skip
         v2, m2, w3 = wp.array2d(dtype=v3), wp.array2d(dtype=m33), wp.array3d(dtype=s)
-        wp.overload(blend_kernel, [v2, w3, m2, v2, a1, v2])
+        wp.overload(blend_kernel, [v2, w3, wp.array2d(dtype=VEC12[s]), a1, v2])
         wp.overload(blend_grad_rest_kernel, [v2, w3, m2, a1, v2])
         wp.overload(blend_grad_weights_kernel, [v2, v2, m2, v2, a1, w3])
         wp.overload(affine_grad_partials_kernel, [v2, v2, w3, a1, int, wp.array3d(dtype=m33), wp.array3d(dtype=v3)])
 
 
 _declare_overloads()
+
+
+# --------------------------------------------------------------------------------------------
+# sparse (top-k) weights: per vertex k (part index, weight) pairs instead of K dense weights
+#
+#     part_idx  (Bw, N, k) int32   part of each influence (an index outside [0, K) is skipped)
+#     weights   (Bw, N, k) float   its weight
+#
+# v'_i = Σ_j w_ij (R_p (v̄_i − C_p) + C_p + t_p), p = part_idx[i, j]: the dense formula with the
+# other K − k weights taken as 0 (k = K with part_idx = 0..K−1 is exactly the dense LBS).
+
+
+@wp.func
+def _part_ok(p: int, n_parts: int):
+    return p >= 0 and p < n_parts
+
+
+@wp.kernel
+def blend_sparse_kernel(
+    rest: wp.array2d(dtype=Any),
+    part_idx: wp.array3d(dtype=wp.int32),
+    weights: wp.array3d(dtype=Any),
+    affine: wp.array2d(dtype=Any),
+    n_verts: wp.array(dtype=wp.int32),
+    out: wp.array2d(dtype=Any),
+):
+    """Thread (b, i): out = (Σ_j w_ij [R_p | o_p]) [v̄_i; 1]; zero for padded rows."""
+    b, i = wp.tid()
+    if i >= valid_count(n_verts, b, rest.shape[1]):
+        out[b, i] = out.dtype()
+        return
+    wb = wp.min(b, weights.shape[0] - 1)
+    n_parts = affine.shape[1]
+    a = affine.dtype()
+    for j in range(weights.shape[2]):
+        p = part_idx[wb, i, j]
+        if _part_ok(p, n_parts):  # an out-of-range part is skipped
+            a += weights[wb, i, j] * affine[b, p]
+    out[b, i] = apply_affine(a, rest[b, i])
+
+
+@wp.kernel
+def blend_sparse_grad_rest_kernel(
+    adj_out: wp.array2d(dtype=Any),
+    part_idx: wp.array3d(dtype=wp.int32),
+    weights: wp.array3d(dtype=Any),
+    linear: wp.array2d(dtype=Any),
+    n_verts: wp.array(dtype=wp.int32),
+    adj_rest: wp.array2d(dtype=Any),
+):
+    """Thread (b, i): adj_rest += (Σ_j w_ij R_p)ᵀ g_i."""
+    b, i = wp.tid()
+    if i >= valid_count(n_verts, b, adj_rest.shape[1]):
+        return
+    wb = wp.min(b, weights.shape[0] - 1)
+    m = linear.dtype()
+    for j in range(weights.shape[2]):
+        p = part_idx[wb, i, j]
+        if _part_ok(p, linear.shape[1]):
+            m += weights[wb, i, j] * linear[b, p]
+    adj_rest[b, i] = adj_rest[b, i] + wp.transpose(m) @ adj_out[b, i]
+
+
+@wp.kernel
+def blend_sparse_grad_weights_kernel(
+    adj_out: wp.array2d(dtype=Any),
+    rest: wp.array2d(dtype=Any),
+    part_idx: wp.array3d(dtype=wp.int32),
+    linear: wp.array2d(dtype=Any),
+    offset: wp.array2d(dtype=Any),
+    n_verts: wp.array(dtype=wp.int32),
+    adj_weights: wp.array3d(dtype=Any),
+):
+    """Thread (bw, i, j): adj_w[bw,i,j] += Σ_b g_bi · (R_bp v̄_bi + o_bp) over the batch members
+    using weight row bw (all of them when the weights are shared)."""
+    bw, i, j = wp.tid()
+    p = part_idx[bw, i, j]
+    if not _part_ok(p, linear.shape[1]):
+        return
+    b_begin = bw
+    b_end = bw + 1
+    if adj_weights.shape[0] == 1:
+        b_begin = 0
+        b_end = adj_out.shape[0]
+    acc = adj_weights[bw, i, j]
+    for b in range(b_begin, b_end):
+        if i < valid_count(n_verts, b, rest.shape[1]):
+            acc += wp.dot(adj_out[b, i], linear[b, p] @ rest[b, i] + offset[b, p])
+    adj_weights[bw, i, j] = acc
+
+
+@wp.kernel
+def affine_grad_sparse_partials_kernel(
+    adj_out: wp.array2d(dtype=Any),
+    rest: wp.array2d(dtype=Any),
+    part_idx: wp.array3d(dtype=wp.int32),
+    weights: wp.array3d(dtype=Any),
+    n_verts: wp.array(dtype=wp.int32),
+    chunk: int,
+    part_linear: wp.array3d(dtype=Any),
+    part_offset: wp.array3d(dtype=Any),
+):
+    """Thread (b, c): scatter the vertices of chunk c into their parts' partial sums of
+    Σ_i w_ip g_i v̄_iᵀ and Σ_i w_ip g_i (part_linear / part_offset (B, chunks, K), zeroed by the
+    caller). One thread owns a chunk's partials: no atomics, deterministic."""
+    b, c = wp.tid()
+    wb = wp.min(b, weights.shape[0] - 1)
+    n_parts = part_linear.shape[2]
+    i_end = wp.min((c + 1) * chunk, valid_count(n_verts, b, rest.shape[1]))
+    for i in range(c * chunk, i_end):
+        g = adj_out[b, i]
+        v = rest[b, i]
+        for j in range(weights.shape[2]):
+            p = part_idx[wb, i, j]
+            if _part_ok(p, n_parts):
+                wg = weights[wb, i, j] * g
+                part_linear[b, c, p] = part_linear[b, c, p] + wp.outer(wg, v)
+                part_offset[b, c, p] = part_offset[b, c, p] + wg
+
+
+def _declare_sparse_overloads():
+    a1, i3 = wp.array(dtype=wp.int32), wp.array3d(dtype=wp.int32)
+    for s, v3, m33, _ in PRECISIONS:
+        v2, m2, w3 = wp.array2d(dtype=v3), wp.array2d(dtype=m33), wp.array3d(dtype=s)
+        wp.overload(blend_sparse_kernel, [v2, i3, w3, wp.array2d(dtype=VEC12[s]), a1, v2])
+        wp.overload(blend_sparse_grad_rest_kernel, [v2, i3, w3, m2, a1, v2])
+        wp.overload(blend_sparse_grad_weights_kernel, [v2, v2, i3, m2, v2, a1, w3])
+        wp.overload(affine_grad_sparse_partials_kernel,
+                    [v2, v2, i3, w3, a1, int, wp.array3d(dtype=m33), wp.array3d(dtype=v3)])  # fmt: skip
+
+
+_declare_sparse_overloads()
 
 
 def _mat_type(array: wp.array):
@@ -268,18 +413,22 @@ def n_chunks(n_rows: int, chunk: int = CHUNK) -> int:
 
 
 def part_affine(rotations: wp.array, centres: wp.array, translations: wp.array,
-                linear: wp.array, offset: wp.array, stream=None) -> None:  # fmt: skip
-    """Per-part affine transforms: linear (B,K) mat33 = R, offset (B,K) vec3 = C + t − R C.
+                linear: wp.array, offset: wp.array, affine: wp.array, stream=None) -> None:  # fmt: skip
+    """Per-part affine transforms: linear (B,K) mat33 = R, offset (B,K) vec3 = o = C + t − R C, and
+    affine (B,K) vec12 = [R | o] row-major (what the blends read; ``VEC12[scalar]``).
 
     ``rotations`` (B,K) is mat33 or quat (xyzw). No tape recording (see :func:`lbs`).
     """
     B, K = centres.shape
-    launch(part_affine_kernel, (B, K), [rotations, centres, translations], [linear, offset], centres.device, stream)
+    launch(part_affine_kernel, (B, K), [rotations, centres, translations], [linear, offset, affine], centres.device,
+           stream)  # fmt: skip
 
 
-def blend(rest: wp.array, weights: wp.array, linear: wp.array, offset: wp.array,
-          n_verts: wp.array, out: wp.array, stream=None, tiled: bool | None = None) -> None:  # fmt: skip
-    """Blend and apply the part transforms: out (B,N) vec3 = (Σ_k w R_k) v̄ + Σ_k w o_k. 1 launch.
+def blend(rest: wp.array, weights: wp.array, affine: wp.array, n_verts: wp.array, out: wp.array,
+          stream=None, tiled: bool | None = None) -> None:  # fmt: skip
+    """Blend and apply the part transforms: out (B,N) vec3 = (Σ_k w_k [R_k | o_k]) [v̄; 1]. 1 launch.
+
+    ``affine`` (B,K) vec12 from :func:`part_affine`.
 
     ``tiled``: use :func:`blend_tiled_kernel` (coalesced weight reads through shared memory);
     default: on CUDA while a (TILE, K) weight tile fits in 48 KiB of shared memory (on CPU it
@@ -291,9 +440,9 @@ def blend(rest: wp.array, weights: wp.array, linear: wp.array, offset: wp.array,
         itemsize = 8 if rest.dtype == wp.vec3d else 4
         tiled = device.is_cuda and TILE * weights.shape[2] * itemsize <= 48 * 1024
     if not tiled:
-        launch(blend_kernel, (B, N), [rest, weights, linear, offset, n_verts], [out], device, stream)
+        launch(blend_kernel, (B, N), [rest, weights, affine, n_verts], [out], device, stream)
         return
-    launch(blend_tiled_kernel(weights.shape[2]), (B, (N + TILE - 1) // TILE), [rest, weights, linear, offset, n_verts],
+    launch(blend_tiled_kernel(weights.shape[2]), (B, (N + TILE - 1) // TILE), [rest, weights, affine, n_verts],
            [out], device, stream, block_dim=TILE)  # fmt: skip
 
 
@@ -344,6 +493,60 @@ def lbs_backward(
             or_empty(adj_translations, rest.dtype, 2, device)], device, stream)  # fmt: skip
 
 
+def blend_sparse(rest: wp.array, part_idx: wp.array, weights: wp.array, affine: wp.array,
+                 n_verts: wp.array, out: wp.array, stream=None) -> None:  # fmt: skip
+    """Sparse blend: out (B,N) vec3 = (Σ_j w_ij [R_p | o_p]) [v̄; 1], p = part_idx (Bw,N,k). 1 launch."""
+    B, N = rest.shape
+    launch(blend_sparse_kernel, (B, N), [rest, part_idx, weights, affine, n_verts], [out], rest.device, stream)
+
+
+def lbs_sparse_backward(
+    adj_out: wp.array,
+    rest: wp.array,
+    part_idx: wp.array,
+    weights: wp.array,
+    rotations: wp.array,
+    centres: wp.array,
+    linear: wp.array,
+    offset: wp.array,
+    n_verts: wp.array,
+    adj_rest: wp.array | None = None,
+    adj_weights: wp.array | None = None,
+    adj_rotations: wp.array | None = None,
+    adj_centres: wp.array | None = None,
+    adj_translations: wp.array | None = None,
+    scratch=None,
+    chunk: int = CHUNK,
+    stream=None,
+) -> None:
+    """Accumulate the sparse-LBS gradients into the non-None adjoints (weights: (Bw,N,k) like
+    ``weights``; the per-part adjoints (B,K) like the dense op's). ``scratch``: caller-owned
+    *zeroed* (part_linear (B,C,K) mat33, part_offset (B,C,K) vec3), C = :func:`n_chunks` (N,
+    chunk); allocated (zeroed) here when None. Up to 4 launches; no atomics.
+    """
+    B, N = rest.shape
+    K = centres.shape[1]
+    device = rest.device
+    if adj_rest is not None:
+        launch(blend_sparse_grad_rest_kernel, (B, N), [adj_out, part_idx, weights, linear, n_verts], [adj_rest],
+               device, stream)  # fmt: skip
+    if adj_weights is not None:
+        launch(blend_sparse_grad_weights_kernel, weights.shape, [adj_out, rest, part_idx, linear, offset, n_verts],
+               [adj_weights], device, stream)  # fmt: skip
+    if adj_rotations is None and adj_centres is None and adj_translations is None:
+        return
+    if scratch is None:
+        c = n_chunks(N, chunk)
+        scratch = (wp.zeros((B, c, K), dtype=_mat_type(rest), device=device),
+                   wp.zeros((B, c, K), dtype=rest.dtype, device=device))  # fmt: skip
+    part_linear, part_offset = scratch
+    launch(affine_grad_sparse_partials_kernel, (B, part_linear.shape[1]),
+           [adj_out, rest, part_idx, weights, n_verts, chunk], [part_linear, part_offset], device, stream)  # fmt: skip
+    launch(affine_grad_finish_kernel, (B, K), [part_linear, part_offset, rotations, centres, linear],
+           [or_empty(adj_rotations, rotations.dtype, 2, device), or_empty(adj_centres, rest.dtype, 2, device),
+            or_empty(adj_translations, rest.dtype, 2, device)], device, stream)  # fmt: skip
+
+
 def lbs(
     rest: wp.array,
     weights: wp.array,
@@ -363,8 +566,9 @@ def lbs(
     B, K = centres.shape
     linear = wp.empty((B, K), dtype=_mat_type(rest), device=rest.device)
     offset = wp.empty((B, K), dtype=rest.dtype, device=rest.device)
-    part_affine(rotations, centres, translations, linear, offset)
-    blend(rest, weights, linear, offset, n_verts, out)
+    affine = wp.empty((B, K), dtype=VEC12[scalar_of(rest)], device=rest.device)
+    part_affine(rotations, centres, translations, linear, offset, affine)
+    blend(rest, weights, affine, n_verts, out)
 
     tape = active_tape()
     inputs = with_grad(rest, weights, rotations, centres, translations)

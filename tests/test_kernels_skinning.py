@@ -192,14 +192,88 @@ def test_tiled_blend_matches_reference(device, shared):
     w3 = (w[None] if shared else w).contiguous()
     linear = torch.empty(B, K, 3, 3, dtype=F64, device=device)
     offset = torch.empty(B, K, 3, dtype=F64, device=device)
+    affine = torch.empty(B, K, 12, dtype=F64, device=device)
     ksk.part_affine(br.to_warp(r, "mat33"), br.to_warp(c, "vec3"), br.to_warp(t, "vec3"),
-                    br.to_warp(linear, "mat33"), br.to_warp(offset, "vec3"))  # fmt: skip
+                    br.to_warp(linear, "mat33"), br.to_warp(offset, "vec3"), br.to_warp(affine, "vec12"))  # fmt: skip
+    torch.testing.assert_close(affine.view(B, K, 3, 4), torch.cat([linear, offset[..., None]], -1))
     outs = {}
     for tiled in (False, True):
         out = torch.full_like(rest, float("nan"))
-        ksk.blend(br.to_warp(rest, "vec3"), br.to_warp(w3), br.to_warp(linear, "mat33"), br.to_warp(offset, "vec3"),
-                  br.to_warp(n), br.to_warp(out, "vec3"), stream=br.warp_stream(rest.device), tiled=tiled)  # fmt: skip
+        ksk.blend(br.to_warp(rest, "vec3"), br.to_warp(w3), br.to_warp(affine, "vec12"), br.to_warp(n),
+                  br.to_warp(out, "vec3"), stream=br.warp_stream(rest.device), tiled=tiled)  # fmt: skip
         outs[tiled] = out
     want = reference.lbs(rest, w, c, r, t, n)
     torch.testing.assert_close(outs[True], want, atol=1e-12, rtol=1e-12)
     torch.testing.assert_close(outs[True], outs[False], atol=1e-13, rtol=1e-13)
+
+
+# ---------------------------------------------------------------------------------------------
+# sparse (top-k) LBS
+
+
+def sparse_inputs(B=2, N=12, K=6, k=3, dtype=F64, device="cpu", shared=False, quat=False, seed=0):
+    rest, w, c, r, t = random_inputs(B=B, N=N, K=K, dtype=dtype, device=device, shared=shared, quat=quat, seed=seed)
+    idx, wk = ops.topk_weights(w, k)
+    return rest, idx, wk, c, r, t
+
+
+@pytest.mark.parametrize("dtype", [torch.float32, F64])
+@pytest.mark.parametrize("quat", [False, True])
+@pytest.mark.parametrize("shared", [False, True])
+def test_sparse_forward_matches_reference(device, dtype, quat, shared):
+    rest, idx, wk, c, r, t = sparse_inputs(dtype=dtype, device=device, shared=shared, quat=quat)
+    n = torch.tensor([12, 7], device=device)
+    out = ops.lbs_sparse(rest, idx, wk, c, r, t, n)
+    want = reference.lbs_sparse(*(a.double() if a.is_floating_point() else a for a in (rest, idx, wk, c, r, t)), n)
+    tol = 1e-5 if dtype == torch.float32 else 1e-12
+    torch.testing.assert_close(out.double(), want, atol=tol, rtol=tol)
+    assert torch.all(out[1, 7:] == 0)
+
+
+def test_sparse_with_all_parts_is_the_dense_lbs(device):
+    rest, w, c, r, t = random_inputs(B=2, N=9, K=5, device=device)
+    idx = torch.arange(5, dtype=torch.int32, device=device).expand(2, 9, 5)
+    torch.testing.assert_close(ops.lbs_sparse(rest, idx, w, c, r, t), ops.lbs(rest, w, c, r, t), atol=1e-13, rtol=0)
+
+
+def test_topk_weights_keep_the_largest_and_renormalise():
+    w = torch.tensor([[0.1, 0.5, 0.15, 0.25], [0.7, 0.1, 0.1, 0.1]], dtype=F64)
+    idx, wk = ops.topk_weights(w, 2)
+    assert idx.dtype == torch.int32 and idx[0].tolist() == [1, 3] and idx[1, 0] == 0 and idx[1, 1] in (1, 2, 3)
+    torch.testing.assert_close(wk.sum(-1), torch.ones(2, dtype=F64))
+    torch.testing.assert_close(wk[0], torch.tensor([0.5, 0.25], dtype=F64) / 0.75)
+
+
+@pytest.mark.parametrize("quat", [False, True])
+@pytest.mark.parametrize("shared", [False, True])
+def test_sparse_gradcheck_all_inputs(device, quat, shared):
+    rest, idx, wk, c, r, t = sparse_inputs(B=2, N=7, K=4, k=2, device=device, shared=shared, quat=quat, seed=3)
+    leaves = [a.clone().requires_grad_() for a in (rest, wk, c, r, t)]
+    n = torch.tensor([7, 5], device=device)
+
+    def f(rest_, w_, c_, r_, t_):
+        return ops.lbs_sparse(rest_, idx, w_, c_, r_, t_, n)
+
+    assert torch.autograd.gradcheck(f, leaves)
+
+
+def test_sparse_gradients_match_reference_over_several_chunks(device):
+    N = ksk.CHUNK * 2 + 11
+    rest, idx, wk, c, r, t = sparse_inputs(B=2, N=N, K=6, k=3, device=device, seed=5)
+    leaves = [a.clone().requires_grad_() for a in (rest, wk, c, r, t)]
+    n = torch.tensor([N, ksk.CHUNK + 3], device=device)
+    g = torch.randn(2, N, 3, dtype=F64, device=device)
+    got = torch.autograd.grad((ops.lbs_sparse(leaves[0], idx, *leaves[1:], n) * g).sum(), leaves)
+    want = torch.autograd.grad((reference.lbs_sparse(leaves[0], idx, *leaves[1:], n) * g).sum(), leaves)
+    for a, b in zip(got, want):
+        torch.testing.assert_close(a, b, atol=1e-10, rtol=1e-10)
+
+
+def test_sparse_bad_inputs_raise(device):
+    rest, idx, wk, c, r, t = sparse_inputs(device=device)
+    with pytest.raises(ValueError, match="part_idx must lie in"):
+        ops.lbs_sparse(rest, torch.full_like(idx, 6).cpu(), wk, c, r, t)
+    with pytest.raises(ValueError, match="part_idx must have"):
+        ops.lbs_sparse(rest, idx[..., :2], wk, c, r, t)
+    with pytest.raises(ValueError, match="int32 or int64"):
+        ops.lbs_sparse(rest, idx.float(), wk, c, r, t)

@@ -32,7 +32,7 @@ from collections.abc import Iterator
 import torch
 import warp as wp
 
-from sfpt_kernels._common import ArrayView, empty_counts
+from sfpt_kernels._common import VEC12, ArrayView, empty_counts
 
 wp.init()  # idempotent; wp.from_torch needs the runtime
 
@@ -47,10 +47,12 @@ _WARP_DTYPES = {
     (torch.float64, "mat33"): wp.mat33d,
     (torch.float32, "quat"): wp.quatf,
     (torch.float64, "quat"): wp.quatd,
+    (torch.float32, "vec12"): VEC12[wp.float32],
+    (torch.float64, "vec12"): VEC12[wp.float64],
     (torch.int32, "scalar"): wp.int32,
     (torch.int64, "scalar"): wp.int64,
 }
-_TRAILING = {"scalar": (), "vec3": (3,), "mat33": (3, 3), "quat": (4,)}
+_TRAILING = {"scalar": (), "vec3": (3,), "mat33": (3, 3), "quat": (4,), "vec12": (12,)}
 
 FLOAT_DTYPES = (torch.float32, torch.float64)
 

@@ -4,6 +4,6 @@ from .centroids import part_centroids
 from .edges import edge_length_loss
 from .procrustes import weighted_procrustes
 from .rotations import quat_to_matrix
-from .skinning import lbs
+from .skinning import lbs, lbs_sparse, topk_weights
 
-__all__ = ["edge_length_loss", "lbs", "part_centroids", "quat_to_matrix", "weighted_procrustes"]
+__all__ = ["edge_length_loss", "lbs", "lbs_sparse", "part_centroids", "quat_to_matrix", "topk_weights", "weighted_procrustes"]
