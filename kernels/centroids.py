@@ -28,7 +28,7 @@ from typing import Any
 
 import warp as wp
 
-from ._common import active_tape, grad_or_none, launch, overload_all, scalar_of, valid_count, with_grad
+from ._common import PRECISIONS, active_tape, grad_or_none, launch, overload_all, scalar_of, valid_count, with_grad
 
 wp.set_module_options({"enable_backward": False})
 
@@ -150,6 +150,72 @@ def centroid_grad_weights_kernel(
     adj_weights[bw, i, k] = acc
 
 
+ROWS_MAX_PARTS = 64  # the CPU rows kernel keeps 4·K running sums in registers: only for K up to this
+
+_ROW_TYPES: dict = {}
+_ROWS_KERNELS: dict = {}
+
+
+def row_type(n_parts: int, scalar):
+    """Warp vector type of one weight row (K = ``n_parts`` numbers of ``scalar``), for row views."""
+    key = (n_parts, scalar)
+    if key not in _ROW_TYPES:
+        _ROW_TYPES[key] = wp.types.vector(length=n_parts, dtype=scalar)
+    return _ROW_TYPES[key]
+
+
+def _make_rows_kernel(n_parts: int):
+    """CPU partial sums for K = ``n_parts``: thread (b, c) walks chunk c's rows in memory order,
+    each weight row loaded as one K-vector, the running sums Σ w v_x, Σ w v_y, Σ w v_z, Σ w kept
+    as K-vectors in registers (vectorised multiply-adds). Same outputs as
+    :func:`centroid_partials_kernel`, whose (b, c, k) layout suits the GPU but on a sequential
+    CPU thread reads the weights with a stride of K and waits on one running sum (~8x slower)."""
+
+    @wp.kernel(enable_backward=False, module="unique")
+    def centroid_partials_rows_kernel(
+        verts: wp.array2d(dtype=Any),
+        weight_rows: wp.array2d(dtype=Any),
+        n_verts: wp.array(dtype=wp.int32),
+        chunk: int,
+        part_wv: wp.array3d(dtype=Any),
+        part_w: wp.array3d(dtype=Any),
+        part_v: wp.array2d(dtype=Any),
+    ):
+        b, c = wp.tid()
+        wb = wp.min(b, weight_rows.shape[0] - 1)
+        sx = weight_rows.dtype()
+        sy = weight_rows.dtype()
+        sz = weight_rows.dtype()
+        sw = weight_rows.dtype()
+        sv = part_v.dtype()
+        i_end = wp.min((c + 1) * chunk, valid_count(n_verts, b, verts.shape[1]))
+        for i in range(c * chunk, i_end):
+            v = verts[b, i]
+            w = weight_rows[wb, i]
+            sx += v[0] * w
+            sy += v[1] * w
+            sz += v[2] * w
+            sw += w
+            sv += v
+        for k in range(n_parts):
+            part_wv[b, c, k] = part_wv.dtype(sx[k], sy[k], sz[k])
+            part_w[b, c, k] = sw[k]
+        part_v[b, c] = sv
+
+    for s, v3, _, _ in PRECISIONS:
+        wp.overload(centroid_partials_rows_kernel, [wp.array2d(dtype=v3), wp.array2d(dtype=row_type(n_parts, s)),
+                                                    wp.array(dtype=wp.int32), int, wp.array3d(dtype=v3),
+                                                    wp.array3d(dtype=s), wp.array2d(dtype=v3)])  # fmt: skip
+    return centroid_partials_rows_kernel
+
+
+def rows_kernel(n_parts: int):
+    """The CPU rows kernel for K = ``n_parts`` (float32/float64 overloads; built once, cached)."""
+    if n_parts not in _ROWS_KERNELS:
+        _ROWS_KERNELS[n_parts] = _make_rows_kernel(n_parts)
+    return _ROWS_KERNELS[n_parts]
+
+
 def _args_partials(s, v3, m33, q):
     return [wp.array2d(dtype=v3), wp.array3d(dtype=s), wp.array(dtype=wp.int32), int,
             wp.array3d(dtype=v3), wp.array3d(dtype=s), wp.array2d(dtype=v3)]  # fmt: skip
@@ -183,13 +249,16 @@ def n_chunks(n_rows: int, chunk: int = CHUNK) -> int:
 
 def centroids_forward(verts: wp.array, weights: wp.array, n_verts: wp.array, centres: wp.array,
                       denom: wp.array, eps: float = EPS, chunk: int = CHUNK, scratch=None,
-                      stream=None) -> None:  # fmt: skip
+                      stream=None, weight_rows=None) -> None:  # fmt: skip
     """Write centres (B,K) vec3 and denom (B,K) float = Σ_i w_ik + ε. No tape recording.
 
     ``n_verts`` may be empty (size 0: all N valid); counts are clamped to [0, N].
     ``scratch``: optional caller-owned (part_wv (B,C,K) vec3, part_w (B,C,K) float,
     part_v (B,C) vec3) with C = :func:`n_chunks` (N, chunk); allocated here when None.
-    ``stream``: CUDA stream to launch on (None: the device's current stream). 2 launches.
+    ``stream``: CUDA stream to launch on (None: the device's current stream).
+    ``weight_rows``: optional (Bw, N) array of :func:`row_type` (K, scalar) vectors viewing the
+    same (row-contiguous) weights; on CPU, with K <= ROWS_MAX_PARTS, the partial sums then use
+    the rows kernel (made here from a contiguous ``wp.array`` when not given). 2 launches.
     """
     B, N = verts.shape
     K = weights.shape[2]
@@ -200,10 +269,25 @@ def centroids_forward(verts: wp.array, weights: wp.array, n_verts: wp.array, cen
         scratch = (wp.empty((B, c, K), dtype=verts.dtype, device=device), wp.empty((B, c, K), dtype=s, device=device),
                    wp.empty((B, c), dtype=verts.dtype, device=device))  # fmt: skip
     part_wv, part_w, part_v = scratch
-    launch(centroid_partials_kernel, (B, part_w.shape[1], K), [verts, weights, n_verts, chunk],
-           [part_wv, part_w, part_v], device, stream)  # fmt: skip
+    if device.is_cpu and K <= ROWS_MAX_PARTS and weight_rows is None:
+        weight_rows = _rows_of(weights, s)
+    if device.is_cpu and K <= ROWS_MAX_PARTS and weight_rows is not None:
+        launch(rows_kernel(K), (B, part_w.shape[1]), [verts, weight_rows, n_verts, chunk], [part_wv, part_w, part_v],
+               device, stream)  # fmt: skip
+    else:
+        launch(centroid_partials_kernel, (B, part_w.shape[1], K), [verts, weights, n_verts, chunk],
+               [part_wv, part_w, part_v], device, stream)  # fmt: skip
     launch(centroid_finish_kernel, (B, K), [part_wv, part_w, part_v, n_verts, N, s(eps)], [centres, denom],
            device, stream)  # fmt: skip
+
+
+def _rows_of(weights, scalar) -> wp.array | None:
+    """A (Bw, N) row-vector view of a ``wp.array`` of weights with contiguous rows, else None."""
+    if not isinstance(weights, wp.array) or weights.strides[2] != wp.types.type_size_in_bytes(weights.dtype):
+        return None
+    Bw, N, K = weights.shape
+    return wp.array(ptr=weights.ptr, dtype=row_type(K, scalar), shape=(Bw, N), strides=weights.strides[:2],
+                    device=weights.device, copy=False)  # fmt: skip
 
 
 def centroids_backward(adj_centres: wp.array, verts: wp.array, weights: wp.array, n_verts: wp.array,

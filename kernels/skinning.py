@@ -88,16 +88,25 @@ def blend_kernel(
 ):
     """Thread (b, i): out = (Σ_k w_ik [R_k | o_k]) [v̄_i; 1]; zero for padded rows.
 
-    The blend is one 12-wide multiply-add per part on packed affines (vectorised on CPU)."""
+    The blend is one 12-wide multiply-add per part on packed affines (vectorised on CPU); padded
+    rows are computed too and zeroed at the end (on CPU an early return costs ~30 %)."""
     b, i = wp.tid()
-    if i >= valid_count(n_verts, b, rest.shape[1]):
-        out[b, i] = out.dtype()
-        return
     wb = wp.min(b, weights.shape[0] - 1)
+    n_parts = weights.shape[2]
+    # two accumulators (even / odd parts): one chain of dependent multiply-adds is latency-bound
     a = affine.dtype()
-    for k in range(weights.shape[2]):
+    a1 = affine.dtype()
+    for k in range(0, n_parts - 1, 2):
         a += weights[wb, i, k] * affine[b, k]
-    out[b, i] = apply_affine(a, rest[b, i])
+        a1 += weights[wb, i, k + 1] * affine[b, k + 1]
+    if n_parts % 2 == 1:
+        a += weights[wb, i, n_parts - 1] * affine[b, n_parts - 1]
+    a = a + a1
+    v = rest[b, i]
+    if i >= valid_count(n_verts, b, rest.shape[1]):  # a select: garbage in padded rows never leaks
+        a = affine.dtype()
+        v = type(v)()
+    out[b, i] = apply_affine(a, v)
 
 
 @wp.kernel
@@ -273,16 +282,12 @@ _declare_overloads()
 # --------------------------------------------------------------------------------------------
 # sparse (top-k) weights: per vertex k (part index, weight) pairs instead of K dense weights
 #
-#     part_idx  (Bw, N, k) int32   part of each influence (an index outside [0, K) is skipped)
+#     part_idx  (Bw, N, k) int32   part of each influence (clamped to [0, K): the torch op rejects
+#                                  out-of-range indices where that check is free of a device sync)
 #     weights   (Bw, N, k) float   its weight
 #
 # v'_i = Σ_j w_ij (R_p (v̄_i − C_p) + C_p + t_p), p = part_idx[i, j]: the dense formula with the
 # other K − k weights taken as 0 (k = K with part_idx = 0..K−1 is exactly the dense LBS).
-
-
-@wp.func
-def _part_ok(p: int, n_parts: int):
-    return p >= 0 and p < n_parts
 
 
 @wp.kernel
@@ -296,17 +301,16 @@ def blend_sparse_kernel(
 ):
     """Thread (b, i): out = (Σ_j w_ij [R_p | o_p]) [v̄_i; 1]; zero for padded rows."""
     b, i = wp.tid()
-    if i >= valid_count(n_verts, b, rest.shape[1]):
-        out[b, i] = out.dtype()
-        return
     wb = wp.min(b, weights.shape[0] - 1)
-    n_parts = affine.shape[1]
+    last = affine.shape[1] - 1
     a = affine.dtype()
     for j in range(weights.shape[2]):
-        p = part_idx[wb, i, j]
-        if _part_ok(p, n_parts):  # an out-of-range part is skipped
-            a += weights[wb, i, j] * affine[b, p]
-    out[b, i] = apply_affine(a, rest[b, i])
+        a += weights[wb, i, j] * affine[b, wp.clamp(part_idx[wb, i, j], 0, last)]
+    v = rest[b, i]
+    if i >= valid_count(n_verts, b, rest.shape[1]):
+        a = affine.dtype()
+        v = type(v)()
+    out[b, i] = apply_affine(a, v)
 
 
 @wp.kernel
@@ -324,10 +328,9 @@ def blend_sparse_grad_rest_kernel(
         return
     wb = wp.min(b, weights.shape[0] - 1)
     m = linear.dtype()
+    last = linear.shape[1] - 1
     for j in range(weights.shape[2]):
-        p = part_idx[wb, i, j]
-        if _part_ok(p, linear.shape[1]):
-            m += weights[wb, i, j] * linear[b, p]
+        m += weights[wb, i, j] * linear[b, wp.clamp(part_idx[wb, i, j], 0, last)]
     adj_rest[b, i] = adj_rest[b, i] + wp.transpose(m) @ adj_out[b, i]
 
 
@@ -344,9 +347,7 @@ def blend_sparse_grad_weights_kernel(
     """Thread (bw, i, j): adj_w[bw,i,j] += Σ_b g_bi · (R_bp v̄_bi + o_bp) over the batch members
     using weight row bw (all of them when the weights are shared)."""
     bw, i, j = wp.tid()
-    p = part_idx[bw, i, j]
-    if not _part_ok(p, linear.shape[1]):
-        return
+    p = wp.clamp(part_idx[bw, i, j], 0, linear.shape[1] - 1)
     b_begin = bw
     b_end = bw + 1
     if adj_weights.shape[0] == 1:
@@ -381,11 +382,10 @@ def affine_grad_sparse_partials_kernel(
         g = adj_out[b, i]
         v = rest[b, i]
         for j in range(weights.shape[2]):
-            p = part_idx[wb, i, j]
-            if _part_ok(p, n_parts):
-                wg = weights[wb, i, j] * g
-                part_linear[b, c, p] = part_linear[b, c, p] + wp.outer(wg, v)
-                part_offset[b, c, p] = part_offset[b, c, p] + wg
+            p = wp.clamp(part_idx[wb, i, j], 0, n_parts - 1)
+            wg = weights[wb, i, j] * g
+            part_linear[b, c, p] = part_linear[b, c, p] + wp.outer(wg, v)
+            part_offset[b, c, p] = part_offset[b, c, p] + wg
 
 
 def _declare_sparse_overloads():

@@ -112,11 +112,28 @@ def to_view(t: torch.Tensor, kind: str = "scalar") -> ArrayView:
     if not t.is_contiguous():
         t = t.contiguous()
     dtype = warp_dtype(t.dtype, kind)
-    device = _VIEW_DEVICES.get(t.device)
-    if device is None:
-        device = _VIEW_DEVICES[t.device] = warp_device(t.device)
     shape = tuple(t.shape[: t.dim() - len(trailing)]) or (1,)
-    return ArrayView(wp.from_torch(t, dtype=dtype, requires_grad=False, return_ctype=True), dtype, shape, device)
+    desc = wp.from_torch(t, dtype=dtype, requires_grad=False, return_ctype=True)
+    return ArrayView(desc, dtype, shape, _view_device(t.device))
+
+
+def _view_device(device: torch.device) -> wp.Device:
+    """Warp device of a tensor's torch device (cached)."""
+    wd = _VIEW_DEVICES.get(device)
+    if wd is None:
+        wd = _VIEW_DEVICES[device] = warp_device(device)
+    return wd
+
+
+def rows_view(t: torch.Tensor) -> ArrayView:
+    """(B, N) view of a contiguous (B, N, K) float tensor as K-vectors (one per row), see
+    ``sfpt_kernels.centroids.row_type``."""
+    from sfpt_kernels.centroids import row_type
+
+    t = t.detach().contiguous()
+    dtype = row_type(t.shape[-1], warp_dtype(t.dtype))
+    desc = wp.from_torch(t, dtype=dtype, requires_grad=False, return_ctype=True)
+    return ArrayView(desc, dtype, tuple(t.shape[:-1]), _view_device(t.device))
 
 
 _DEBUG_CHECKS = os.environ.get("SFPT_DEBUG_CHECKS", "").strip() not in ("", "0")

@@ -6,8 +6,8 @@ import torch
 
 from sfpt_kernels import centroids as K
 
-from ._bridge import (check_same, counts_or_none, counts_view, needs_grad, once_differentiable, to_view,
-                      warp_stream)  # fmt: skip
+from ._bridge import (check_same, counts_or_none, counts_view, needs_grad, once_differentiable, rows_view,
+                      to_view, warp_stream)  # fmt: skip
 from ._checks import check_shape, weights_3d
 
 _OP = "part_centroids"
@@ -23,9 +23,10 @@ def _forward(verts, weights3, n_verts, eps: float):
     c = K.n_chunks(N)
     scratch = (to_view(torch.empty(B, c, n_parts, 3, **like), "vec3"), to_view(torch.empty(B, c, n_parts, **like)),
                to_view(torch.empty(B, c, 3, **like), "vec3"))  # fmt: skip
+    rows = rows_view(weights3) if verts.device.type == "cpu" and n_parts <= K.ROWS_MAX_PARTS else None
     K.centroids_forward(to_view(verts, "vec3"), to_view(weights3), counts_view(n_verts, verts.device),
                         to_view(centres, "vec3"), to_view(denom), eps, scratch=scratch,
-                        stream=warp_stream(verts.device))  # fmt: skip
+                        stream=warp_stream(verts.device), weight_rows=rows)  # fmt: skip
     return centres, denom
 
 

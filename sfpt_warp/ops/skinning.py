@@ -172,7 +172,7 @@ def lbs_sparse(rest: torch.Tensor, part_idx: torch.Tensor, weights: torch.Tensor
     with K parts). Equals :func:`lbs` with the dense weights that are w_ij at (i, p) and 0
     elsewhere; costs O(N·k) instead of O(N·K). Differentiable (first order) w.r.t. rest, weights,
     centres, rotations, translations (not the indices). An index outside [0, K) raises where the
-    check is free of a device sync (CPU indices, or debug checks); elsewhere it is skipped.
+    check is free of a device sync (CPU indices, or debug checks); elsewhere the kernels clamp it.
     """
     check_shape(_OP, "rest", rest, (None, None, 3))
     B, N, _ = rest.shape
