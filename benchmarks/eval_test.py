@@ -13,8 +13,9 @@ settings as the test set), to tell under-training (train ~ test) from poor gener
 Writes into ``--out`` the harness report (results.md/json, PNGs) plus ``targets.md`` /
 ``targets.json`` (each project target: value, threshold, met / missed) and ``breakdown.md``
 (per body kind / clip source / character pair). The case pictures are copied to
-``<images>/results_<dataset>.png``. Also a self-transfer diagnostic (``diag-self-*``: targets
-onto themselves, see :func:`self_pairs`).
+``<images>/results_<dataset>.png``. Also self-transfer diagnostics: ``diag-self-*`` (targets
+posed onto themselves, :func:`self_pairs`) and ``diag-rest-self-*`` (targets at rest onto
+themselves, :func:`rest_self_pairs`).
 """
 
 from __future__ import annotations
@@ -22,7 +23,6 @@ from __future__ import annotations
 import argparse
 import json
 import os
-import shutil
 import sys
 import time
 from collections import defaultdict
@@ -108,6 +108,13 @@ def _groups_character(s) -> dict[str, str]:
     return {"group": s.meta["group"], "directed pair": f"{a} → {b}", "match": s.meta["match"]}
 
 
+def _motion_bin(rest_pmd: float) -> str:
+    for hi, label in ((10, "a: < 10"), (20, "b: 10–20"), (40, "c: 20–40")):
+        if rest_pmd < hi:
+            return label
+    return "d: >= 40"
+
+
 def breakdown(res, samples: dict[str, list], methods: list[str]) -> str:
     """Mean PMD per breakdown key (rows) x method (columns), one table per dataset and key."""
     by_id = {d: {str(s.meta["id"]): s for s in ss} for d, ss in samples.items()}
@@ -117,10 +124,14 @@ def breakdown(res, samples: dict[str, list], methods: list[str]) -> str:
             continue
         key_fn = _groups_anny if "src_body" in ss[0].meta else _groups_character
         cells: dict[str, dict[str, dict[str, list]]] = defaultdict(lambda: defaultdict(lambda: defaultdict(list)))
+        rest_pmd = {r["case"]: r["pmd"] for r in res.rows if r["dataset"] == d and r["method"] == "rest"}
         for r in res.rows:
             if r["dataset"] != d:
                 continue
-            for key, val in key_fn(by_id[d][r["case"]]).items():
+            keys = key_fn(by_id[d][r["case"]])
+            if r["case"] in rest_pmd:
+                keys["motion from rest (rest-baseline PMD)"] = _motion_bin(rest_pmd[r["case"]])
+            for key, val in keys.items():
                 cells[key][val][r["method"]].append(r["pmd"])
         for key, vals in cells.items():
             lines += [f"#### {d}: by {key}", "", "| " + key + " | n | " + " | ".join(methods) + " |",
@@ -145,6 +156,20 @@ def self_pairs(samples: list, n: int) -> list:
     return out
 
 
+def rest_self_pairs(samples: list, n: int) -> list:
+    """The distinct targets of ``samples`` (at most ``n``), at rest, transferred onto themselves:
+    no pose change at all, so the ideal output (and the rest baseline) is exact."""
+    from sfpt_warp.data.sample import PairSample
+
+    out, seen = [], set()
+    for s in samples:
+        if s.tgt.name in seen or len(out) >= n:
+            continue
+        seen.add(s.tgt.name)
+        out.append(PairSample(s.tgt, s.tgt.rest, s.tgt, s.tgt.rest, {"id": f"rest-self:{s.tgt.name}"}))
+    return out
+
+
 # --------------------------------------------------------------------------- main
 def build_datasets(a) -> dict[str, list]:
     from sfpt_warp.data.anny_bodies import load_anny
@@ -165,6 +190,9 @@ def build_datasets(a) -> dict[str, list]:
         for d, name in (("anny-test", "diag-self-anny"), ("test-humanoids", "diag-self-humanoids")):
             if d in sets:
                 sets[name] = self_pairs(sets[d], a.n_self)
+        for d, name in (("anny-test", "diag-rest-self-anny"), ("test-humanoids", "diag-rest-self-humanoids")):
+            if d in sets:
+                sets[name] = rest_self_pairs(sets[d], a.n_self)
     if a.n_diag:
         sets["diag-anny-val"] = anny_split_pairs(a.n_diag, "val", "ordinary", **common)
         sets["diag-anny-train"] = anny_split_pairs(a.n_diag, "train", "ordinary", **common)
@@ -173,15 +201,20 @@ def build_datasets(a) -> dict[str, list]:
 
 
 def copy_images(out: Path, images: Path, datasets) -> list[Path]:
+    """Copy the harness's case pictures of the test sets and self-transfer diagnostics to
+    ``images/results_<dataset>.png``, reduced to a 64-colour palette (~45 KB each)."""
+    from PIL import Image
+
     from sfpt_warp.evaluate.report import _safe
 
     images.mkdir(parents=True, exist_ok=True)
     done = []
     for d in datasets:
         src = out / f"case_{_safe(d)}.png"
-        if src.is_file():
+        if src.is_file() and (not d.startswith("diag-") or d.startswith("diag-self")):  # not rest-self: nothing moves
             dst = images / f"results_{_safe(d)}.png"
-            shutil.copyfile(src, dst)
+            with Image.open(src) as im:
+                im.convert("RGB").quantize(colors=64, method=Image.Quantize.MEDIANCUT).save(dst, optimize=True)
             done.append(dst)
     return done
 
@@ -220,7 +253,7 @@ def main(argv=None) -> int:
     (out / "targets.json").write_text(json.dumps(targets, indent=1))
     (out / "targets.md").write_text(targets_markdown(targets))
     # self-transfer cases keep their original case's meta: not broken down
-    (out / "breakdown.md").write_text(breakdown(res, {k: v for k, v in sets.items() if not k.startswith("diag-self")}, names))
+    (out / "breakdown.md").write_text(breakdown(res, {k: v for k, v in sets.items() if "self" not in k}, names))
     if a.images:
         for f in copy_images(out, Path(a.images), res.datasets):
             print("picture:", f)
