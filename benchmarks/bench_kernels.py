@@ -373,7 +373,8 @@ def main(argv=None) -> int:
             w = r.get("warp", float("nan"))
             tt = r.get("torch", float("nan"))
             cc = r.get("torch.compile", float("nan"))
-            row = f"| {oname} | {B} | {N} | {w:.3f} | {tt:.3f} | {cc:.3f} | {tt / w:.2f} | {cc / w:.2f} |"
+            cms, cx = ("skipped", "—") if cc != cc else (f"{cc:.3f}", f"{cc / w:.2f}")  # nan: not run
+            row = f"| {oname} | {B} | {N} | {w:.3f} | {tt:.3f} | {cms} | {tt / w:.2f} | {cx} |"
             lines.append(row)
             print(row, flush=True)
         del X, Y, W, edges, R, t
