@@ -32,6 +32,8 @@ from __future__ import annotations
 
 from typing import Any
 
+import os
+
 import warp as wp
 
 from ._common import PRECISIONS, VEC12, active_tape, grad_or_none, launch, or_empty, scalar_of, valid_count, with_grad
@@ -430,15 +432,17 @@ def blend(rest: wp.array, weights: wp.array, affine: wp.array, n_verts: wp.array
 
     ``affine`` (B,K) vec12 from :func:`part_affine`.
 
-    ``tiled``: use :func:`blend_tiled_kernel` (coalesced weight reads through shared memory);
-    default: on CUDA while a (TILE, K) weight tile fits in 48 KiB of shared memory (on CPU it
-    would only add a copy of the weights).
+    ``tiled``: use :func:`blend_tiled_kernel` (coalesced weight reads through shared memory).
+    Default: off, unless the environment sets ``SFPT_LBS_TILED=1`` (then on CUDA while a
+    (TILE, K) weight tile fits in 48 KiB of shared memory). The tiled kernel is tested on CPU
+    only; it becomes the CUDA default once it has been run and measured on a GPU.
     """
     B, N = rest.shape
     device = rest.device
     if tiled is None:
         itemsize = 8 if rest.dtype == wp.vec3d else 4
-        tiled = device.is_cuda and TILE * weights.shape[2] * itemsize <= 48 * 1024
+        tiled = (os.environ.get("SFPT_LBS_TILED") == "1" and device.is_cuda
+                 and TILE * weights.shape[2] * itemsize <= 48 * 1024)
     if not tiled:
         launch(blend_kernel, (B, N), [rest, weights, affine, n_verts], [out], device, stream)
         return
