@@ -276,17 +276,7 @@ def transfer_sequence(pt: PoseTransfer, source_rest, frames: Sequence, target, s
     if not (np.isfinite(fps) and fps > 0):
         raise InputError(f"fps must be a positive number, got {fps}")
     sigma = 0.0 if smooth is None else _check_sigma(smooth)
-    t0 = time.perf_counter()
-    src = pt.prepare(source_rest, "source rest", up, front)
-    tgt = pt.prepare(target, "target", up, front)
-    proj, net = pt.source_frames(src, list(frames), up, front)
-    t1 = time.perf_counter()
-    pred = pt.predict(src, net, tgt)
-    t2 = time.perf_counter()
-    timings = {"prepare_s": t1 - t0, "network_s": t2 - t1}
-    if refine:
-        pred = pt.refine(pred, tgt, refine_steps)
-        timings["refine_s"] = time.perf_counter() - t2
+    src, tgt, proj, pred, timings = pt.run(source_rest, frames, target, refine, up, front, refine_steps)
     t3 = time.perf_counter()
     raw_q, raw_t = _np(pred.quats), _np(pred.translations)
     q, t = smooth_transforms(raw_q, raw_t, sigma) if sigma > 0 else (raw_q, raw_t)

@@ -670,10 +670,23 @@ class PoseTransfer:
             InputError: missing / broken files, empty meshes, NaN / Inf, mismatched source
             frames, bad arguments (message = file + problem + what to do).
         """
+        src, tgt, proj, pred, timings = self.run(source_rest, [source_posed], target, refine, up, front,
+                                                 refine_steps)
+        return self.result(proj[0], src, tgt, pred, 0, warnings_=src.warnings + tgt.warnings,
+                           timings=timings)
+
+    def run(self, source_rest, frames: Sequence, target, refine: bool = False, up: str = "+y",
+            front: str = "+z", refine_steps: int = 300):
+        """prepare → network → (refine) for T source frames, timed; shared by :meth:`transfer`
+        and ``sfpt_warp.motion.transfer_sequence``.
+
+        Returns (source Prepared, target Prepared, source frames in the project frame,
+        Prediction, timings dict with prepare_s, network_s and refine_s).
+        """
         t0 = time.perf_counter()
         src = self.prepare(source_rest, "source rest", up, front)
         tgt = self.prepare(target, "target", up, front)
-        proj, net = self.source_frames(src, [source_posed], up, front)
+        proj, net = self.source_frames(src, list(frames), up, front)
         t1 = time.perf_counter()
         pred = self.predict(src, net, tgt)
         t2 = time.perf_counter()
@@ -681,8 +694,7 @@ class PoseTransfer:
         if refine:
             pred = self.refine(pred, tgt, refine_steps)
             timings["refine_s"] = time.perf_counter() - t2
-        return self.result(proj[0], src, tgt, pred, 0, warnings_=src.warnings + tgt.warnings,
-                           timings=timings)
+        return src, tgt, proj, pred, timings
 
 
 # ----------------------------------------------------------------------------------------------
