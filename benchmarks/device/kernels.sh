@@ -6,7 +6,7 @@ python3 -m pip install -q --no-index --no-deps --no-compile --target /tmp/site .
 export PYTHONPATH=/tmp/site:$PWD PYTHONUNBUFFERED=1 SFPT_TEST_DEVICES=cuda
 nvidia-smi --query-gpu=name,memory.total,driver_version --format=csv
 python3 -c "import torch, warp; print('torch', torch.__version__, 'warp', warp.__version__, torch.cuda.get_device_name())"
-mkdir -p "${OUT:-/tmp/out}"
+mkdir -p "${OUT:-device_out}"
 timeout 200 python3 -m pytest -q -p no:cacheprovider tests/test_bridge.py tests/test_kernels_centroids.py \
-  tests/test_kernels_skinning.py tests/test_kernels_edges.py tests/test_kernels_procrustes.py -k cuda 2>&1 | tail -15 | tee "${OUT:-/tmp/out}/cuda_tests.txt"
-timeout 300 python3 benchmarks/bench_kernels.py --device cuda --reps 20 --out "${OUT:-/tmp/out}/kernels_cuda.md" 2>&1 | grep -v "^Module"
+  tests/test_kernels_skinning.py tests/test_kernels_edges.py tests/test_kernels_procrustes.py -k cuda 2>&1 | tail -15 | tee "${OUT:-device_out}/cuda_tests.txt"
+timeout 300 python3 benchmarks/bench_kernels.py --device cuda --reps 20 --out "${OUT:-device_out}/kernels_cuda.md" 2>&1 | grep -v "^Module"

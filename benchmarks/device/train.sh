@@ -8,10 +8,10 @@ source .device/warp-b/install.sh >/dev/null 2>&1 || true
 export PYTHONPATH=/tmp/site:$PWD PYTHONUNBUFFERED=1
 export ANNY_CACHE_DIR=$PWD/.gpu/anny_cache SFPT_MOTION_BANK=$PWD/.gpu/motion_bank.safetensors \
        SFPT_CHARACTERS_PACK=$PWD/.gpu/characters_train.safetensors
-run=/tmp/sfpt_run
+run="$(python3 -c 'import tempfile; print(tempfile.gettempdir())')/sfpt_run"  # survives between calls on a warm machine
 python3 -m sfpt_warp.train --config "$config" --out "$run" --max-minutes "$minutes" 2>&1 \
   | tr '\r' '\n' | grep -v "^Module" | awk 'NR % 20 == 1 || /sfpt|Error|error|Traceback/' | tail -60
-out=${OUT:-/tmp/out}
+out=${OUT:-device_out}
 mkdir -p "$out"
 cp "$run"/best.safetensors "$run"/last.json "$run"/metrics.jsonl "$run"/curves.png "$run"/config.json "$out"/ 2>/dev/null
 python3 - "$run" <<'PY'
