@@ -3,6 +3,7 @@
 set -uo pipefail
 source .device/warp-b/install.sh
 python3 -m pip install -q --no-index --no-deps --no-compile --target /tmp/site .gpuwhl/*.whl
+ln -sfn "$PWD/kernels" /tmp/site/sfpt_kernels  # the kernels/ directory is imported as sfpt_kernels
 export PYTHONPATH=/tmp/site:$PWD PYTHONUNBUFFERED=1 SFPT_TEST_DEVICES=cuda
 nvidia-smi --query-gpu=name,memory.total,driver_version --format=csv
 python3 -c "import torch, warp; print('torch', torch.__version__, 'warp', warp.__version__, torch.cuda.get_device_name())"
