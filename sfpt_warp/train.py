@@ -62,6 +62,7 @@ class TrainConfig:
     precision: str = "fp32"  # fp32 | bf16 (autocast on CUDA for the network; geometry stays fp32)
     tf32: bool = True
     max_minutes: float | None = None
+    num_workers: int = 0  # > 0: build batches in that many background processes (CPU sources)
 
     @classmethod
     def from_json(cls, path: str | os.PathLike) -> "TrainConfig":
@@ -232,6 +233,43 @@ def plot_curves(run: Path) -> Path | None:
 # ----------------------------------------------------------------------------- the loop
 
 
+class StepBatches(torch.utils.data.Dataset):
+    """Item j = the collated CPU batch of step ``start + j`` for ``rank`` (the same samples as the
+    in-process path: ``sample_batch`` is a pure function of the step). Each worker process builds
+    its own CPU sources from the config on first use."""
+
+    def __init__(self, cfg: TrainConfig, rank: int, per_rank: int, start: int):
+        self.cfg, self.rank, self.per_rank, self.start = cfg, rank, per_rank, start
+        self._sources = None
+
+    def __len__(self) -> int:
+        return max(self.cfg.steps - self.start, 0)
+
+    def __getitem__(self, j: int):
+        if self._sources is None:
+            torch.set_num_threads(1)
+            self._sources = build_sources(self.cfg.sources, "train", self.cfg.seed, torch.device("cpu"))
+        step = self.start + j
+        idx = range(self.rank * self.per_rank, (self.rank + 1) * self.per_rank)
+        return collate_pairs(sample_batch(self._sources, self.cfg.mix, idx, self.cfg.seed, step), "cpu")
+
+
+def _batch_stream(cfg: TrainConfig, sources: dict | None, rank: int, per_rank: int, start: int, device):
+    """Batches of steps start, start+1, ... on ``device``: built in this process from ``sources``
+    (``num_workers`` = 0), or by ``num_workers`` spawned processes that prefetch ahead of the GPU."""
+    idx = range(rank * per_rank, (rank + 1) * per_rank)
+    if cfg.num_workers == 0:
+        step = start
+        while True:
+            yield collate_pairs(sample_batch(sources, cfg.mix, idx, cfg.seed, step), device)
+            step += 1
+    loader = torch.utils.data.DataLoader(
+        StepBatches(cfg, rank, per_rank, start), batch_size=None, shuffle=False, num_workers=cfg.num_workers,
+        prefetch_factor=4, multiprocessing_context="spawn", pin_memory=torch.device(device).type == "cuda")
+    for batch in loader:
+        yield batch.to(device)
+
+
 @dataclass
 class TrainResult:
     """What :func:`train` returns: the final JSON state and the trained network (this rank's copy)."""
@@ -266,7 +304,7 @@ def train(cfg: TrainConfig, sources: dict | None = None, val_sets: dict | None =
     if world > 1:
         net = torch.nn.parallel.DistributedDataParallel(
             model, device_ids=[local_rank] if device.type == "cuda" else None)
-    if sources is None:
+    if sources is None and cfg.num_workers == 0:
         sources = build_sources(cfg.sources, "train", cfg.seed, device)
     if val_sets is None:
         val_sets = {}
@@ -286,11 +324,11 @@ def train(cfg: TrainConfig, sources: dict | None = None, val_sets: dict | None =
     window_t, window_n = time.time(), 0
     stop_reason = "steps"
     model.train()
+    batches = _batch_stream(cfg, sources, rank, per_rank, state["step"], device)
     while state["step"] < cfg.steps:
         step = state["step"]
-        samples = sample_batch(sources, cfg.mix, range(rank * per_rank, (rank + 1) * per_rank), cfg.seed, step)
         gen.manual_seed(int(np.random.default_rng([cfg.seed, rank, step, 7]).integers(2**62)))  # loss sampling
-        batch = collate_pairs(samples, device)
+        batch = next(batches)
         with torch.autocast(device_type="cuda", dtype=torch.bfloat16, enabled=amp):
             out = net(batch, cycle=not bool(batch.paired.all()))
         loss, terms = total_loss(out, batch, loss_cfg, generator=gen)

@@ -130,3 +130,12 @@ def test_ddp_gloo_two_processes_match_one(tmp_path):
     # later steps: the same curve (Adam's first steps amplify float-rounding differences of
     # near-zero gradients, so parameters are not bitwise equal to the one-process run)
     np.testing.assert_allclose(l2, l1, rtol=0.05)
+
+
+def test_background_workers_give_the_same_run(tmp_path):
+    """num_workers > 0 (spawned processes building the batches) = the in-process data path."""
+    inline = _cfg(tmp_path / "inline", steps=3, ckpt_every=3)
+    workers = _cfg(tmp_path / "workers", steps=3, ckpt_every=3, num_workers=2)
+    train(inline)
+    train(workers)
+    np.testing.assert_allclose(_losses(Path(workers.out_dir)), _losses(Path(inline.out_dir)), rtol=1e-5)

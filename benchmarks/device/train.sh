@@ -7,7 +7,8 @@ config=${2:-configs/train_gpu.json}
 source .device/warp-b/install.sh >/dev/null 2>&1 || true
 export PYTHONPATH=/tmp/site:$PWD PYTHONUNBUFFERED=1
 export ANNY_CACHE_DIR=$PWD/.gpu/anny_cache SFPT_MOTION_BANK=$PWD/.gpu/motion_bank.safetensors \
-       SFPT_CHARACTERS_PACK=$PWD/.gpu/characters_train.safetensors
+       SFPT_CHARACTERS_PACK=$PWD/.gpu/characters_train.safetensors \
+       SFPT_ANNY_SKINNING=lbs  # CPU data workers: no Warp CPU backend on that machine
 run="$(python3 -c 'import tempfile; print(tempfile.gettempdir())')/sfpt_run"  # survives between calls on a warm machine
 python3 -m sfpt_warp.train --config "$config" --out "$run" --max-minutes "$minutes" 2>&1 \
   | tr '\r' '\n' | grep -v "^Module" | awk 'NR % 20 == 1 || /sfpt|Error|error|Traceback/' | tail -60

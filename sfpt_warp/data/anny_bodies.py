@@ -47,7 +47,8 @@ def load_anny(device: str | torch.device = "cpu", dtype: torch.dtype = torch.flo
 
     Args:
         device: torch device; anny's default "warp_lbs" skinning launches Warp on the tensors'
-            device. Pass ``skinning="lbs"`` for anny's plain-torch skinning (no Warp).
+            device. Pass ``skinning="lbs"`` (or set ``$SFPT_ANNY_SKINNING=lbs``) for anny's
+            plain-torch skinning (no Warp: e.g. CPU data workers where Warp has no CPU backend).
         dtype: float32 (default) or float64.
         cache_dir: anny cache folder (else ``$ANNY_CACHE_DIR``, else ``~/.cache/anny``). A folder
             holding only the ``v*/build_compact_model_data_*.safetensors`` file of this
@@ -58,6 +59,7 @@ def load_anny(device: str | torch.device = "cpu", dtype: torch.dtype = torch.flo
 
     if cache_dir is not None:
         anny.paths.set_anny_cache_path(cache_dir)
+    skinning = skinning or os.environ.get("SFPT_ANNY_SKINNING") or None
     key = (str(torch.device(device)), dtype, skinning, str(anny.paths.get_anny_cache_path()))
     if key not in _MODELS:
         model = anny.Anny(rig=ANNY_RIG, topology=ANNY_TOPOLOGY, local_changes=ANNY_LOCAL_CHANGES,
