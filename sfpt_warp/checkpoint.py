@@ -10,34 +10,21 @@ from __future__ import annotations
 
 import json
 import os
-import tempfile
 from pathlib import Path
 
 import torch
 from safetensors.torch import load_file, save_file
 
+from .atomic import atomic_path, write_atomic
 from .errors import InputError
-
-
-def _atomic_write(path: Path, write) -> None:
-    path.parent.mkdir(parents=True, exist_ok=True)
-    fd, tmp = tempfile.mkstemp(dir=path.parent, prefix=f".{path.name}.", suffix=".tmp")
-    os.close(fd)
-    try:
-        write(tmp)
-        with open(tmp, "rb") as f:
-            os.fsync(f.fileno())
-        os.replace(tmp, path)
-    finally:
-        if os.path.exists(tmp):
-            os.remove(tmp)
 
 
 def save_tensors(path: str | os.PathLike, tensors: dict[str, torch.Tensor], metadata: dict | None = None) -> None:
     """Write ``tensors`` to ``path`` (.safetensors) atomically; ``metadata`` values become strings."""
     flat = {k: v.detach().to("cpu").contiguous() for k, v in tensors.items()}
     meta = None if metadata is None else {k: str(v) for k, v in metadata.items()}
-    _atomic_write(Path(path), lambda tmp: save_file(flat, tmp, metadata=meta))
+    with atomic_path(path) as tmp:
+        save_file(flat, tmp, metadata=meta)
 
 
 def load_tensors(path: str | os.PathLike, device: str | torch.device = "cpu") -> dict[str, torch.Tensor]:
@@ -54,7 +41,7 @@ def load_tensors(path: str | os.PathLike, device: str | torch.device = "cpu") ->
 def save_json(path: str | os.PathLike, obj) -> None:
     """Write ``obj`` as pretty JSON atomically."""
     text = json.dumps(obj, indent=2, sort_keys=True)
-    _atomic_write(Path(path), lambda tmp: Path(tmp).write_text(text))
+    write_atomic(path, text)
 
 
 def optimizer_tensors(opt: torch.optim.Optimizer) -> tuple[dict[str, torch.Tensor], dict]:

@@ -24,15 +24,14 @@ in the network's height-1 space. See docs/export.md.
 from __future__ import annotations
 
 import json
-import os
 import struct
-import tempfile
 from dataclasses import dataclass
 from pathlib import Path
 
 import numpy as np
 from scipy.spatial.transform import Rotation
 
+from sfpt_warp.atomic import write_atomic
 from sfpt_warp.errors import InputError
 from sfpt_warp.mesh.topology import unique_edges, vertex_normals
 
@@ -313,19 +312,6 @@ def _glb_bytes(doc: dict, binary: bytes) -> bytes:
     return out
 
 
-def _write_atomic(path: Path, data: bytes) -> None:
-    path.parent.mkdir(parents=True, exist_ok=True)
-    fd, tmp = tempfile.mkstemp(dir=path.parent, prefix=path.name, suffix=".tmp")
-    try:
-        with os.fdopen(fd, "wb") as f:
-            f.write(data)
-        os.replace(tmp, path)
-    except BaseException:
-        if os.path.exists(tmp):
-            os.unlink(tmp)
-        raise
-
-
 def export_rigged_glb(
     path,
     rest_vertices,
@@ -522,7 +508,7 @@ def export_rigged_glb(
     if material:
         doc["materials"] = [{"name": "matte", "pbrMetallicRoughness": {
             "baseColorFactor": [0.8, 0.8, 0.8, 1.0], "metallicFactor": 0.0, "roughnessFactor": 0.9}}]
-    _write_atomic(path, _glb_bytes(doc, b.data()))
+    write_atomic(path, _glb_bytes(doc, b.data()))
     return RigSummary(joint_parts.astype(np.int64), parents, root, len(t), float(dropped.max()))
 
 

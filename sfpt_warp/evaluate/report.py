@@ -14,12 +14,12 @@ from __future__ import annotations
 
 import json
 import math
-import os
 import re
-import tempfile
 from pathlib import Path
 
 import numpy as np
+
+from sfpt_warp.atomic import write_atomic
 
 from sfpt_warp.evaluate.harness import Example, Results
 
@@ -52,13 +52,6 @@ def _jsonable(x):
     if isinstance(x, np.integer):
         return int(x)
     return x
-
-
-def _write_atomic(path: Path, text: str) -> None:
-    fd, tmp = tempfile.mkstemp(dir=path.parent, prefix=path.name, suffix=".tmp")
-    with os.fdopen(fd, "w") as f:
-        f.write(text)
-    os.replace(tmp, path)
 
 
 def results_dict(res: Results) -> dict:
@@ -255,8 +248,8 @@ def write_report(res: Results, out_dir) -> dict[str, Path]:
         images[d] = files
         for fn in files:
             paths[fn] = out / fn
-    _write_atomic(out / "results.json", json.dumps(results_dict(res), indent=1))
-    _write_atomic(out / "results.md", markdown_report(res, images))
+    write_atomic(out / "results.json", json.dumps(results_dict(res), indent=1))
+    write_atomic(out / "results.md", markdown_report(res, images))
     paths["results.json"] = out / "results.json"
     paths["results.md"] = out / "results.md"
     return paths

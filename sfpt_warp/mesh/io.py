@@ -33,6 +33,7 @@ from pathlib import Path
 
 import numpy as np
 
+from sfpt_warp.atomic import atomic_path
 from sfpt_warp.errors import InputError
 
 MESH_EXTENSIONS = (".obj", ".off", ".ply", ".stl", ".gltf", ".glb")
@@ -762,10 +763,8 @@ def save_mesh(path: str | os.PathLike, vertices: np.ndarray, faces: np.ndarray,
     if ext not in writers:
         raise InputError(f"cannot write {ext or '(no extension)'!r}; use one of "
                          f"{', '.join(writers)}", path)
-    tmp = path.with_name(path.name + ".tmp")
-    with open(tmp, "wb") as fh:
+    with atomic_path(path) as tmp, open(tmp, "wb") as fh:
         writers[ext](fh, v, f)
-    os.replace(tmp, path)
 
 
 def _write_obj(fh, v, f):
