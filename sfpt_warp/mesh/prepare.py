@@ -37,7 +37,8 @@ class NetworkMesh:
         map_back: MapBack from the M low-resolution vertices to the N file vertices
             (network space).
         map_down: MapBack from the welded full-resolution mesh to the M low-resolution
-            vertices (network space), for posed frames of the same mesh.
+            vertices (network space), for posed frames of the same mesh. Built on first use
+            (a closest-point search: a pose transfer's target never needs it).
         weld_map: (N,) int64 file vertex -> welded vertex.
         weld_first: (W,) int64 a file vertex of each welded vertex (its representative).
         up, front: the file's declared axes.
@@ -49,7 +50,7 @@ class NetworkMesh:
     faces: np.ndarray
     norm: Normalization
     map_back: MapBack
-    map_down: MapBack
+    _map_down: MapBack | tuple  # a MapBack, or (low vertices, welded vertices, welded faces) to build it from
     weld_map: np.ndarray
     weld_first: np.ndarray
     up: str = "+y"
@@ -59,6 +60,12 @@ class NetworkMesh:
 
     def __iter__(self):
         return iter((self.vertices, self.faces, self.norm, self.map_back))
+
+    @property
+    def map_down(self) -> MapBack:
+        if not isinstance(self._map_down, MapBack):
+            self._map_down = build_map_back(*self._map_down)
+        return self._map_down
 
     @property
     def n_file_verts(self) -> int:
@@ -132,7 +139,7 @@ def prepare_for_network(mesh: Mesh | tuple[np.ndarray, np.ndarray],
     decimated = len(lf) < len(wf)
     if decimated:
         map_back = build_map_back(wv, lv, lf).compose(wmap)
-        map_down = build_map_back(lv, wv, wf)
+        map_down = (lv, wv, wf)  # built lazily (NetworkMesh.map_down)
     else:
         lv, lf = wv, wf
         map_back = identity_map_back(wmap, lf)
