@@ -48,6 +48,9 @@ class TrainConfig:
     steps: int = 1000
     batch_size: int = 8  # global batch (split over ranks)
     lr: float = 1e-4
+    lr_schedule: str = "constant"  # constant | cosine (decay to lr_min over `steps`, after warmup)
+    lr_min: float = 0.0
+    warmup_steps: int = 0
     weight_decay: float = 1e-2
     grad_clip: float = 1.0
     sources: dict = field(default_factory=lambda: {"toy": {"kind": "toy"}})
@@ -78,6 +81,21 @@ class TrainConfig:
         if unknown:
             raise InputError(f"unknown config keys {unknown}; known: {sorted(known)}", path=p)
         return cls(**raw)
+
+
+def lr_at(cfg: TrainConfig, step: int) -> float:
+    """Learning rate of ``step`` (0-based): linear warmup over ``warmup_steps``, then constant or a
+    cosine decay from ``lr`` to ``lr_min`` at ``steps``. A function of the step alone, so resuming
+    continues the schedule exactly."""
+    if cfg.warmup_steps and step < cfg.warmup_steps:
+        return cfg.lr * (step + 1) / cfg.warmup_steps
+    if cfg.lr_schedule == "constant":
+        return cfg.lr
+    if cfg.lr_schedule == "cosine":
+        span = max(cfg.steps - cfg.warmup_steps, 1)
+        x = min(max(step - cfg.warmup_steps, 0) / span, 1.0)
+        return cfg.lr_min + 0.5 * (cfg.lr - cfg.lr_min) * (1 + math.cos(math.pi * x))
+    raise InputError(f"unknown lr_schedule {cfg.lr_schedule!r} (constant, cosine)")
 
 
 # ----------------------------------------------------------------------------- distributed
@@ -329,6 +347,8 @@ def train(cfg: TrainConfig, sources: dict | None = None, val_sets: dict | None =
         step = state["step"]
         gen.manual_seed(int(np.random.default_rng([cfg.seed, rank, step, 7]).integers(2**62)))  # loss sampling
         batch = next(batches)
+        for group in opt.param_groups:
+            group["lr"] = lr_at(cfg, step)
         with torch.autocast(device_type="cuda", dtype=torch.bfloat16, enabled=amp):
             out = net(batch, cycle=not bool(batch.paired.all()))
         loss, terms = total_loss(out, batch, loss_cfg, generator=gen)
@@ -353,7 +373,7 @@ def train(cfg: TrainConfig, sources: dict | None = None, val_sets: dict | None =
             now = time.time()
             sps = window_n / max(now - window_t, 1e-9)
             window_t, window_n = now, 0
-            row = {"kind": "train", "step": state["step"], "samples": state["samples"],
+            row = {"kind": "train", "step": state["step"], "samples": state["samples"], "lr": lr_at(cfg, step),
                    "time_s": elapsed0 + now - t0, "samples_per_s": sps,
                    "loss": {k: float(v) for k, v in terms.items()}}
             log.write(json.dumps(row) + "\n")

@@ -16,7 +16,7 @@ import torch
 from sfpt_warp.checkpoint import load_tensors
 from sfpt_warp.data.toy import ToySource
 from sfpt_warp.errors import InputError
-from sfpt_warp.train import TrainConfig, sample_batch, train
+from sfpt_warp.train import TrainConfig, lr_at, sample_batch, train
 
 
 def _cfg(tmp_path: Path, **kw) -> TrainConfig:
@@ -139,3 +139,16 @@ def test_background_workers_give_the_same_run(tmp_path):
     train(inline)
     train(workers)
     np.testing.assert_allclose(_losses(Path(workers.out_dir)), _losses(Path(inline.out_dir)), rtol=1e-5)
+
+
+def test_lr_schedule_warmup_and_cosine():
+    cfg = TrainConfig(lr=1e-3, lr_min=1e-5, lr_schedule="cosine", warmup_steps=10, steps=110)
+    assert lr_at(cfg, 0) == pytest.approx(1e-4) and lr_at(cfg, 9) == pytest.approx(1e-3)
+    assert lr_at(cfg, 10) == pytest.approx(1e-3)
+    assert lr_at(cfg, 60) == pytest.approx(1e-5 + 0.5 * (1e-3 - 1e-5))  # half-way: the mean
+    assert lr_at(cfg, 110) == pytest.approx(1e-5) and lr_at(cfg, 500) == pytest.approx(1e-5)
+    lrs = [lr_at(cfg, k) for k in range(10, 111)]
+    assert all(a >= b for a, b in zip(lrs, lrs[1:]))  # monotone decay
+    assert lr_at(TrainConfig(lr=3e-4), 12345) == 3e-4
+    with pytest.raises(InputError, match="lr_schedule"):
+        lr_at(TrainConfig(lr_schedule="step"), 0)
