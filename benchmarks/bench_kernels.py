@@ -383,11 +383,17 @@ def main(argv=None) -> int:
 
     if dev.startswith("cuda"):
         bw = copy_bandwidth_gbs(dev)
-        ms, nbytes, gbs = lbs_forward_bandwidth(dev, 256, 20000)
-        extra = ["", f"Copy bandwidth (device-to-device, read + write): **{bw:.0f} GB/s**.",
-                 f"LBS forward, B = 256, N = 20000, per-mesh weights (B, N, K): {ms:.3f} ms, fewest bytes "
-                 f"{nbytes / 1e9:.3f} GB (rest + weights read, output written, transforms), "
-                 f"**{gbs:.0f} GB/s = {100 * gbs / bw:.0f} % of copy bandwidth**."]
+        extra = ["", f"Copy bandwidth (device-to-device, read + write): **{bw:.0f} GB/s**."]
+        for label, flag in (("per-thread blend (default)", "0"), ("tiled blend (SFPT_LBS_TILED=1)", "1")):
+            previous = os.environ.get("SFPT_LBS_TILED")
+            os.environ["SFPT_LBS_TILED"] = flag
+            try:
+                ms, nbytes, gbs = lbs_forward_bandwidth(dev, 256, 20000)
+            finally:
+                os.environ.pop("SFPT_LBS_TILED") if previous is None else os.environ.__setitem__("SFPT_LBS_TILED", previous)
+            extra.append(f"LBS forward, {label}, B = 256, N = 20000, per-mesh weights (B, N, K): {ms:.3f} ms, "
+                         f"fewest bytes {nbytes / 1e9:.3f} GB (rest + weights read, output written, transforms), "
+                         f"**{gbs:.0f} GB/s = {100 * gbs / bw:.0f} % of copy bandwidth**.")
         lines += extra
         print("\n".join(extra))
     return _write(args, dev, head + sections + lines)

@@ -20,6 +20,7 @@ import torch.nn.functional as F
 
 from sfpt_warp.data.sample import Character, PairSample
 from sfpt_warp.errors import InputError
+from sfpt_warp.mesh.fps import farthest_point_indices
 from sfpt_warp.mesh.topology import unique_edges, vertex_normals
 
 __all__ = [
@@ -48,6 +49,8 @@ class MeshBatch:
         nbr_dst, nbr_src: (M,) int64 directed EdgeConv graph in global indices b * N + i: both
             directions of every valid edge plus one self-loop per valid vertex; the message for
             row m goes from vertex ``nbr_src[m]`` to vertex ``nbr_dst[m]``.
+        valid_rows: (V,) int64 global indices b * N + i of the valid vertices, ascending (the rows
+            per-vertex BatchNorm normalises; precomputed so the network never asks the device).
     """
 
     verts: torch.Tensor
@@ -60,6 +63,7 @@ class MeshBatch:
     mask: torch.Tensor
     nbr_dst: torch.Tensor
     nbr_src: torch.Tensor
+    valid_rows: torch.Tensor
 
     @property
     def batch_size(self) -> int:
@@ -111,6 +115,8 @@ class PairBatch:
             ground-truth max skin weight when the character carries ``label_confidence``, else 1
             where a label exists (hard labels from argmax) and 0 where none.
         names: per sample, (source name, target name).
+        src_fps, tgt_fps: (B, S) int64 farthest-point samples of each rest mesh (``-1`` past a
+            mesh's vertex count) for the centre-spread loss, or None (the loss samples itself).
     """
 
     src_rest: MeshBatch
@@ -123,6 +129,8 @@ class PairBatch:
     src_conf: torch.Tensor
     tgt_conf: torch.Tensor
     names: list
+    src_fps: torch.Tensor | None = None
+    tgt_fps: torch.Tensor | None = None
 
     @property
     def batch_size(self) -> int:
@@ -133,7 +141,7 @@ class PairBatch:
         out = {}
         for k in self.__dataclass_fields__:
             v = getattr(self, k)
-            out[k] = v if isinstance(v, list) else v.to(device)
+            out[k] = v if v is None or isinstance(v, list) else v.to(device)
         return PairBatch(**out)
 
 
@@ -241,6 +249,7 @@ def _assemble(vs, fs, es, ns, device) -> MeshBatch:
         mask=t(mask, torch.bool),
         nbr_dst=t(dst, torch.int64),
         nbr_src=t(src, torch.int64),
+        valid_rows=t(np.flatnonzero(mask), torch.int64),
     )
 
 
@@ -275,11 +284,13 @@ def collate_characters(chars: Sequence[Character], device="cpu") -> tuple[MeshBa
     return mb, labels, conf
 
 
-def collate_pairs(samples: Sequence[PairSample], device="cpu") -> PairBatch:
+def collate_pairs(samples: Sequence[PairSample], device="cpu", fps_samples: int = 0) -> PairBatch:
     """Collate pair samples into a PairBatch (padded, on ``device``).
 
     The posed source shares the source's faces, edges and EdgeConv graph; its normals are computed
     from the posed positions. Unpaired samples get zero ``tgt_posed`` rows and ``paired = False``.
+    ``fps_samples`` > 0 also stores that many farthest-point samples of each rest mesh
+    (``src_fps``, ``tgt_fps``; the training loop uses 4K for the centre-spread loss).
     Raises:
         InputError: empty list, a posed frame whose shape differs from its rest mesh, NaN, bad faces.
     """
@@ -319,4 +330,13 @@ def collate_pairs(samples: Sequence[PairSample], device="cpu") -> PairBatch:
         src_conf=src_conf,
         tgt_conf=tgt_conf,
         names=[(s.src.name, s.tgt.name) for s in samples],
+        src_fps=_fps([s.src.rest for s in samples], fps_samples, device),
+        tgt_fps=_fps([s.tgt.rest for s in samples], fps_samples, device),
     )
+
+
+def _fps(rests: Sequence[np.ndarray], n_samples: int, device) -> torch.Tensor | None:
+    """(B, S) int64 farthest-point samples of each rest mesh (-1 past its count), or None if S = 0."""
+    if n_samples <= 0:
+        return None
+    return torch.as_tensor(np.stack([farthest_point_indices(r, n_samples) for r in rests]), device=device)

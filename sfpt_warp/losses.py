@@ -245,12 +245,18 @@ def chamfer_squared(a: torch.Tensor, a_valid: torch.Tensor, b: torch.Tensor) -> 
 
 
 def centre_spread_loss(rest: torch.Tensor, centres: torch.Tensor, n_verts: torch.Tensor | None = None,
-                       samples_per_part: int = 4) -> torch.Tensor:
+                       samples_per_part: int = 4, fps: torch.Tensor | None = None) -> torch.Tensor:
     """Anti-collapse term: squared Chamfer between 4K farthest-point samples of the rest mesh and the
     K part centres, ``L_spread = mean_b Chamfer(FPS_{4K}(V̄_b), C_b)``; it is small only when the
-    centres cover the whole mesh. rest: (B, N, 3); centres: (B, K, 3) (gradient flows to them)."""
+    centres cover the whole mesh. rest: (B, N, 3); centres: (B, K, 3) (gradient flows to them);
+    fps: optional precomputed samples (B, S) int64, -1 = none (``collate_pairs(fps_samples=S)``),
+    used instead of sampling here when given."""
     K = centres.shape[1]
-    idx, valid = farthest_point_sampling(rest.detach(), samples_per_part * K, n_verts)
+    if fps is None:
+        idx, valid = farthest_point_sampling(rest.detach(), samples_per_part * K, n_verts)
+    else:
+        fps = fps.to(rest.device)
+        idx, valid = fps.clamp_min(0), fps >= 0
     pts = rest.detach().gather(1, idx.unsqueeze(-1).expand(-1, -1, 3))
     return chamfer_squared(pts, valid, centres).mean()
 
@@ -290,9 +296,11 @@ def total_loss(out: SFPTOutput, batch: PairBatch, cfg: LossConfig | None = None,
         skinning_contrastive_loss(out.src_logits, batch.src_labels, batch.src_conf, s.mask, **kw)
         + skinning_contrastive_loss(out.tgt_logits, batch.tgt_labels, batch.tgt_conf, t.mask, **kw)) / 2
     terms["edge"] = edge_loss(out.tgt_pred, t.verts, t.edges, t.n_edges)
+    S = cfg.spread_samples_per_part * out.src_centres.shape[1]
+    fps = [f if f is not None and f.shape[1] == S else None for f in (batch.src_fps, batch.tgt_fps)]
     terms["centre_spread"] = (
-        centre_spread_loss(s.verts, out.src_centres, s.n_verts, cfg.spread_samples_per_part)
-        + centre_spread_loss(t.verts, out.tgt_centres, t.n_verts, cfg.spread_samples_per_part)) / 2
+        centre_spread_loss(s.verts, out.src_centres, s.n_verts, cfg.spread_samples_per_part, fps[0])
+        + centre_spread_loss(t.verts, out.tgt_centres, t.n_verts, cfg.spread_samples_per_part, fps[1])) / 2
     weights = {"rec": cfg.rec, "transformation": cfg.transformation, "cycle": cfg.cycle, "pseudo": cfg.pseudo,
                "contrastive": cfg.contrastive, "edge": cfg.edge, "centre_spread": cfg.centre_spread}
     total = sum(weights[k] * v for k, v in terms.items())

@@ -199,34 +199,53 @@ class MaskedBatchNorm(nn.Module):
         var = all_reduce((centred.square() * mm).sum(0)) / n.clamp_min(1)
         return mean, var, n, centred
 
-    def forward(self, x: torch.Tensor, mask: torch.Tensor | None = None) -> torch.Tensor:
-        """x: (..., C); mask: (...) bool or None (all valid). Returns (..., C). Under
-        ``torch.distributed`` with several processes, training statistics are synchronised."""
+    def forward(self, x: torch.Tensor, mask: torch.Tensor | None = None,
+                rows: torch.Tensor | None = None) -> torch.Tensor:
+        """x: (..., C); mask: (...) bool or None (all valid); rows: optional (V,) int64 flat indices
+        of the valid rows (``MeshBatch.valid_rows``: saves a device sync). Returns (..., C), zero
+        on invalid rows. Under ``torch.distributed`` with several processes, training statistics
+        are synchronised.
+
+        The single-process path is torch's fused ``F.batch_norm`` on the valid rows (gathered, then
+        scattered back): the same numbers as the explicit formulas in a few kernels instead of ~15.
+        """
         shape = x.shape
         flat = _full_precision(x).reshape(-1, shape[-1])  # statistics in float32 under autocast
+        if mask is not None and rows is None:
+            rows = mask.reshape(-1).nonzero().squeeze(1)
+        n_rows = flat.shape[0] if rows is None else rows.shape[0]
+        if not (self.training and (_sync_batchnorm() or n_rows < 2)):
+            sel = flat if rows is None else flat.index_select(0, rows)
+            y = F.batch_norm(sel, self.running_mean, self.running_var, self.weight, self.bias,
+                             self.training, self.momentum, self.eps)
+            if self.training:
+                with torch.no_grad():
+                    self.num_batches_tracked += 1
+            if rows is not None:
+                y = flat.new_zeros(flat.shape).index_copy(0, rows, y)
+            return y.reshape(shape)
+        return self._explicit(flat, mask).reshape(shape)
+
+    def _explicit(self, flat: torch.Tensor, mask: torch.Tensor | None) -> torch.Tensor:
+        """Training statistics by explicit formulas: data parallel (synchronised) or < 2 valid rows
+        (where ``F.batch_norm`` refuses; the variance is then 0). flat: (R, C) → (R, C)."""
         m = None if mask is None else mask.reshape(-1, 1).to(flat.dtype)
-        if self.training and _sync_batchnorm():
+        if _sync_batchnorm():
             mean, var, n, centred = self._synced_statistics(flat, m)
-        elif self.training:
+        else:
             n = torch.tensor(float(flat.shape[0]), dtype=flat.dtype, device=flat.device) if m is None else m.sum()
             w = None if m is None else m.T / n.clamp_min(1)  # (1, rows): masked mean as one matmul
             mean = flat.mean(0) if w is None else (w @ flat)[0]
             centred = flat - mean
             sq = centred.square()
             var = sq.mean(0) if w is None else (w @ sq)[0]  # biased, as BatchNorm normalises
-        if self.training:
-            with torch.no_grad():
-                unbiased = var * (n / (n - 1).clamp_min(1))
-                self.running_mean.lerp_(mean.detach().to(self.running_mean.dtype), self.momentum)
-                self.running_var.lerp_(unbiased.detach().to(self.running_var.dtype), self.momentum)
-                self.num_batches_tracked += 1
-            y = torch.addcmul(self.bias, centred, self.weight * torch.rsqrt(var + self.eps))
-        else:
-            scale = self.weight * torch.rsqrt(self.running_var.to(flat.dtype) + self.eps)
-            y = torch.addcmul(self.bias - self.running_mean.to(flat.dtype) * scale, flat, scale)
-        if m is not None:
-            y = y * m
-        return y.reshape(shape)
+        with torch.no_grad():
+            unbiased = var * (n / (n - 1).clamp_min(1))
+            self.running_mean.lerp_(mean.detach().to(self.running_mean.dtype), self.momentum)
+            self.running_var.lerp_(unbiased.detach().to(self.running_var.dtype), self.momentum)
+            self.num_batches_tracked += 1
+        y = torch.addcmul(self.bias, centred, self.weight * torch.rsqrt(var + self.eps))
+        return y if m is None else y * m
 
 
 class MLP(nn.Module):
@@ -237,10 +256,12 @@ class MLP(nn.Module):
         self.linears = nn.ModuleList(nn.Linear(a, b) for a, b in zip(dims[:-1], dims[1:]))
         self.norms = nn.ModuleList(MaskedBatchNorm(b) for b in dims[1:])
 
-    def forward(self, x: torch.Tensor, mask: torch.Tensor | None = None) -> torch.Tensor:
-        """x: (..., in); mask: (...) bool or None. Returns (..., out), zero on invalid rows."""
+    def forward(self, x: torch.Tensor, mask: torch.Tensor | None = None,
+                rows: torch.Tensor | None = None) -> torch.Tensor:
+        """x: (..., in); mask: (...) bool or None; rows: optional flat valid-row indices (see
+        :class:`MaskedBatchNorm`). Returns (..., out), zero on invalid rows."""
         for lin, bn in zip(self.linears, self.norms):
-            x = bn(F.relu(lin(x)), mask)
+            x = bn(F.relu(lin(x)), mask, rows)
         return x
 
 
@@ -288,7 +309,7 @@ class GCU(nn.Module):
 
     def forward(self, x: torch.Tensor, mesh: MeshBatch) -> torch.Tensor:
         """x: (B, N, in) → (B, N, out), zero on padding."""
-        return self.mlp(self.conv(x, mesh), mesh.mask)
+        return self.mlp(self.conv(x, mesh), mesh.mask, mesh.valid_rows)
 
 
 class GCUStack(nn.Module):
@@ -330,7 +351,7 @@ class SkinningPredictor(nn.Module):
     def forward(self, mesh: MeshBatch) -> tuple[torch.Tensor, torch.Tensor, torch.Tensor]:
         """Returns (logits (B, N, K), W (B, N, K) rows on the simplex, W̃ (B, N, K) columns summing
         to 1 over valid vertices); all zero on padded rows."""
-        h = self.mlp2(self.mlp1(self.gcu(mesh), mesh.mask), mesh.mask)
+        h = self.mlp2(self.mlp1(self.gcu(mesh), mesh.mask, mesh.valid_rows), mesh.mask, mesh.valid_rows)
         mask = mesh.mask.unsqueeze(-1).to(h.dtype)
         logits = _full_precision(self.head(h)) * mask
         W = torch.softmax(logits, dim=-1) * mask
@@ -355,7 +376,7 @@ class MeshEncoder(nn.Module):
     def forward(self, mesh: MeshBatch, w_tilde: torch.Tensor) -> torch.Tensor:
         """mesh: B meshes; w_tilde: (B, N, K) column-normalised weights → Z (B, K, 128)."""
         h = self.gcu(mesh)
-        local = self.local(h, mesh.mask)
+        local = self.local(h, mesh.mask, mesh.valid_rows)
         g = h.masked_fill(~mesh.mask.unsqueeze(-1), float("-inf")).amax(dim=1)  # (B, 448)
         g = self.glob(g)  # BatchNorm over the B meshes
         x = torch.cat([local, g.unsqueeze(1).expand(-1, h.shape[1], -1)], dim=-1)

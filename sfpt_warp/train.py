@@ -31,6 +31,7 @@ import torch
 import torch.distributed as dist
 from tqdm.auto import tqdm
 
+from . import NUM_PARTS
 from .batch import collate_pairs
 from .checkpoint import load_optimizer, load_tensors, optimizer_tensors, save_json, save_tensors
 from .errors import InputError
@@ -66,6 +67,7 @@ class TrainConfig:
     tf32: bool = True
     max_minutes: float | None = None
     num_workers: int = 0  # > 0: build batches in that many background processes (CPU sources)
+    init_weights: str | None = None  # fresh runs start from these weights (.safetensors; "bundled" = shipped)
 
     @classmethod
     def from_json(cls, path: str | os.PathLike) -> "TrainConfig":
@@ -182,6 +184,19 @@ def load_checkpoint(run: Path, model: torch.nn.Module, opt: torch.optim.Optimize
     return state
 
 
+def init_from_weights(model: torch.nn.Module, weights: str) -> None:
+    """Load network weights (a ``.safetensors`` state dict, or "bundled" for the shipped ones) into
+    ``model`` before a fresh run (fine-tuning). Raises InputError if they do not fit."""
+    from .weights import DEFAULT_WEIGHTS
+
+    path = DEFAULT_WEIGHTS if weights == "bundled" else Path(weights)
+    tensors = load_tensors(path, device="cpu")
+    own = model.state_dict()
+    if set(tensors) != set(own) or any(tuple(tensors[k].shape) != tuple(own[k].shape) for k in own):
+        raise InputError("init_weights do not fit the SFPT network (other keys or shapes)", path=path)
+    model.load_state_dict(tensors)
+
+
 def model_weights(model: torch.nn.Module) -> dict[str, torch.Tensor]:
     m = model.module if hasattr(model, "module") else model
     return dict(m.state_dict())
@@ -269,7 +284,14 @@ class StepBatches(torch.utils.data.Dataset):
             self._sources = build_sources(self.cfg.sources, "train", self.cfg.seed, torch.device("cpu"))
         step = self.start + j
         idx = range(self.rank * self.per_rank, (self.rank + 1) * self.per_rank)
-        return collate_pairs(sample_batch(self._sources, self.cfg.mix, idx, self.cfg.seed, step), "cpu")
+        return collate_pairs(sample_batch(self._sources, self.cfg.mix, idx, self.cfg.seed, step), "cpu",
+                             fps_samples=fps_samples(self.cfg))
+
+
+def fps_samples(cfg: TrainConfig) -> int:
+    """Farthest-point samples per rest mesh the centre-spread loss uses (precomputed by collate on
+    the CPU: the loss's own batched FPS is ~10 small GPU launches per sample)."""
+    return LossConfig(**cfg.loss).spread_samples_per_part * NUM_PARTS
 
 
 def _batch_stream(cfg: TrainConfig, sources: dict | None, rank: int, per_rank: int, start: int, device):
@@ -279,7 +301,8 @@ def _batch_stream(cfg: TrainConfig, sources: dict | None, rank: int, per_rank: i
     if cfg.num_workers == 0:
         step = start
         while True:
-            yield collate_pairs(sample_batch(sources, cfg.mix, idx, cfg.seed, step), device)
+            yield collate_pairs(sample_batch(sources, cfg.mix, idx, cfg.seed, step), device,
+                                fps_samples=fps_samples(cfg))
             step += 1
     loader = torch.utils.data.DataLoader(
         StepBatches(cfg, rank, per_rank, start), batch_size=None, shuffle=False, num_workers=cfg.num_workers,
@@ -316,6 +339,8 @@ def train(cfg: TrainConfig, sources: dict | None = None, val_sets: dict | None =
     loss_cfg = LossConfig(**cfg.loss)
     state = load_checkpoint(run, model, opt, device)
     resumed = state is not None
+    if not resumed and cfg.init_weights:
+        init_from_weights(model, cfg.init_weights)
     if state is None:
         state = {"step": 0, "samples": 0, "best_val": None, "elapsed_s": 0.0, "config": dataclasses.asdict(cfg)}
     net = model

@@ -257,3 +257,24 @@ def test_total_loss_terms_and_weights():
     # the reconstruction term is exactly the L1 to the ground truth
     assert terms["rec"].item() == pytest.approx(
         (out.tgt_pred[0] - paired.tgt_posed[0]).abs().sum(-1).mean().item(), rel=1e-6)
+
+
+def test_numpy_fps_matches_torch_fps_and_feeds_the_spread_loss():
+    """The collate-time FPS (numpy) picks the torch loss's samples, so the loss is unchanged."""
+    from sfpt_warp.mesh.fps import farthest_point_indices
+
+    g = np.random.default_rng(3)
+    pts = [g.normal(size=(40, 3)), g.normal(size=(9, 3))]
+    verts = torch.zeros(2, 40, 3, dtype=torch.float64)
+    verts[0], verts[1, :9] = torch.tensor(pts[0]), torch.tensor(pts[1])
+    n = torch.tensor([40, 9])
+    idx, valid = farthest_point_sampling(verts, 12, n)
+    fps = torch.as_tensor(np.stack([farthest_point_indices(p, 12) for p in pts]))
+    assert fps[0].tolist() == idx[0].tolist()
+    assert fps[1, :9].tolist() == idx[1, :9].tolist() and fps[1, 9:].tolist() == [-1, -1, -1]
+    assert (fps >= 0).tolist() == valid.tolist()
+    assert farthest_point_indices(np.zeros((0, 3)), 4).tolist() == [-1] * 4
+    centres = torch.tensor(g.normal(size=(2, 3, 3)), requires_grad=True)
+    ref = centre_spread_loss(verts, centres, n, samples_per_part=4)
+    pre = centre_spread_loss(verts, centres, n, samples_per_part=4, fps=fps)
+    assert torch.allclose(ref, pre, rtol=0, atol=1e-12)

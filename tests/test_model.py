@@ -68,7 +68,7 @@ def _repad_mesh(mb: MeshBatch, N2: int) -> MeshBatch:
     pad = lambda t: torch.cat([t, t.new_zeros((t.shape[0], N2 - N) + t.shape[2:])], 1)  # noqa: E731
     remap = lambda g: (g // N) * N2 + g % N  # noqa: E731
     return replace(mb, verts=pad(mb.verts), normals=pad(mb.normals), mask=pad(mb.mask),
-                   nbr_dst=remap(mb.nbr_dst), nbr_src=remap(mb.nbr_src))
+                   nbr_dst=remap(mb.nbr_dst), nbr_src=remap(mb.nbr_src), valid_rows=remap(mb.valid_rows))
 
 
 def test_parameter_count():
@@ -270,3 +270,30 @@ def test_runs_under_bfloat16_autocast():
     total, _ = total_loss(out, batch, generator=torch.Generator().manual_seed(0))
     total.backward()
     assert all(torch.isfinite(p.grad).all() for p in net.parameters() if p.grad is not None)
+
+
+def test_masked_batchnorm_fused_path_matches_explicit_formulas_with_gradients():
+    """The fused F.batch_norm path (with precomputed rows or a mask) and the explicit formulas
+    (used under DDP) give the same outputs, input/parameter gradients and running statistics."""
+    g = torch.Generator().manual_seed(2)
+    x = torch.randn(2, 6, 4, generator=g, dtype=torch.float64)
+    mask = torch.arange(6)[None] < torch.tensor([6, 3])[:, None]
+    rows = mask.reshape(-1).nonzero().squeeze(1)
+    mods = [MaskedBatchNorm(4).double() for _ in range(3)]
+    for m in mods[1:]:
+        m.load_state_dict(mods[0].state_dict())
+    xs = [x.clone().requires_grad_(True) for _ in range(3)]
+    outs = [mods[0](xs[0], mask, rows), mods[1](xs[1], mask),
+            mods[2]._explicit(xs[2].reshape(-1, 4), mask).reshape(x.shape)]
+    w = torch.randn(x.shape, generator=g, dtype=torch.float64)
+    for o in outs:
+        (o * w).sum().backward()
+    for o, xi, m in zip(outs[1:], xs[1:], mods[1:]):
+        torch.testing.assert_close(o, outs[0])
+        torch.testing.assert_close(xi.grad, xs[0].grad)
+        torch.testing.assert_close(m.weight.grad, mods[0].weight.grad)
+        torch.testing.assert_close(m.running_var, mods[0].running_var)
+    assert torch.all(outs[0][~mask] == 0) and torch.all(xs[0].grad[~mask] == 0)
+    one = MaskedBatchNorm(4).double()  # one valid row: explicit path, variance 0, finite
+    y = one(x, torch.zeros(2, 6, dtype=torch.bool).index_fill_(1, torch.tensor([0]), True)[:1].expand(2, 6) & (torch.arange(2)[:, None] == 0))
+    assert torch.isfinite(y).all()

@@ -152,3 +152,21 @@ def test_lr_schedule_warmup_and_cosine():
     assert lr_at(TrainConfig(lr=3e-4), 12345) == 3e-4
     with pytest.raises(InputError, match="lr_schedule"):
         lr_at(TrainConfig(lr_schedule="step"), 0)
+
+
+def test_init_weights_start_a_fresh_run_from_given_weights(tmp_path):
+    """A fresh run with init_weights starts from exactly those weights (0 steps: unchanged);
+    weights that do not fit are a clear error."""
+    from sfpt_warp.weights import DEFAULT_WEIGHTS
+
+    state = train(_cfg(tmp_path, steps=0, init_weights="bundled", val_sources={})).state
+    assert state["step"] == 0
+    got = load_tensors(Path(tmp_path / "run") / "best.safetensors")
+    want = load_tensors(DEFAULT_WEIGHTS)
+    assert set(got) == set(want) and all(torch.equal(got[k], want[k]) for k in want)
+    from sfpt_warp.checkpoint import save_tensors
+
+    bad = tmp_path / "bad.safetensors"
+    save_tensors(bad, {"x": torch.zeros(2)})
+    with pytest.raises(InputError, match="do not fit"):
+        train(_cfg(tmp_path / "c", steps=1, init_weights=str(bad)))
