@@ -291,12 +291,33 @@ class EdgeConv(nn.Module):
         own = F.linear(flat, w_i - w_d, first.bias)  # (B·N, out): (A − B) x_i + b
         nbr = F.linear(flat, w_d)  # (B·N, out): B x_j
         msg = self.mlp.norms[0](F.relu(own[mesh.nbr_dst] + nbr[mesh.nbr_src]))  # (M, out)
+        if not self.training and not torch.is_grad_enabled():
+            return self._max_then_last_layer(msg, mesh, B, N)
         for lin, bn in zip(self.mlp.linears[1:], self.mlp.norms[1:]):
             msg = bn(F.relu(lin(msg)))
         out = msg.new_zeros(B * N, self.c_out)
         idx = mesh.nbr_dst.unsqueeze(-1).expand(-1, self.c_out)
         out = out.scatter_reduce(0, idx, msg, reduce="amax", include_self=False)
         return out.reshape(B, N, self.c_out)
+
+    def _max_then_last_layer(self, msg: torch.Tensor, mesh: MeshBatch, B: int, N: int) -> torch.Tensor:
+        """Inference (eval mode, no autograd): the same values with the last ReLU + BatchNorm on the
+        N vertices instead of the M messages.
+
+        In eval mode that BatchNorm is ``y = s·r + t`` per channel, monotone in r like the ReLU, so
+        ``max_j bn(relu(z_j)) = bn(relu(max_j z_j))`` where s ≥ 0 and ``bn(relu(min_j z_j))`` where
+        s < 0; the min is taken as the max of the exactly negated channel (weight rows × −1).
+        """
+        *middle, last = self.mlp.linears[1:]
+        for lin, bn in zip(middle, self.mlp.norms[1:-1]):
+            msg = bn(F.relu(lin(msg)))
+        bn = self.mlp.norms[-1]
+        sign = torch.where(bn.weight * torch.rsqrt(bn.running_var + bn.eps) < 0, -1.0, 1.0)
+        z = F.linear(msg, last.weight * sign.to(last.weight.dtype)[:, None], last.bias * sign.to(last.bias.dtype))
+        out = z.new_zeros(B * N, self.c_out)
+        idx = mesh.nbr_dst.unsqueeze(-1).expand(-1, self.c_out)
+        out = out.scatter_reduce(0, idx, z, reduce="amax", include_self=False) * sign.to(z.dtype)
+        return bn(F.relu(out), mesh.mask.reshape(B * N)).reshape(B, N, self.c_out)
 
 
 class GCU(nn.Module):

@@ -132,26 +132,78 @@ def closest_point_on_triangles(p: np.ndarray, a: np.ndarray, b: np.ndarray, c: n
 
 
 def closest_triangles(points: np.ndarray, vertices: np.ndarray, faces: np.ndarray,
-                      k: int = 8, chunk: int = 8192, progress: bool | None = None
-                      ) -> tuple[np.ndarray, np.ndarray, np.ndarray]:
+                      k: int = 8, chunk: int = 8192, progress: bool | None = None,
+                      method: str = "auto") -> tuple[np.ndarray, np.ndarray, np.ndarray]:
     """Exact closest point on a triangle mesh for each query point.
+
+    ``method="warp"``: Warp's BVH (``sfpt_kernels.closest``, on the CPU): a float32 closest-point
+    query bounds the distance, then every triangle whose box lies within that bound is tested in
+    float64. ``method="numpy"``: :func:`closest_triangles_numpy` (cKDTree candidates, the
+    reference). ``"auto"`` (default): Warp, or numpy where Warp cannot run. Both return the true
+    minimum point-triangle distance (float64), not the nearest centroid; where several triangles
+    are equally close they may pick different ones (same distance and closest point).
+
+    Args:
+        points: (P, 3) float query points.
+        vertices: (M, 3), faces: (F, 3) the target mesh (F >= 1).
+        k, chunk, progress: the numpy method's candidates, block size and progress bar.
+        method: "auto", "warp" or "numpy".
+    Returns:
+        tri (P,) int64 triangle index, bary (P, 3) barycentrics of the closest point,
+        dist (P,) float64 distance.
+    """
+    if method not in ("auto", "warp", "numpy"):
+        raise InputError(f"closest_triangles: method must be auto, warp or numpy, got {method!r}")
+    p = np.asarray(points, dtype=np.float64).reshape(-1, 3)
+    v = np.asarray(vertices, dtype=np.float64).reshape(-1, 3)
+    f = np.asarray(faces, dtype=np.int64).reshape(-1, 3)
+    if len(f) == 0:
+        raise InputError("cannot map onto a mesh without faces")
+    if method == "warp" or (method == "auto" and len(p) and _warp_cpu()):
+        return _closest_triangles_warp(p, v, f)
+    return closest_triangles_numpy(p, v, f, k=k, chunk=chunk, progress=progress)
+
+
+def _warp_cpu() -> bool:
+    """Whether Warp and its CPU backend are available here."""
+    try:
+        import warp as wp
+
+        return bool(wp.is_cpu_available())
+    except Exception:  # noqa: BLE001 - no Warp / no CPU backend: the numpy method runs
+        return False
+
+
+def _closest_triangles_warp(p: np.ndarray, v: np.ndarray, f: np.ndarray):
+    """closest_triangles on Warp's BVH, on the CPU (float64 distances, see sfpt_kernels.closest)."""
+    import warp as wp
+
+    from sfpt_kernels.closest import build_mesh, closest_faces, tolerances
+
+    if f.min() < 0 or f.max() >= len(v):
+        raise InputError(f"closest_triangles: face indices outside [0, {len(v)})")
+    with wp.ScopedDevice("cpu"):
+        mesh, verts, faces = build_mesh(v, f)
+        pts = wp.array(p, dtype=wp.vec3d)
+        face = wp.empty(len(p), dtype=wp.int32)
+        bary = wp.empty(len(p), dtype=wp.vec3d)
+        dist = wp.empty(len(p), dtype=wp.float64)
+        closest_faces(mesh, verts, faces, pts, *tolerances(v, p), face, bary, dist)
+        return face.numpy().astype(np.int64), bary.numpy(), dist.numpy()
+
+
+def closest_triangles_numpy(points: np.ndarray, vertices: np.ndarray, faces: np.ndarray,
+                            k: int = 8, chunk: int = 8192, progress: bool | None = None
+                            ) -> tuple[np.ndarray, np.ndarray, np.ndarray]:
+    """Exact closest point on a triangle mesh, numpy + cKDTree (reference for the Warp method).
 
     1. Upper bound: the best of the ``k`` triangles with the nearest centroids (cKDTree).
     2. Certification: a triangle T can only be closer than that bound d if its centroid lies
        within d + r_T of the point (r_T = its centroid-to-corner radius). Triangles are binned
        by radius (factors of 2), one cKDTree per bin; each bin is searched with d + its largest
        radius, and every triangle found is tested exactly.
-    The result is the true minimum point-triangle distance, not the nearest centroid.
 
-    Args:
-        points: (P, 3) float query points.
-        vertices: (M, 3), faces: (F, 3) the target mesh (F >= 1).
-        k: nearest-centroid candidates for the initial bound.
-        chunk: points per vectorised block (memory).
-        progress: show a tqdm bar (default: only for large queries).
-    Returns:
-        tri (P,) int64 triangle index, bary (P, 3) barycentrics of the closest point,
-        dist (P,) float64 distance.
+    Arguments and result as :func:`closest_triangles`.
     """
     p = np.asarray(points, dtype=np.float64).reshape(-1, 3)
     v = np.asarray(vertices, dtype=np.float64)

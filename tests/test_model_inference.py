@@ -1,0 +1,68 @@
+"""EdgeConv's inference path (eval mode, no autograd: last ReLU + BatchNorm after the max) gives the
+values of the autograd path, with negative BatchNorm scales, padding, and through the whole SFPT."""
+
+from __future__ import annotations
+
+import numpy as np
+import torch
+import trimesh
+
+from sfpt_warp.batch import collate_meshes
+from sfpt_warp.model import SFPT, EdgeConv, MaskedBatchNorm
+
+
+def _meshes():
+    a, b = trimesh.creation.icosphere(2), trimesh.creation.capsule(1.0, 0.3, count=[6, 6])
+    return [(np.asarray(m.vertices, np.float32), np.asarray(m.faces, np.int64)) for m in (a, b)]
+
+
+def _randomise_batchnorms(module: torch.nn.Module, gen: torch.Generator) -> None:
+    """Running statistics and affine parameters away from the identity, half the scales negative."""
+    for bn in module.modules():
+        if isinstance(bn, MaskedBatchNorm):
+            C = bn.num_features
+            bn.weight.data = torch.randn(C, generator=gen)  # about half negative
+            bn.weight.data[0] = 0.0  # a zero scale too
+            bn.bias.data = torch.randn(C, generator=gen)
+            bn.running_mean.copy_(torch.randn(C, generator=gen))
+            bn.running_var.copy_(torch.rand(C, generator=gen) + 0.1)
+
+
+def test_edgeconv_inference_path_equals_autograd_path():
+    gen = torch.Generator().manual_seed(0)
+    mb = collate_meshes(_meshes())  # padded: the first mesh has more vertices
+    conv = EdgeConv(6, 32)
+    _randomise_batchnorms(conv, gen)
+    conv.eval()
+    x = mb.features() + 0.1 * torch.randn(mb.features().shape, generator=gen)
+    ref = conv(x, mb)  # grad enabled: the per-message path
+    assert ref.requires_grad
+    with torch.no_grad():
+        fast = conv(x, mb)
+    with torch.inference_mode():
+        fast2 = conv(x, mb)
+    assert (conv.mlp.norms[-1].weight < 0).any()
+    torch.testing.assert_close(fast, ref.detach(), rtol=1e-6, atol=1e-6)
+    torch.testing.assert_close(fast2, ref.detach(), rtol=1e-6, atol=1e-6)
+    pad = ~mb.mask
+    assert pad.any() and torch.all(fast[pad] == 0)
+    # train mode under no_grad (BatchNorm statistics of the batch) keeps the per-message path
+    conv.train()
+    with torch.no_grad():
+        train_out = conv(x, mb)
+    assert not torch.allclose(train_out, fast)
+
+
+def test_sfpt_skinning_and_encoder_unchanged_by_the_inference_path():
+    gen = torch.Generator().manual_seed(1)
+    net = SFPT()
+    _randomise_batchnorms(net, gen)
+    net.eval()
+    mb = collate_meshes(_meshes())
+    _, W, W_t = net.skinning(mb)
+    Z = net.encoder(mb, W_t)
+    with torch.inference_mode():
+        _, W2, W_t2 = net.skinning(mb)
+        Z2 = net.encoder(mb, W_t2)
+    torch.testing.assert_close(W2, W.detach(), rtol=1e-5, atol=1e-6)
+    torch.testing.assert_close(Z2, Z.detach(), rtol=1e-5, atol=1e-5)
