@@ -20,7 +20,7 @@ import torch.nn.functional as F
 
 from sfpt_warp.data.sample import Character, PairSample
 from sfpt_warp.errors import InputError
-from sfpt_warp.mesh.fps import farthest_point_indices
+from sfpt_warp.mesh.fps import farthest_point_indices_batch
 from sfpt_warp.mesh.topology import unique_edges, vertex_normals
 
 __all__ = [
@@ -339,4 +339,4 @@ def _fps(rests: Sequence[np.ndarray], n_samples: int, device) -> torch.Tensor | 
     """(B, S) int64 farthest-point samples of each rest mesh (-1 past its count), or None if S = 0."""
     if n_samples <= 0:
         return None
-    return torch.as_tensor(np.stack([farthest_point_indices(r, n_samples) for r in rests]), device=device)
+    return torch.as_tensor(farthest_point_indices_batch(rests, n_samples), device=device)

@@ -274,6 +274,9 @@ def test_numpy_fps_matches_torch_fps_and_feeds_the_spread_loss():
     assert fps[1, :9].tolist() == idx[1, :9].tolist() and fps[1, 9:].tolist() == [-1, -1, -1]
     assert (fps >= 0).tolist() == valid.tolist()
     assert farthest_point_indices(np.zeros((0, 3)), 4).tolist() == [-1] * 4
+    from sfpt_warp.mesh.fps import farthest_point_indices_batch
+
+    assert np.array_equal(farthest_point_indices_batch(pts, 12), fps.numpy())
     centres = torch.tensor(g.normal(size=(2, 3, 3)), requires_grad=True)
     ref = centre_spread_loss(verts, centres, n, samples_per_part=4)
     pre = centre_spread_loss(verts, centres, n, samples_per_part=4, fps=fps)

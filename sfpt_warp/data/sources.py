@@ -8,7 +8,8 @@ state gives the same samples, which makes resumed training reproduce its data st
   ``stylized_fraction`` (share of characters drawn from the split's strongly stylized pool: the
   Mixamo role), ``paired`` (False: no target ground truth, cycle-loss data), ``rest_variation``,
   ``clip_prefixes`` (keep only clips whose name starts with one of these, e.g. ``["cmu/"]`` for
-  freely licensed motion only).
+  freely licensed motion only), ``remesh`` (probability that a body gets a new topology:
+  ``sfpt_warp.data.remesh``; or a dict of ``RemeshConfig`` fields).
 - ``rest_only``: a posed anny source and an *unpaired* rest-only target (the RigNet role): the
   split's rigged characters (``characters_pack`` file, or read from the shared folder) and
   stylized anny bodies, half and half (``character_fraction``).
@@ -55,8 +56,9 @@ class AnnySource:
 
     def __init__(self, split: str, seed: int, device: str, bank: str | None = None, stylize: float = 0.0,
                  stylized_fraction: float = 0.0, paired: bool = True, rest_variation: bool = True,
-                 clip_prefixes: list[str] | None = None):
+                 clip_prefixes: list[str] | None = None, remesh: float | dict = 0.0):
         from .anny_pairs import AnnyPairSampler
+        from .remesh import RemeshConfig
         from .splits import get_split
 
         b = _bank(bank)
@@ -69,10 +71,20 @@ class AnnySource:
             b, sp.body_seed_range("ordinary"), clips=clips, stylize=stylize,
             stylized_seeds=sp.body_seed_range("stylized"), stylized_fraction=stylized_fraction,
             rest_variation=rest_variation, paired=paired, device=device, seed=seed)
+        if isinstance(remesh, dict):
+            remesh = {k: tuple(v) if isinstance(v, list) else v for k, v in remesh.items()}
+        self.remesh = RemeshConfig(**remesh) if isinstance(remesh, dict) else RemeshConfig(probability=float(remesh))
+
+    def _remeshed(self, samples: list[PairSample], rngs) -> list[PairSample]:
+        if self.remesh.probability <= 0:
+            return samples
+        from .remesh import remesh_sample
+
+        return [remesh_sample(s, r, self.remesh) for s, r in zip(samples, rngs)]
 
     def sample(self, n: int, rng: np.random.Generator) -> list[PairSample]:
         self.sampler.rng = rng
-        return self.sampler.sample(n)
+        return self._remeshed(self.sampler.sample(n), [rng] * n)
 
     def sample_each(self, rngs: list[np.random.Generator]) -> list[PairSample]:
         """One sample per generator (each drawn from its own rng), generated in one batch."""
@@ -83,7 +95,7 @@ class AnnySource:
             src += s
             tgt += t
             poses += p
-        return self.sampler.generate(src, tgt, poses)
+        return self._remeshed(self.sampler.generate(src, tgt, poses), rngs)
 
 
 def pack_characters(path: str | os.PathLike, split: str, shared_dir: str | None = None) -> int:
@@ -125,9 +137,10 @@ class RestOnlySource:
 
     def __init__(self, split: str, seed: int, device: str, bank: str | None = None,
                  characters_pack: str | None = None, character_fraction: float = 0.5,
-                 shared_dir: str | None = None, clip_prefixes: list[str] | None = None):
+                 shared_dir: str | None = None, clip_prefixes: list[str] | None = None,
+                 remesh: float | dict = 0.0):
         self.anny = AnnySource(split, seed, device, bank=bank, stylize=0.3, stylized_fraction=0.5, paired=False,
-                               clip_prefixes=clip_prefixes)
+                               clip_prefixes=clip_prefixes, remesh=remesh)
         pack = characters_pack or os.environ.get("SFPT_CHARACTERS_PACK")
         if pack:
             self.characters = load_character_pack(pack)
