@@ -317,7 +317,7 @@ class EdgeConv(nn.Module):
         out = z.new_zeros(B * N, self.c_out)
         idx = mesh.nbr_dst.unsqueeze(-1).expand(-1, self.c_out)
         out = out.scatter_reduce(0, idx, z, reduce="amax", include_self=False) * sign.to(z.dtype)
-        return bn(F.relu(out), mesh.mask.reshape(B * N)).reshape(B, N, self.c_out)
+        return bn(F.relu(out), mesh.mask.reshape(B * N), mesh.valid_rows).reshape(B, N, self.c_out)
 
 
 class GCU(nn.Module):
