@@ -3,7 +3,7 @@
 # the small files of the run to $OUT. Usage: bash benchmarks/device/train.sh MINUTES [CONFIG]
 set -uo pipefail
 minutes=${1:-8}
-config=${2:-configs/train_gpu.json}
+config=${2:-configs/train_gpu_finetune.json}
 source .device/warp-b/install.sh >/dev/null 2>&1 || true
 export PYTHONPATH=/tmp/site:$PWD PYTHONUNBUFFERED=1
 export ANNY_CACHE_DIR=$PWD/.gpu/anny_cache SFPT_MOTION_BANK=$PWD/.gpu/motion_bank.safetensors \

@@ -9,4 +9,4 @@ export ANNY_CACHE_DIR=$PWD/.gpu/anny_cache SFPT_MOTION_BANK=$PWD/.gpu/motion_ban
        SFPT_CHARACTERS_PACK=$PWD/.gpu/characters_train.safetensors SFPT_ANNY_SKINNING=lbs
 mkdir -p "${OUT:-device_out}"
 python3 benchmarks/bench_train_step.py --config "$config" --batch-sizes "${BATCHES:-16,32,64}" \
-  --precisions "${PRECISIONS:-fp32,bf16}" --steps 6 --warmup 2 --out "${OUT:-device_out}/train_step.md" 2>&1 | grep -v "^Module"
+  --precisions "${PRECISIONS:-fp32,bf16}" --steps 6 --warmup 2 --n-batches 2 --out "${OUT:-device_out}/train_step.md" 2>&1 | grep -v "^Module"
