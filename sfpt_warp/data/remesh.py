@@ -75,7 +75,9 @@ def remesh_character(ch: Character, posed: list[np.ndarray], rng: np.random.Gene
     lv, lf = decimate(v, f, max_faces=target)
     if len(lf) > target or len(lv) < 4:
         return ch, [np.asarray(p, np.float32) for p in posed]
-    mb = build_map_back(lv, rest, faces)  # new vertices expressed on the original surface
+    # new vertices expressed on the original surface; numpy: the same data on every machine (the
+    # Warp method may break exact ties differently) and no GPU context in CPU data workers
+    mb = build_map_back(lv, rest, faces, method="numpy")
     new_posed = [np.asarray(mb.apply_positions(np.asarray(p, np.float64)), np.float32) for p in posed]
     nearest = mb.corners[np.arange(len(lv)), mb.bary.argmax(1)]  # (N',) original vertex
     labels = None if ch.labels is None else np.asarray(ch.labels)[nearest]

@@ -136,7 +136,8 @@ def closest_triangles(points: np.ndarray, vertices: np.ndarray, faces: np.ndarra
                       method: str = "auto") -> tuple[np.ndarray, np.ndarray, np.ndarray]:
     """Exact closest point on a triangle mesh for each query point.
 
-    ``method="warp"``: Warp's BVH (``sfpt_kernels.closest``, on the CPU): a float32 closest-point
+    ``method="warp"``: Warp's BVH (``sfpt_kernels.closest``, on the CPU, or on CUDA where Warp
+    has no CPU backend): a float32 closest-point
     query bounds the distance, then every triangle whose box lies within that bound is tested in
     float64. ``method="numpy"``: :func:`closest_triangles_numpy` (cKDTree candidates, the
     reference). ``"auto"`` (default): Warp, or numpy where Warp cannot run. Both return the true
@@ -159,35 +160,42 @@ def closest_triangles(points: np.ndarray, vertices: np.ndarray, faces: np.ndarra
     f = np.asarray(faces, dtype=np.int64).reshape(-1, 3)
     if len(f) == 0:
         raise InputError("cannot map onto a mesh without faces")
-    if method == "warp" or (method == "auto" and len(p) and _warp_cpu()):
-        return _closest_triangles_warp(p, v, f)
+    if method == "warp" or (method == "auto" and len(p)):
+        device = _warp_device()
+        if device is not None:
+            return _closest_triangles_warp(p, v, f, device)
+        if method == "warp":
+            raise InputError("closest_triangles: method='warp' but Warp has no usable device here")
     return closest_triangles_numpy(p, v, f, k=k, chunk=chunk, progress=progress)
 
 
-def _warp_cpu() -> bool:
-    """Whether Warp and its CPU backend are available here."""
+def _warp_device() -> str | None:
+    """Where Warp can run the closest-point kernel: "cpu" if its CPU backend is there, else a CUDA
+    device (some installs ship only the CUDA backend), else None (then the numpy method runs)."""
     try:
         import warp as wp
 
-        return bool(wp.is_cpu_available())
-    except Exception:  # noqa: BLE001 - no Warp / no CPU backend: the numpy method runs
-        return False
+        if wp.is_cpu_available():
+            return "cpu"
+        return "cuda:0" if wp.is_cuda_available() else None
+    except Exception:  # noqa: BLE001 - no Warp at all
+        return None
 
 
-def _closest_triangles_warp(p: np.ndarray, v: np.ndarray, f: np.ndarray):
-    """closest_triangles on Warp's BVH, on the CPU (float64 distances, see sfpt_kernels.closest)."""
+def _closest_triangles_warp(p: np.ndarray, v: np.ndarray, f: np.ndarray, device: str = "cpu"):
+    """closest_triangles on Warp's BVH (float64 distances, see sfpt_kernels.closest) on ``device``."""
     import warp as wp
 
     from sfpt_kernels.closest import build_mesh, closest_faces, tolerances
 
     if f.min() < 0 or f.max() >= len(v):
         raise InputError(f"closest_triangles: face indices outside [0, {len(v)})")
-    with wp.ScopedDevice("cpu"):
-        mesh, verts, faces = build_mesh(v, f)
-        pts = wp.array(p, dtype=wp.vec3d)
-        face = wp.empty(len(p), dtype=wp.int32)
-        bary = wp.empty(len(p), dtype=wp.vec3d)
-        dist = wp.empty(len(p), dtype=wp.float64)
+    with wp.ScopedDevice(device):
+        mesh, verts, faces = build_mesh(v, f, device=device)
+        pts = wp.array(p, dtype=wp.vec3d, device=device)
+        face = wp.empty(len(p), dtype=wp.int32, device=device)
+        bary = wp.empty(len(p), dtype=wp.vec3d, device=device)
+        dist = wp.empty(len(p), dtype=wp.float64, device=device)
         closest_faces(mesh, verts, faces, pts, *tolerances(v, p), face, bary, dist)
         return face.numpy().astype(np.int64), bary.numpy(), dist.numpy()
 
@@ -413,11 +421,12 @@ class MapBack:
 
 
 def build_map_back(points: np.ndarray, low_vertices: np.ndarray, low_faces: np.ndarray,
-                   k: int = 8) -> MapBack:
+                   k: int = 8, method: str = "auto") -> MapBack:
     """Tie full-resolution points (N, 3) to a low-resolution mesh (exact closest triangle).
 
     Points and low-resolution mesh in the same frame and units (e.g. both normalised).
     Degenerate low-resolution triangles are not used as targets (their frame is undefined).
+    ``method``: of :func:`closest_triangles`.
     """
     p = np.asarray(points, dtype=np.float64).reshape(-1, 3)
     lv = np.asarray(low_vertices, dtype=np.float64)
@@ -426,7 +435,7 @@ def build_map_back(points: np.ndarray, low_vertices: np.ndarray, low_faces: np.n
     good = np.nonzero(np.abs(frames[:, 2]).sum(axis=1) > 0)[0]
     if len(good) == 0:
         raise InputError("the low-resolution mesh has no non-degenerate triangle to map onto")
-    t_local, bary, _ = closest_triangles(p, lv, lf[good], k=k)
+    t_local, bary, _ = closest_triangles(p, lv, lf[good], k=k, method=method)
     tri = good[t_local]
     corners = lf[tri]
     q = np.einsum("nk,nkd->nd", bary, lv[corners])
