@@ -33,6 +33,7 @@ def main(argv=None) -> int:
     ap.add_argument("--device", default="cuda" if torch.cuda.is_available() else "cpu")
     ap.add_argument("--reps", type=int, default=5)
     ap.add_argument("--refine", action="store_true")
+    ap.add_argument("--refine-steps", type=int, default=300, help="with --refine: also time this many steps, no early stop")
     a = ap.parse_args(argv)
     warnings.filterwarnings("ignore", message=".*decimated to")  # expected: the target is above 5k faces
     src_rest = trimesh.load(ASSETS_DIR / "source_rest.ply", process=False)
@@ -65,7 +66,32 @@ def main(argv=None) -> int:
     print(f"| **warm transfer, median of {a.reps}** | **{1e3 * med:.0f}** |")
     for k, v in stages.items():
         print(f"| ... of which {k} | {1e3 * statistics.median(v):.0f} |")
+    if a.refine:
+        print(f"| refinement alone, {a.refine_steps} steps, no early stop (median of {a.reps}) | "
+              f"{1e3 * refine_fixed_steps(pt, src_rest, src_pose, tgt, a.refine_steps, a.reps, a.device):.0f} |")
     return 0
+
+
+def refine_fixed_steps(pt, src_rest, src_pose, tgt, steps: int, reps: int, device: str) -> float:
+    """Median seconds of ``steps`` refinement steps on the network's prediction, early stop off."""
+    from sfpt_warp.mesh.topology import unique_edges
+    from sfpt_warp.refine import refine_transforms
+
+    src, prep, _, pred, _ = pt.run(src_rest, [src_pose], tgt)
+    dev, dt = pred.quats.device, pred.quats.dtype
+    rest = torch.as_tensor(prep.net.vertices, dtype=dt, device=dev)[None].contiguous()
+    edges = torch.as_tensor(unique_edges(prep.net.faces, len(prep.net.vertices)), dtype=torch.int64, device=dev)
+    times = []
+    for _ in range(reps):
+        _sync(device)
+        t0 = time.perf_counter()
+        _, _, info = refine_transforms(rest, pred.weights, pred.centres.reshape(1, -1, 3).contiguous(), pred.quats, pred.translations,
+                                       edges, source=(pred.src_rot.to(dt), pred.src_trans.to(dt)), steps=steps,
+                                       tol=0.0)
+        _sync(device)
+        times.append(time.perf_counter() - t0)
+        assert int(info.steps.max()) == steps, info.steps
+    return statistics.median(times)
 
 
 if __name__ == "__main__":
