@@ -125,8 +125,11 @@ def test_ddp_gloo_two_processes_match_one(tmp_path):
         torch.testing.assert_close(r0[k], r1[k], rtol=0, atol=0)  # identical across ranks
     l1, l2 = _losses(Path(cfg1.out_dir)), _losses(Path(cfg2.out_dir))
     assert len(l1) == len(l2) == 3
-    # step 1: same weights, same global batch, synchronised BatchNorm -> the same loss
-    np.testing.assert_allclose(l2[0], l1[0], rtol=1e-5)
+    # step 1: same weights, same global batch, synchronised BatchNorm -> the same loss, up to
+    # float32 rounding: DDP normalises with the explicit synchronised formulas, one process with
+    # torch's fused batch_norm (same maths: equal to 1e-13 in float64, ~1e-4 apart in float32
+    # through the network's ~100 BatchNorm layers)
+    np.testing.assert_allclose(l2[0], l1[0], rtol=3e-4)
     # later steps: the same curve (Adam's first steps amplify float-rounding differences of
     # near-zero gradients, so parameters are not bitwise equal to the one-process run)
     np.testing.assert_allclose(l2, l1, rtol=0.05)
