@@ -6,15 +6,20 @@ minutes=${1:-8}
 config=${2:-configs/train_gpu_finetune.json}
 source .device/warp-b/install.sh >/dev/null 2>&1 || true
 export PYTHONPATH=/tmp/site:$PWD PYTHONUNBUFFERED=1
-export ANNY_CACHE_DIR=$PWD/.gpu/anny_cache SFPT_MOTION_BANK=$PWD/.gpu/motion_bank.safetensors \
-       SFPT_CHARACTERS_PACK=$PWD/.gpu/characters_train.safetensors \
+data=${GPU_DATA:-$PWD/.gpu}  # lease.sh unpacks the data to /tmp/gpu once per machine
+[ -d "$data" ] || data=/tmp/gpu
+export ANNY_CACHE_DIR=$data/anny_cache SFPT_MOTION_BANK=$data/motion_bank.safetensors \
+       SFPT_CHARACTERS_PACK=$data/characters_train.safetensors \
        SFPT_ANNY_SKINNING=lbs  # CPU data workers: no Warp CPU backend on that machine
 run="$(python3 -c 'import tempfile; print(tempfile.gettempdir())')/sfpt_run"  # survives between calls on a warm machine
+if [ -d .resume ] && [ ! -f "$run/last.json" ]; then  # a fresh machine: continue a run from carried checkpoint files
+  mkdir -p "$run" && cp .resume/* "$run"/
+fi
 python3 -m sfpt_warp.train --config "$config" --out "$run" --max-minutes "$minutes" 2>&1 \
   | tr '\r' '\n' | grep -v "^Module" | awk 'NR % 20 == 1 || /sfpt|Error|error|Traceback/' | tail -60
 out=${OUT:-device_out}
 mkdir -p "$out"
-cp "$run"/best.safetensors "$run"/last.json "$run"/metrics.jsonl "$run"/curves.png "$run"/config.json "$out"/ 2>/dev/null
+cp "$run"/best.safetensors "$run"/last.safetensors "$run"/last.json "$run"/metrics.jsonl "$run"/curves.png "$run"/config.json "$out"/ 2>/dev/null
 python3 - "$run" <<'PY'
 import json, sys
 rows = [json.loads(l) for l in open(sys.argv[1] + "/metrics.jsonl")]
