@@ -434,8 +434,8 @@ def blend(rest: wp.array, weights: wp.array, affine: wp.array, n_verts: wp.array
 
     ``tiled``: use :func:`blend_tiled_kernel` (coalesced weight reads through shared memory).
     Default: off, unless the environment sets ``SFPT_LBS_TILED=1`` (then on CUDA while a
-    (TILE, K) weight tile fits in 48 KiB of shared memory). The tiled kernel is tested on CPU
-    only; it becomes the CUDA default once it has been run and measured on a GPU.
+    (TILE, K) weight tile fits in 48 KiB of shared memory). The tiled kernel is tested on CPU and
+    CUDA (H100); it becomes the CUDA default once it has been timed faster on a GPU.
     """
     B, N = rest.shape
     device = rest.device
