@@ -238,6 +238,7 @@ def main(argv=None) -> int:
     p.add_argument("--n-self", type=int, default=16,
                    help="self-transfer cases of anny-test and test-humanoids targets each (0 = none)")
     p.add_argument("--batch-size", type=int, default=8)
+    p.add_argument("--refine", action="store_true", help="also score sfpt_refine (network + test-time refinement)")
     p.add_argument("--seed", type=int, default=0)
     a = p.parse_args(argv)
     if a.shared_dir is None:
@@ -247,6 +248,8 @@ def main(argv=None) -> int:
     sets = build_datasets(a)
     net = SFPTMethod(a.weights, device=a.device, batch_size=a.batch_size)
     methods = [RestBaseline(), NNDisplacement(), RotationFieldTransfer(), net]
+    if a.refine:
+        methods.append(SFPTMethod(a.weights, device=a.device, batch_size=a.batch_size, name="sfpt_refine", refine=True))
     res = evaluate(methods, sets, out, batch_size=a.batch_size)
     targets = check_targets(res)
     names = [m.name for m in methods]

@@ -120,3 +120,33 @@ def test_shipped_weights_beat_rest_on_anny_test_pairs(shared_dir, shipped):
     assert np.mean(per_case["sfpt"] < per_case["rest"]) >= 0.75
     # its parts follow anny's rig consistently across bodies (measured 0.92 / 0.92 on 62 bodies)
     assert summ["sfpt"]["sem_pred_to_gt"] > 0.8 and summ["sfpt"]["sem_gt_to_pred"] > 0.8
+
+
+def test_refined_method_is_batched_like_single_cases_and_changes_the_prediction():
+    """sfpt_refine: padded batches give what single cases give (refinement is per target), the
+    prediction moves away from the network's and keeps edge lengths at least as well."""
+    pairs = _mixed_sizes()
+    plain = SFPTMethod(batch_size=4)
+    refined = SFPTMethod(batch_size=4, refine=True, name="sfpt_refine")
+    batched = refined.predict_batch(pairs)
+    base = plain.predict_batch(pairs)
+    for s, pb, p0 in zip(pairs, batched, base):
+        p1 = refined.predict(s)
+        assert pb.verts.shape == p0.verts.shape and np.isfinite(pb.verts).all()
+        # the network's batched and single outputs differ by ~2e-5 (float32 summation order) and
+        # Adam's normalised steps amplify that to ~1e-3 of the height; per-target independence
+        # with identical inputs is exact (tests/test_refine.py)
+        np.testing.assert_allclose(pb.verts, p1.verts, atol=3e-3)
+        np.testing.assert_array_equal(pb.weights, p0.weights)  # refinement keeps the weights
+    moved = max(np.abs(pb.verts - p0.verts).max() for pb, p0 in zip(batched, base))
+    assert moved > 1e-4
+
+    def edge_err(s, v):
+        from sfpt_warp.mesh.topology import unique_edges
+
+        e = unique_edges(s.tgt.faces, len(s.tgt.rest))
+        rest = np.linalg.norm(s.tgt.rest[e[:, 0]] - s.tgt.rest[e[:, 1]], axis=1)
+        return np.abs(np.linalg.norm(v[e[:, 0]] - v[e[:, 1]], axis=1) - rest).mean()
+
+    assert np.mean([edge_err(s, pb.verts) for s, pb in zip(pairs, batched)]) <= \
+        np.mean([edge_err(s, p0.verts) for s, p0 in zip(pairs, base)]) * 1.001

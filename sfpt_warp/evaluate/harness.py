@@ -299,6 +299,13 @@ def _register_builtins() -> None:
 
     register_method("sfpt", sfpt)
 
+    def sfpt_refine():  # the same followed by test-time refinement (sfpt_warp.refine, defaults)
+        from sfpt_warp.evaluate.network import SFPTMethod
+
+        return SFPTMethod(device="auto", name="sfpt_refine", refine=True)
+
+    register_method("sfpt_refine", sfpt_refine)
+
     def characters(groups):
         def make(args):
             from sfpt_warp.evaluate.datasets import character_pairs

@@ -38,16 +38,21 @@ class SFPTMethod:
         device: torch device ("cpu", "cuda", "cuda:N"; "auto" = CUDA when present).
         batch_size: cases per forward pass inside :meth:`predict_batch`.
         name: the method's name in the tables.
+        refine: also run test-time refinement of the part transforms (``sfpt_warp.refine`` with
+            its defaults and the source's part transforms as pseudo ground truth), batched; the
+            prediction is then the refined LBS.
     Raises:
         InputError: missing / unreadable weights, or weights that do not fit the network.
     """
 
-    def __init__(self, weights=None, device="cpu", batch_size: int = 8, name: str = "sfpt", model=None):
+    def __init__(self, weights=None, device="cpu", batch_size: int = 8, name: str = "sfpt", model=None,
+                 refine: bool = False):
         from sfpt_warp.transfer import _pick_device, load_model
 
         if batch_size < 1:
             raise InputError(f"SFPTMethod: batch_size must be >= 1, got {batch_size}")
         self.name = name
+        self.refine = bool(refine)
         self.batch_size = int(batch_size)
         self.device = _pick_device(device)
         if model is not None:
@@ -71,14 +76,15 @@ class SFPTMethod:
             out.extend(self._forward(list(samples[i:i + self.batch_size])))
         return out
 
-    @torch.no_grad()
     def _forward(self, samples: list[PairSample]) -> list[Prediction]:
         from sfpt_warp.batch import collate_pairs
 
         blind = [replace(s, tgt_posed=None) for s in samples]  # the network never sees the GT
         batch = collate_pairs(blind, self.device)
-        out = self.model(batch, cycle=False)
-        verts = out.tgt_pred.detach().to("cpu", torch.float64).numpy()
+        with torch.no_grad():
+            out = self.model(batch, cycle=False)
+        pred = self._refined(out, batch.tgt_rest) if self.refine else out.tgt_pred
+        verts = pred.detach().to("cpu", torch.float64).numpy()
         weights = out.tgt_weights.detach().to("cpu", torch.float64).numpy()
         preds = []
         for b, s in enumerate(samples):
@@ -86,3 +92,15 @@ class SFPTMethod:
             preds.append(Prediction(verts=np.ascontiguousarray(verts[b, :n]),
                                     weights=np.ascontiguousarray(weights[b, :n])))
         return preds
+
+    @staticmethod
+    def _refined(out, tgt) -> torch.Tensor:
+        """(B, Nt, 3) LBS of the refined target transforms (padded targets, counts respected)."""
+        from sfpt_warp.model import OPS
+        from sfpt_warp.refine import refine_transforms
+
+        q, t, _ = refine_transforms(tgt.verts, out.tgt_weights, out.tgt_centres, out.tgt_quat, out.tgt_trans,
+                                    tgt.edges, n_verts=tgt.n_verts, n_edges=tgt.n_edges,
+                                    source=(out.src_rot, out.src_trans))
+        with torch.no_grad():
+            return OPS.lbs(tgt.verts, out.tgt_weights, out.tgt_centres, q, t, n_verts=tgt.n_verts)
