@@ -239,6 +239,7 @@ def main(argv=None) -> int:
                    help="self-transfer cases of anny-test and test-humanoids targets each (0 = none)")
     p.add_argument("--batch-size", type=int, default=8)
     p.add_argument("--refine", action="store_true", help="also score sfpt_refine (network + test-time refinement)")
+    p.add_argument("--refine-w-edge", type=float, default=None, help="with --refine: the edge weight (default: refine's)")
     p.add_argument("--seed", type=int, default=0)
     a = p.parse_args(argv)
     if a.shared_dir is None:
@@ -249,7 +250,9 @@ def main(argv=None) -> int:
     net = SFPTMethod(a.weights, device=a.device, batch_size=a.batch_size)
     methods = [RestBaseline(), NNDisplacement(), RotationFieldTransfer(), net]
     if a.refine:
-        methods.append(SFPTMethod(a.weights, device=a.device, batch_size=a.batch_size, name="sfpt_refine", refine=True))
+        opts = {} if a.refine_w_edge is None else {"w_edge": a.refine_w_edge}
+        methods.append(SFPTMethod(a.weights, device=a.device, batch_size=a.batch_size, name="sfpt_refine", refine=True,
+                                  refine_options=opts))
     res = evaluate(methods, sets, out, batch_size=a.batch_size)
     targets = check_targets(res)
     names = [m.name for m in methods]

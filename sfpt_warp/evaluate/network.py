@@ -41,18 +41,20 @@ class SFPTMethod:
         refine: also run test-time refinement of the part transforms (``sfpt_warp.refine`` with
             its defaults and the source's part transforms as pseudo ground truth), batched; the
             prediction is then the refined LBS.
+        refine_options: keyword arguments for ``refine_transforms`` (e.g. ``{"w_edge": 100}``).
     Raises:
         InputError: missing / unreadable weights, or weights that do not fit the network.
     """
 
     def __init__(self, weights=None, device="cpu", batch_size: int = 8, name: str = "sfpt", model=None,
-                 refine: bool = False):
+                 refine: bool = False, refine_options: dict | None = None):
         from sfpt_warp.transfer import _pick_device, load_model
 
         if batch_size < 1:
             raise InputError(f"SFPTMethod: batch_size must be >= 1, got {batch_size}")
         self.name = name
         self.refine = bool(refine)
+        self.refine_options = dict(refine_options or {})
         self.batch_size = int(batch_size)
         self.device = _pick_device(device)
         if model is not None:
@@ -83,7 +85,7 @@ class SFPTMethod:
         batch = collate_pairs(blind, self.device)
         with torch.no_grad():
             out = self.model(batch, cycle=False)
-        pred = self._refined(out, batch.tgt_rest) if self.refine else out.tgt_pred
+        pred = self._refined(out, batch.tgt_rest, self.refine_options) if self.refine else out.tgt_pred
         verts = pred.detach().to("cpu", torch.float64).numpy()
         weights = out.tgt_weights.detach().to("cpu", torch.float64).numpy()
         preds = []
@@ -94,13 +96,13 @@ class SFPTMethod:
         return preds
 
     @staticmethod
-    def _refined(out, tgt) -> torch.Tensor:
+    def _refined(out, tgt, options: dict) -> torch.Tensor:
         """(B, Nt, 3) LBS of the refined target transforms (padded targets, counts respected)."""
         from sfpt_warp.model import OPS
         from sfpt_warp.refine import refine_transforms
 
         q, t, _ = refine_transforms(tgt.verts, out.tgt_weights, out.tgt_centres, out.tgt_quat, out.tgt_trans,
                                     tgt.edges, n_verts=tgt.n_verts, n_edges=tgt.n_edges,
-                                    source=(out.src_rot, out.src_trans))
+                                    source=(out.src_rot, out.src_trans), **options)
         with torch.no_grad():
             return OPS.lbs(tgt.verts, out.tgt_weights, out.tgt_centres, q, t, n_verts=tgt.n_verts)
