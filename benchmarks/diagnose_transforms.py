@@ -1,0 +1,81 @@
+"""Where does the network's error sit: skinning weights, part rotations or part translations?
+
+    python benchmarks/diagnose_transforms.py --shared-dir ../shared --bank .gpu/motion_bank.safetensors \
+        [--split val] [--n 32] [--weights W.safetensors]
+
+On anny pairs with ground truth, the network predicts target weights W and part transforms
+(R, t). The best transforms *for those weights* are the weighted Procrustes fit of the target rest
+onto its ground-truth pose (R*, t*: t is the displacement of each part's weighted centroid, the
+same centres the LBS turns about). Scoring LBS with every mix of predicted and best-fit rotations
+and translations says which of the three limits the result. Also printed: the pseudo ground truth
+(the source's transforms applied to the target) and the mean rotation / translation errors.
+PMD in % of the target's height, mean over the pairs (network space).
+"""
+
+from __future__ import annotations
+
+import argparse
+import os
+from dataclasses import replace
+
+import numpy as np
+import torch
+
+from sfpt_warp.batch import collate_pairs
+from sfpt_warp.evaluate.datasets import anny_split_pairs
+from sfpt_warp.model import OPS, quaternion_to_matrix
+from sfpt_warp.transfer import load_model
+from sfpt_warp.weights import DEFAULT_WEIGHTS
+
+
+def main(argv=None) -> int:
+    p = argparse.ArgumentParser(description=__doc__, formatter_class=argparse.RawDescriptionHelpFormatter)
+    p.add_argument("--shared-dir", default=os.environ.get("SFPT_SHARED_DIR"))
+    p.add_argument("--bank", default=os.environ.get("SFPT_MOTION_BANK"))
+    p.add_argument("--split", default="val", choices=["train", "val", "test"])
+    p.add_argument("--n", type=int, default=32)
+    p.add_argument("--weights", default=str(DEFAULT_WEIGHTS))
+    p.add_argument("--seed", type=int, default=0)
+    a = p.parse_args(argv)
+    pairs = anny_split_pairs(a.n, a.split, "ordinary", shared_dir=a.shared_dir, bank=a.bank, seed=a.seed)
+    net = load_model(a.weights)
+    batch = collate_pairs([replace(s, tgt_posed=None) for s in pairs], "cpu")  # the network never sees the GT
+    gt = collate_pairs(pairs, "cpu").tgt_posed
+    with torch.no_grad():
+        out = net(batch, cycle=False)
+        tgt = batch.tgt_rest
+        W, C, n = out.tgt_weights, out.tgt_centres, tgt.n_verts
+        mask = tgt.mask.float()
+
+        def pmd(R, t) -> float:
+            pred = OPS.lbs(tgt.verts, W, C, R, t, n_verts=n)
+            return float((((pred - gt).norm(dim=-1) * mask).sum(1) / mask.sum(1)).mean() * 100)
+
+        R_net, t_net = quaternion_to_matrix(out.tgt_quat), out.tgt_trans
+        R_fit, t_fit = OPS.weighted_procrustes(tgt.verts, gt, W, n_verts=n)  # t = centroid displacement
+        rows = [
+            ("network (predicted W, R, t)", pmd(R_net, t_net)),
+            ("best-fit R*, t* for the predicted W", pmd(R_fit, t_fit)),
+            ("network R + best-fit t*", pmd(R_net, t_fit)),
+            ("best-fit R* + network t", pmd(R_fit, t_net)),
+            ("pseudo ground truth (source R^s, t^s)", pmd(out.src_rot, out.src_trans)),
+            ("network R + source t^s", pmd(R_net, out.src_trans)),
+        ]
+        mass = W.sum(1)
+        cos = ((torch.einsum("bkij,bkij->bk", R_net, R_fit) - 1) / 2).clamp(-1, 1)
+        ang = torch.rad2deg(torch.arccos(cos))
+        terr = (t_net - t_fit).norm(dim=-1) * 100
+    print(f"{len(pairs)} anny {a.split} pairs, weights {os.path.basename(a.weights)}\n")
+    print("| transforms used in the LBS | PMD |\n|---|---:|")
+    for name, v in rows:
+        print(f"| {name} | {v:.2f} |")
+    w = lambda x: float((x * mass).sum() / mass.sum())  # noqa: E731 - weighted by part size
+    print(f"\nrotation error vs best fit: {w(ang):.1f}° (part-size weighted mean), "
+          f"{float(ang[mass > 5].median()):.1f}° median over parts with > 5 vertices")
+    print(f"translation error vs best fit: {w(terr):.2f} % of height (weighted mean); "
+          f"best-fit |t*| {w(t_fit.norm(dim=-1) * 100):.2f} %")
+    return 0
+
+
+if __name__ == "__main__":
+    raise SystemExit(main())
