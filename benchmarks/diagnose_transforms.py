@@ -61,6 +61,19 @@ def main(argv=None) -> int:
             ("pseudo ground truth (source R^s, t^s)", pmd(out.src_rot, out.src_trans)),
             ("network R + source t^s", pmd(R_net, out.src_trans)),
         ]
+        # whole-body displacement (centroid of the posed mesh minus centroid at rest): the network's
+        # prediction shifted to the ground truth's, or to the source's (a test-time estimate)
+        m3 = mask[..., None]
+        centroid = lambda v, m: (v * m).sum(1) / m.sum(1)  # noqa: E731
+        pred0 = OPS.lbs(tgt.verts, W, C, R_net, t_net, n_verts=n)
+        d_net = centroid(pred0, m3) - centroid(tgt.verts, m3)
+        d_gt = centroid(gt, m3) - centroid(tgt.verts, m3)
+        ms = batch.src_rest.mask.float()[..., None]
+        d_src = centroid(batch.src_posed.verts, ms) - centroid(batch.src_rest.verts, ms)
+        rows += [
+            ("network R, t shifted to the ground truth's whole-body displacement", pmd(R_net, t_net + (d_gt - d_net)[:, None])),
+            ("network R, t shifted to the source's whole-body displacement", pmd(R_net, t_net + (d_src - d_net)[:, None])),
+        ]
         mass = W.sum(1)
         cos = ((torch.einsum("bkij,bkij->bk", R_net, R_fit) - 1) / 2).clamp(-1, 1)
         ang = torch.rad2deg(torch.arccos(cos))
@@ -74,6 +87,8 @@ def main(argv=None) -> int:
           f"{float(ang[mass > 5].median()):.1f}° median over parts with > 5 vertices")
     print(f"translation error vs best fit: {w(terr):.2f} % of height (weighted mean); "
           f"best-fit |t*| {w(t_fit.norm(dim=-1) * 100):.2f} %")
+    print(f"whole-body displacement error: network {float((d_net - d_gt).norm(dim=-1).mean() * 100):.2f} %, "
+          f"source's {float((d_src - d_gt).norm(dim=-1).mean() * 100):.2f} % of height (mean over pairs)")
     return 0
 
 
