@@ -70,3 +70,29 @@ def test_remesh_sample_is_deterministic_and_respects_probability():
     assert remesh_sample(s, np.random.default_rng(5), RemeshConfig(probability=0.0)) is s
     unpaired = PairSample(ch, _rigid(ch.rest), ch, None, meta={})
     assert remesh_sample(unpaired, np.random.default_rng(5), cfg).tgt_posed is None
+
+
+def test_templates_apply_to_any_body_of_the_topology_exactly_and_fall_back_otherwise():
+    from sfpt_warp.data.remesh import apply_template, build_templates
+
+    ch = _char()
+    cfg = RemeshConfig(probability=1.0, templates=3)
+    tpls = build_templates(ch.rest, ch.faces, 3, seed=7, cfg=cfg)
+    again = build_templates(ch.rest, ch.faces, 3, seed=7, cfg=cfg)
+    assert len(tpls) == 3 and all(np.array_equal(a.bary, b.bary) for a, b in zip(tpls, again))
+    # another body of the same topology: a bent, stretched capsule
+    other = Character("other", (_bend(ch.rest.astype(np.float64)) * [1.0, 1.3, 0.8]).astype(np.float32),
+                      ch.faces, labels=ch.labels)
+    assert tpls[0].fits(other)
+    new, (posed,) = apply_template(tpls[0], other, [_rigid(other.rest.astype(np.float64))])
+    _, _, d = closest_triangles(new.rest.astype(np.float64), other.rest.astype(np.float64), ch.faces)
+    assert d.max() < 1e-5  # on the body's own surface
+    np.testing.assert_allclose(posed, _rigid(new.rest.astype(np.float64)), atol=2e-6)
+    assert len(new.faces) == len(tpls[0].faces) and new.labels.shape == (len(new.rest),)
+    # a character of another topology is re-meshed directly
+    sphere = trimesh.creation.icosphere(3)
+    alien = Character("sphere", np.asarray(sphere.vertices, np.float32), np.asarray(sphere.faces), labels=None)
+    assert not tpls[0].fits(alien)
+    s = remesh_sample(PairSample(alien, alien.rest, other, None, meta={}), np.random.default_rng(1), cfg, tpls)
+    assert s.src.name.endswith("+remesh") and s.tgt.name.endswith("+remesh")
+    assert any(np.array_equal(s.tgt.faces, t.faces) for t in tpls)

@@ -14,6 +14,13 @@ every posed frame, the part labels and their confidences onto the new vertices:
 
 Positions stay in network space (+Y up, +Z front, height 1); the rest mesh is not re-normalised
 (decimation moves the bounding box by far less than the data's own variation).
+
+Re-meshing costs ~60 ms a character (the exact closest-point search dominates), which made the
+data workers the bottleneck of GPU training. Bodies that share one topology (every anny body) can
+instead use **templates** (``RemeshConfig.templates`` > 0): a fixed bank of re-meshings computed
+once on a reference body, each a list of (original triangle, barycentrics) per new vertex, applied
+to any body of that topology by interpolation (microseconds). The new vertices then lie exactly on
+each body's own rest and posed surfaces (no offsets).
 """
 
 from __future__ import annotations
@@ -25,7 +32,8 @@ import numpy as np
 from ..mesh.decimate import build_map_back, decimate
 from .sample import Character, PairSample
 
-__all__ = ["RemeshConfig", "remesh_character", "remesh_sample"]
+__all__ = ["RemeshConfig", "RemeshTemplate", "build_templates", "apply_template", "remesh_character",
+           "remesh_sample"]
 
 
 @dataclass(frozen=True)
@@ -45,6 +53,7 @@ class RemeshConfig:
     subdivide: float = 0.5
     faces_fraction: tuple[float, float] = (0.35, 0.95)
     max_faces: int = 5000
+    templates: int = 0  # > 0: this many precomputed re-meshings for bodies of one shared topology
 
 
 def _subdivide(verts: np.ndarray, faces: np.ndarray) -> tuple[np.ndarray, np.ndarray]:
@@ -88,16 +97,84 @@ def remesh_character(ch: Character, posed: list[np.ndarray], rng: np.random.Gene
     return out, new_posed
 
 
-def remesh_sample(s: PairSample, rng: np.random.Generator, cfg: RemeshConfig = RemeshConfig()) -> PairSample:
+@dataclass(frozen=True)
+class RemeshTemplate:
+    """One re-meshing of a fixed topology (N vertices, F faces) as interpolation weights.
+
+    Attributes:
+        faces: (F', 3) int64 the new triangles.
+        corners: (N', 3) int64 original vertices of the triangle each new vertex lies on.
+        bary: (N', 3) float64 its barycentric coordinates there (rows sum to 1).
+        n_verts: N, the topology's vertex count; source_faces: (F, 3) the topology's faces.
+    """
+
+    faces: np.ndarray
+    corners: np.ndarray
+    bary: np.ndarray
+    n_verts: int
+    source_faces: np.ndarray
+
+    def fits(self, ch: Character) -> bool:
+        """Whether ``ch`` has the topology this template was made for."""
+        f = np.asarray(ch.faces)
+        return len(ch.rest) == self.n_verts and (f is self.source_faces or np.array_equal(f, self.source_faces))
+
+
+def build_templates(rest: np.ndarray, faces: np.ndarray, n: int, seed: int,
+                    cfg: RemeshConfig = RemeshConfig()) -> list[RemeshTemplate]:
+    """``n`` re-meshings of the mesh (rest (N, 3), faces (F, 3)), drawn as ``remesh_character``
+    draws them, from the random stream ``[seed, i]`` each (deterministic)."""
+    rest = np.asarray(rest, np.float64)
+    faces = np.asarray(faces, np.int64)
+    out = []
+    for i in range(n):
+        rng = np.random.default_rng([seed, i])
+        v, f = (_subdivide(rest, faces) if rng.uniform() < cfg.subdivide else (rest, faces))
+        lo, hi = cfg.faces_fraction
+        target = int(min(cfg.max_faces, max(4, rng.uniform(lo, hi) * len(f))))
+        lv, lf = decimate(v, f, max_faces=target)
+        if len(lf) > target or len(lv) < 4:
+            continue
+        mb = build_map_back(lv, rest, faces, method="numpy")
+        out.append(RemeshTemplate(lf, mb.corners, mb.bary, len(rest), faces))
+    return out
+
+
+def apply_template(tpl: RemeshTemplate, ch: Character, posed: list[np.ndarray]) -> tuple[Character, list[np.ndarray]]:
+    """``ch`` (of the template's topology) and its posed frames on the template's new vertices:
+    every position is the barycentric interpolation on that mesh's own surface."""
+    def interp(x):
+        x = np.asarray(x, np.float64)
+        return np.einsum("nkd,nk->nd", x[tpl.corners], tpl.bary).astype(np.float32)
+
+    nearest = tpl.corners[np.arange(len(tpl.bary)), tpl.bary.argmax(1)]
+    labels = None if ch.labels is None else np.asarray(ch.labels)[nearest]
+    out = replace(ch, name=f"{ch.name}+remesh", rest=interp(ch.rest), faces=tpl.faces, labels=labels)
+    conf = getattr(ch, "label_confidence", None)
+    if conf is not None:
+        out.label_confidence = np.asarray(conf)[nearest]
+    return out, [interp(p) for p in posed]
+
+
+def _remesh_one(ch: Character, posed: list[np.ndarray], rng: np.random.Generator, cfg: RemeshConfig,
+                templates: list[RemeshTemplate] | None):
+    if templates and templates[0].fits(ch):
+        return apply_template(templates[int(rng.integers(len(templates)))], ch, posed)
+    return remesh_character(ch, posed, rng, cfg)
+
+
+def remesh_sample(s: PairSample, rng: np.random.Generator, cfg: RemeshConfig = RemeshConfig(),
+                  templates: list[RemeshTemplate] | None = None) -> PairSample:
     """Re-mesh the source (with its posed frame) and the target (with its ground truth, if any),
-    each with probability ``cfg.probability``. Deterministic given ``rng``'s state."""
+    each with probability ``cfg.probability``; characters that fit ``templates`` use one of them
+    (drawn by ``rng``), others are re-meshed here. Deterministic given ``rng``'s state."""
     src, src_posed = s.src, s.src_posed
     tgt, tgt_posed = s.tgt, s.tgt_posed
     if rng.uniform() < cfg.probability:
-        src, (src_posed,) = remesh_character(src, [src_posed], rng, cfg)
+        src, (src_posed,) = _remesh_one(src, [src_posed], rng, cfg, templates)
     if rng.uniform() < cfg.probability:
         frames = [] if tgt_posed is None else [tgt_posed]
-        tgt, frames = remesh_character(tgt, frames, rng, cfg)
+        tgt, frames = _remesh_one(tgt, frames, rng, cfg, templates)
         tgt_posed = frames[0] if frames else None
     if src is s.src and tgt is s.tgt:
         return s

@@ -74,13 +74,30 @@ class AnnySource:
         if isinstance(remesh, dict):
             remesh = {k: tuple(v) if isinstance(v, list) else v for k, v in remesh.items()}
         self.remesh = RemeshConfig(**remesh) if isinstance(remesh, dict) else RemeshConfig(probability=float(remesh))
+        self._templates = None
+        self._seed = seed
+
+    def remesh_templates(self) -> list:
+        """The re-meshing templates (``remesh.templates`` > 0), built once on a fixed reference
+        body (seed 0 of the ordinary pool's generator, at rest): the same on every process."""
+        if self._templates is None:
+            from .anny_pairs import PoseRef
+            from .remesh import build_templates
+
+            body = self.sampler.bodies([0], stylize=0.0)
+            clip = self.sampler.bank.clips[0].name
+            rest, _, _ = self.sampler.meshes(body, [PoseRef(clip, 0)])
+            self._templates = build_templates(rest[0].float().cpu().numpy(), self.sampler.faces,
+                                              self.remesh.templates, self._seed, self.remesh)
+        return self._templates
 
     def _remeshed(self, samples: list[PairSample], rngs) -> list[PairSample]:
         if self.remesh.probability <= 0:
             return samples
         from .remesh import remesh_sample
 
-        return [remesh_sample(s, r, self.remesh) for s, r in zip(samples, rngs)]
+        templates = self.remesh_templates() if self.remesh.templates > 0 else None
+        return [remesh_sample(s, r, self.remesh, templates) for s, r in zip(samples, rngs)]
 
     def sample(self, n: int, rng: np.random.Generator) -> list[PairSample]:
         self.sampler.rng = rng
