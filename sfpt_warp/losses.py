@@ -48,6 +48,7 @@ class LossConfig:
     rec: float = 1.0
     cycle: float = 1.0
     transformation: float = 1.0
+    translation_scale: float = 1.0  # × the translation part of the transformation term (1 = the authors')
     pseudo: float = 0.3
     edge: float = 100.0
     centre_spread: float = 1.0
@@ -117,12 +118,15 @@ def transformation_targets(tgt_rest: torch.Tensor, tgt_posed: torch.Tensor, tgt_
 
 
 def transformation_loss(pred_t: torch.Tensor, pred_q: torch.Tensor, gt_t: torch.Tensor, gt_q: torch.Tensor,
-                        part_mask: torch.Tensor, select: torch.Tensor | None = None) -> torch.Tensor:
-    """``L_T = mean_b mean_{k occupied} ( ‖t_k − t*_k‖_1 + min(‖q_k − q*_k‖_1, ‖q_k + q*_k‖_1) )``.
+                        part_mask: torch.Tensor, select: torch.Tensor | None = None,
+                        translation_scale: float = 1.0) -> torch.Tensor:
+    """``L_T = mean_b mean_{k occupied} ( s·‖t_k − t*_k‖_1 + min(‖q_k − q*_k‖_1, ‖q_k + q*_k‖_1) )``.
 
-    pred_t, gt_t: (B, K, 3); pred_q, gt_q: (B, K, 4) unit xyzw; part_mask: (B, K) bool; select: (B,).
+    pred_t, gt_t: (B, K, 3); pred_q, gt_q: (B, K, 4) unit xyzw; part_mask: (B, K) bool; select: (B,);
+    s = ``translation_scale`` (1: the authors' loss; the decoded translations carry most of the
+    error, docs/results.md).
     """
-    per_part = (pred_t - gt_t).abs().sum(-1) + quaternion_l1(pred_q, gt_q)
+    per_part = translation_scale * (pred_t - gt_t).abs().sum(-1) + quaternion_l1(pred_q, gt_q)
     return masked_mesh_mean(per_part, part_mask, select)
 
 
@@ -280,7 +284,8 @@ def total_loss(out: SFPTOutput, batch: PairBatch, cfg: LossConfig | None = None,
     if bool(paired.any()):
         terms["rec"] = reconstruction_loss(out.tgt_pred, batch.tgt_posed, t.mask, paired)
         gq, gt, occ = transformation_targets(t.verts, batch.tgt_posed, out.tgt_weights, out.tgt_centres, t.n_verts)
-        terms["transformation"] = transformation_loss(out.tgt_trans, out.tgt_quat, gt, gq, occ, paired)
+        terms["transformation"] = transformation_loss(out.tgt_trans, out.tgt_quat, gt, gq, occ, paired,
+                                                      cfg.translation_scale)
     else:
         terms["rec"] = terms["transformation"] = zero
     unpaired = ~paired

@@ -96,6 +96,8 @@ def test_transformation_loss_known_value_and_empty_parts_ignored():
     assert transformation_loss(pred_t, pred_q, gt_t, gt_q, occ).item() == pytest.approx(0.6)
     occ_all = torch.ones(1, 3, dtype=torch.bool)
     assert transformation_loss(pred_t, pred_q, gt_t, gt_q, occ_all).item() == pytest.approx(0.6 + 2.0 / 3)
+    t_only = transformation_loss(pred_t, gt_q, gt_t, gt_q, occ)  # translation part alone
+    assert transformation_loss(pred_t, gt_q, gt_t, gt_q, occ, translation_scale=5.0).item() == pytest.approx(5 * t_only.item())
 
 
 def test_transformation_targets_flag_parts_without_vertices():
