@@ -68,6 +68,7 @@ class TrainConfig:
     max_minutes: float | None = None
     num_workers: int = 0  # > 0: build batches in that many background processes (CPU sources)
     init_weights: str | None = None  # fresh runs start from these weights (.safetensors; "bundled" = shipped)
+    freeze: list = field(default_factory=list)  # SFPT parts kept fixed, in eval mode: "skinning", "encoder", "decoder"
 
     @classmethod
     def from_json(cls, path: str | os.PathLike) -> "TrainConfig":
@@ -208,7 +209,7 @@ def model_weights(model: torch.nn.Module) -> dict[str, torch.Tensor]:
 @torch.no_grad()
 def validate(model: SFPT, samples: list, device, batch_size: int = 8) -> dict:
     """Mean PMD (% of height, uncentred) of the paired ``samples``, model in eval mode."""
-    was = model.training
+    modes = [(m, m.training) for m in model.modules()]  # restored one by one (frozen parts stay in eval)
     model.eval()
     errs = []
     for i in range(0, len(samples), batch_size):
@@ -218,8 +219,29 @@ def validate(model: SFPT, samples: list, device, batch_size: int = 8) -> dict:
         d = (out.tgt_pred - b.tgt_posed).norm(dim=-1)  # (B, N)
         m = b.tgt_rest.mask.float()
         errs.extend(((d * m).sum(1) / m.sum(1) * 100).tolist())
-    model.train(was)
+    for m, mode in modes:
+        m.train(mode)
     return {"pmd": float(np.mean(errs)) if errs else float("nan"), "n": len(errs)}
+
+
+FREEZABLE = ("skinning", "encoder", "decoder")
+
+
+def freeze_parts(model: SFPT, names) -> None:
+    """Keep the named parts of ``model`` fixed: no gradients, and (see :func:`train_mode`) eval
+    mode, so their BatchNorm layers use the running statistics, as at inference."""
+    for n in names:
+        if n not in FREEZABLE:
+            raise InputError(f"freeze: unknown part {n!r}; choose from {list(FREEZABLE)}")
+        for p in getattr(model, n).parameters():
+            p.requires_grad_(False)
+
+
+def train_mode(model: SFPT, frozen) -> None:
+    """Training mode for everything but the frozen parts (eval mode: running statistics)."""
+    model.train()
+    for n in frozen:
+        getattr(model, n).eval()
 
 
 # ----------------------------------------------------------------------------- plots
@@ -335,7 +357,9 @@ def train(cfg: TrainConfig, sources: dict | None = None, val_sets: dict | None =
     torch.manual_seed(cfg.seed)  # identical initial weights on every rank
     run = Path(cfg.out_dir)
     model = SFPT().to(device)
-    opt = torch.optim.AdamW(model.parameters(), lr=cfg.lr, weight_decay=cfg.weight_decay)
+    freeze_parts(model, cfg.freeze)
+    opt = torch.optim.AdamW([p for p in model.parameters() if p.requires_grad], lr=cfg.lr,
+                            weight_decay=cfg.weight_decay)
     loss_cfg = LossConfig(**cfg.loss)
     state = load_checkpoint(run, model, opt, device)
     resumed = state is not None
@@ -366,7 +390,7 @@ def train(cfg: TrainConfig, sources: dict | None = None, val_sets: dict | None =
                dynamic_ncols=True)
     window_t, window_n = time.time(), 0
     stop_reason = "steps"
-    model.train()
+    train_mode(model, cfg.freeze)
     batches = _batch_stream(cfg, sources, rank, per_rank, state["step"], device)
     while state["step"] < cfg.steps:
         step = state["step"]
@@ -382,7 +406,7 @@ def train(cfg: TrainConfig, sources: dict | None = None, val_sets: dict | None =
         opt.zero_grad(set_to_none=True)
         loss.backward()
         if cfg.grad_clip:
-            torch.nn.utils.clip_grad_norm_(model.parameters(), cfg.grad_clip)
+            torch.nn.utils.clip_grad_norm_([p for p in model.parameters() if p.requires_grad], cfg.grad_clip)
         opt.step()
         state["step"] = step + 1
         state["samples"] += cfg.batch_size

@@ -173,3 +173,29 @@ def test_init_weights_start_a_fresh_run_from_given_weights(tmp_path):
     save_tensors(bad, {"x": torch.zeros(2)})
     with pytest.raises(InputError, match="do not fit"):
         train(_cfg(tmp_path / "c", steps=1, init_weights=str(bad)))
+
+
+def test_frozen_parts_stay_fixed_and_in_eval_mode(tmp_path):
+    """freeze: the frozen parts' weights and BatchNorm running statistics do not change (eval mode),
+    the decoder trains; an unknown part is a clear error."""
+    from sfpt_warp.train import freeze_parts, train_mode
+
+    train(_cfg(tmp_path / "a", steps=2, init_weights="bundled"))  # reference: everything trains
+    state = train(_cfg(tmp_path / "b", steps=3, init_weights="bundled", freeze=["skinning", "encoder"])).state
+    assert state["step"] == 3
+    from sfpt_warp.weights import DEFAULT_WEIGHTS
+
+    before = load_tensors(DEFAULT_WEIGHTS)
+    after = {k[6:]: v for k, v in load_tensors(Path(tmp_path / "b" / "run") / "last.safetensors").items()
+             if k.startswith("model.")}
+    for k in before:
+        same = torch.equal(before[k], after[k])
+        assert same == (not k.startswith("decoder.")), k  # running_mean / running_var included
+    from sfpt_warp.model import SFPT
+
+    m = SFPT()
+    freeze_parts(m, ["encoder"])
+    train_mode(m, ["encoder"])
+    assert m.skinning.training and not m.encoder.training and not any(p.requires_grad for p in m.encoder.parameters())
+    with pytest.raises(InputError, match="unknown part"):
+        freeze_parts(m, ["head"])
