@@ -2,10 +2,10 @@
 # On the GPU machine: install Warp + wheels, run the kernel tests on CUDA, the kernel benchmark on a
 # reduced grid (the target points), then one pose transfer (+ refinement) on CUDA.
 set -uo pipefail
-source .device/warp-b/install.sh
-python3 -m pip install -q --no-index --no-deps --no-compile --target /tmp/site .gpuwhl/*.whl
-ln -sfn "$PWD/kernels" /tmp/site/sfpt_kernels  # the kernels/ directory is imported as sfpt_kernels
-export PYTHONPATH=/tmp/site:$PWD PYTHONUNBUFFERED=1 SFPT_TEST_DEVICES=cuda
+source benchmarks/device/paths.sh || exit 1
+python3 -m pip install -q --no-index --no-deps --no-compile --target "$site" .gpuwhl/*.whl
+ln -sfn "$PWD/kernels" "$site/sfpt_kernels"  # the kernels/ directory is imported as sfpt_kernels
+export SFPT_TEST_DEVICES=cuda
 out=${OUT:-device_out}
 mkdir -p "$out"
 nvidia-smi --query-gpu=name,memory.total,driver_version --format=csv

@@ -2,20 +2,21 @@
 # The second call of a GPU lease (after `bash .device/warp-a/stage.sh`), carrying .device/warp-b,
 # .gpuwhl_min (trimesh, roma, tqdm, fast-simplification wheels), .annyslim (anny without the data
 # files its compact cache replaces) and .gpuz (motion bank + anny cache + train characters, gzipped):
-# installs everything under /tmp (kept on a warm machine), runs the CUDA tests, then trains MINUTES.
+# installs everything in the machine's temp dir (kept on a warm machine: benchmarks/device/paths.sh),
+# runs the CUDA tests, then trains MINUTES.
 # Later calls on the same machine need no carried files: `bash benchmarks/device/train.sh MINUTES`.
 set -uo pipefail
 minutes=${1:-7}
-source .device/warp-b/install.sh
-python3 -m pip install -q --no-index --no-deps --no-compile --target /tmp/site .gpuwhl_min/*.whl
-tar xzf .annyslim/anny-slim.tar.gz -C /tmp/site
-mkdir -p /tmp/gpu && tar xzf .gpuz/gpu.tar.gz -C /tmp/gpu
-ln -sfn "$PWD/kernels" /tmp/site/sfpt_kernels  # kernels/ is imported as sfpt_kernels
-export PYTHONPATH=/tmp/site:$PWD PYTHONUNBUFFERED=1 SFPT_TEST_DEVICES=cuda
+source benchmarks/device/paths.sh || exit 1
+python3 -m pip install -q --no-index --no-deps --no-compile --target "$site" .gpuwhl_min/*.whl
+tar xzf .annyslim/anny-slim.tar.gz -C "$site"
+mkdir -p "$gpu_data" && tar xzf .gpuz/gpu.tar.gz -C "$gpu_data"
+ln -sfn "$PWD/kernels" "$site/sfpt_kernels"  # kernels/ is imported as sfpt_kernels
+export SFPT_TEST_DEVICES=cuda
 out=${OUT:-device_out}
 mkdir -p "$out"
 nvidia-smi --query-gpu=name,memory.total,driver_version --format=csv,noheader
 timeout 100 python3 -m pytest -q -p no:cacheprovider tests/test_bridge.py tests/test_kernels_centroids.py \
   tests/test_kernels_skinning.py tests/test_kernels_edges.py tests/test_kernels_procrustes.py tests/test_mesh_closest.py \
   -k cuda 2>&1 | tail -6 | tee "$out/cuda_tests.txt"
-GPU_DATA=/tmp/gpu bash benchmarks/device/train.sh "$minutes"
+GPU_DATA=$gpu_data bash benchmarks/device/train.sh "$minutes"

@@ -4,13 +4,8 @@
 set -uo pipefail
 minutes=${1:-8}
 config=${2:-configs/train_gpu_finetune.json}
-source .device/warp-b/install.sh >/dev/null 2>&1 || true
-export PYTHONPATH=/tmp/site:$PWD PYTHONUNBUFFERED=1
-data=${GPU_DATA:-$PWD/.gpu}  # lease.sh unpacks the data to /tmp/gpu once per machine
-[ -d "$data" ] || data=/tmp/gpu
-export ANNY_CACHE_DIR=$data/anny_cache SFPT_MOTION_BANK=$data/motion_bank.safetensors \
-       SFPT_CHARACTERS_PACK=$data/characters_train.safetensors \
-       SFPT_ANNY_SKINNING=lbs  # CPU data workers: no Warp CPU backend on that machine
+source benchmarks/device/paths.sh || exit 1
+sfpt_data_env
 run="$(python3 -c 'import tempfile; print(tempfile.gettempdir())')/sfpt_run"  # survives between calls on a warm machine
 if [ -d .resume ] && [ ! -f "$run/last.json" ]; then  # a fresh machine: continue a run from carried checkpoint files
   mkdir -p "$run" && cp .resume/* "$run"/

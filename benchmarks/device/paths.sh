@@ -1,0 +1,23 @@
+# Sourced by the device scripts: where things live on the GPU machine, derived, not hard-coded.
+# - site: the Python prefix Warp's part-B install.sh puts first on PYTHONPATH (our wheels go there
+#   too); remembered in the machine's temp dir for later calls that do not carry .device/warp-b.
+# - gpu_data: the unpacked training data (lease.sh), in the machine's temp dir, or $GPU_DATA.
+tmp=$(python3 -c 'import tempfile; print(tempfile.gettempdir())')
+marker="$tmp/sfpt_device_site"
+if [ -f .device/warp-b/install.sh ] && source .device/warp-b/install.sh >/dev/null 2>&1; then
+  site=${PYTHONPATH%%:*}
+  echo "$site" > "$marker"
+elif [ -f "$marker" ]; then
+  site=$(cat "$marker")
+else
+  echo "paths.sh: Warp is not installed on this machine: run the lease's first two calls" >&2
+  return 1
+fi
+export PYTHONPATH=$site:$PWD PYTHONUNBUFFERED=1
+gpu_data=${GPU_DATA:-$tmp/sfpt_gpu_data}
+
+# Training data and anny settings for the CPU data workers (no Warp CPU backend there).
+sfpt_data_env() {
+  export ANNY_CACHE_DIR=$gpu_data/anny_cache SFPT_MOTION_BANK=$gpu_data/motion_bank.safetensors \
+         SFPT_CHARACTERS_PACK=$gpu_data/characters_train.safetensors SFPT_ANNY_SKINNING=lbs
+}
