@@ -358,8 +358,8 @@ def train(cfg: TrainConfig, sources: dict | None = None, val_sets: dict | None =
     run = Path(cfg.out_dir)
     model = SFPT().to(device)
     freeze_parts(model, cfg.freeze)
-    opt = torch.optim.AdamW([p for p in model.parameters() if p.requires_grad], lr=cfg.lr,
-                            weight_decay=cfg.weight_decay)
+    trainable = [p for p in model.parameters() if p.requires_grad]
+    opt = torch.optim.AdamW(trainable, lr=cfg.lr, weight_decay=cfg.weight_decay)
     loss_cfg = LossConfig(**cfg.loss)
     state = load_checkpoint(run, model, opt, device)
     resumed = state is not None
@@ -406,7 +406,7 @@ def train(cfg: TrainConfig, sources: dict | None = None, val_sets: dict | None =
         opt.zero_grad(set_to_none=True)
         loss.backward()
         if cfg.grad_clip:
-            torch.nn.utils.clip_grad_norm_([p for p in model.parameters() if p.requires_grad], cfg.grad_clip)
+            torch.nn.utils.clip_grad_norm_(trainable, cfg.grad_clip)
         opt.step()
         state["step"] = step + 1
         state["samples"] += cfg.batch_size

@@ -79,7 +79,7 @@ def test_templates_apply_to_any_body_of_the_topology_exactly_and_fall_back_other
     cfg = RemeshConfig(probability=1.0, templates=3)
     tpls = build_templates(ch.rest, ch.faces, 3, seed=7, cfg=cfg)
     again = build_templates(ch.rest, ch.faces, 3, seed=7, cfg=cfg)
-    assert len(tpls) == 3 and all(np.array_equal(a.bary, b.bary) for a, b in zip(tpls, again))
+    assert len(tpls) == 3 and all(np.array_equal(a.map.bary, b.map.bary) for a, b in zip(tpls, again))
     # another body of the same topology: a bent, stretched capsule
     other = Character("other", (_bend(ch.rest.astype(np.float64)) * [1.0, 1.3, 0.8]).astype(np.float32),
                       ch.faces, labels=ch.labels)

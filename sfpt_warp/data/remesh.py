@@ -64,6 +64,29 @@ def _subdivide(verts: np.ndarray, faces: np.ndarray) -> tuple[np.ndarray, np.nda
     return np.asarray(v, np.float64), np.asarray(f, np.int64)
 
 
+def _draw_decimation(rest: np.ndarray, faces: np.ndarray, rng: np.random.Generator,
+                     cfg: RemeshConfig) -> tuple[np.ndarray, np.ndarray] | None:
+    """One random re-meshing of (rest (N, 3) float64, faces (F, 3)): optional subdivision, then
+    decimation to a drawn face count. Returns (vertices, faces), or None if decimation failed."""
+    v, f = (_subdivide(rest, faces) if rng.uniform() < cfg.subdivide else (rest, faces))
+    lo, hi = cfg.faces_fraction
+    target = int(min(cfg.max_faces, max(4, rng.uniform(lo, hi) * len(f))))
+    lv, lf = decimate(v, f, max_faces=target)
+    return None if len(lf) > target or len(lv) < 4 else (lv, lf)
+
+
+def _on_new_mesh(ch: Character, rest: np.ndarray, faces: np.ndarray, mb) -> Character:
+    """``ch`` with new rest vertices / faces; labels and confidences from the corner of each new
+    vertex's triangle (in ``mb``, a MapBack onto the original mesh) with the largest barycentric."""
+    nearest = mb.corners[np.arange(len(mb.bary)), mb.bary.argmax(1)]  # (N',) original vertex
+    labels = None if ch.labels is None else np.asarray(ch.labels)[nearest]
+    out = replace(ch, name=f"{ch.name}+remesh", rest=np.asarray(rest, np.float32), faces=faces, labels=labels)
+    conf = getattr(ch, "label_confidence", None)
+    if conf is not None:
+        out.label_confidence = np.asarray(conf)[nearest]
+    return out
+
+
 def remesh_character(ch: Character, posed: list[np.ndarray], rng: np.random.Generator,
                      cfg: RemeshConfig = RemeshConfig()) -> tuple[Character, list[np.ndarray]]:
     """A re-meshed copy of ``ch`` and of its posed frames (always re-meshed; see ``remesh_sample``).
@@ -78,23 +101,15 @@ def remesh_character(ch: Character, posed: list[np.ndarray], rng: np.random.Gene
     """
     rest = np.asarray(ch.rest, np.float64)
     faces = np.asarray(ch.faces, np.int64)
-    v, f = (_subdivide(rest, faces) if rng.uniform() < cfg.subdivide else (rest, faces))
-    lo, hi = cfg.faces_fraction
-    target = int(min(cfg.max_faces, max(4, rng.uniform(lo, hi) * len(f))))
-    lv, lf = decimate(v, f, max_faces=target)
-    if len(lf) > target or len(lv) < 4:
+    drawn = _draw_decimation(rest, faces, rng, cfg)
+    if drawn is None:
         return ch, [np.asarray(p, np.float32) for p in posed]
+    lv, lf = drawn
     # new vertices expressed on the original surface; numpy: the same data on every machine (the
     # Warp method may break exact ties differently) and no GPU context in CPU data workers
     mb = build_map_back(lv, rest, faces, method="numpy")
     new_posed = [np.asarray(mb.apply_positions(np.asarray(p, np.float64)), np.float32) for p in posed]
-    nearest = mb.corners[np.arange(len(lv)), mb.bary.argmax(1)]  # (N',) original vertex
-    labels = None if ch.labels is None else np.asarray(ch.labels)[nearest]
-    out = replace(ch, name=f"{ch.name}+remesh", rest=np.asarray(lv, np.float32), faces=lf, labels=labels)
-    conf = getattr(ch, "label_confidence", None)
-    if conf is not None:
-        out.label_confidence = np.asarray(conf)[nearest]
-    return out, new_posed
+    return _on_new_mesh(ch, lv, lf, mb), new_posed
 
 
 @dataclass(frozen=True)
@@ -103,14 +118,13 @@ class RemeshTemplate:
 
     Attributes:
         faces: (F', 3) int64 the new triangles.
-        corners: (N', 3) int64 original vertices of the triangle each new vertex lies on.
-        bary: (N', 3) float64 its barycentric coordinates there (rows sum to 1).
+        map: MapBack of the new vertices onto the topology (``corners``, ``bary`` per new vertex;
+            its offsets are not used: positions are interpolated on each body's own surface).
         n_verts: N, the topology's vertex count; source_faces: (F, 3) the topology's faces.
     """
 
     faces: np.ndarray
-    corners: np.ndarray
-    bary: np.ndarray
+    map: object
     n_verts: int
     source_faces: np.ndarray
 
@@ -128,15 +142,10 @@ def build_templates(rest: np.ndarray, faces: np.ndarray, n: int, seed: int,
     faces = np.asarray(faces, np.int64)
     out = []
     for i in range(n):
-        rng = np.random.default_rng([seed, i])
-        v, f = (_subdivide(rest, faces) if rng.uniform() < cfg.subdivide else (rest, faces))
-        lo, hi = cfg.faces_fraction
-        target = int(min(cfg.max_faces, max(4, rng.uniform(lo, hi) * len(f))))
-        lv, lf = decimate(v, f, max_faces=target)
-        if len(lf) > target or len(lv) < 4:
-            continue
-        mb = build_map_back(lv, rest, faces, method="numpy")
-        out.append(RemeshTemplate(lf, mb.corners, mb.bary, len(rest), faces))
+        drawn = _draw_decimation(rest, faces, np.random.default_rng([seed, i]), cfg)
+        if drawn is not None:
+            mb = build_map_back(drawn[0], rest, faces, method="numpy")
+            out.append(RemeshTemplate(drawn[1], mb, len(rest), faces))
     return out
 
 
@@ -144,16 +153,9 @@ def apply_template(tpl: RemeshTemplate, ch: Character, posed: list[np.ndarray]) 
     """``ch`` (of the template's topology) and its posed frames on the template's new vertices:
     every position is the barycentric interpolation on that mesh's own surface."""
     def interp(x):
-        x = np.asarray(x, np.float64)
-        return np.einsum("nkd,nk->nd", x[tpl.corners], tpl.bary).astype(np.float32)
+        return tpl.map.apply(np.asarray(x, np.float64)).astype(np.float32)
 
-    nearest = tpl.corners[np.arange(len(tpl.bary)), tpl.bary.argmax(1)]
-    labels = None if ch.labels is None else np.asarray(ch.labels)[nearest]
-    out = replace(ch, name=f"{ch.name}+remesh", rest=interp(ch.rest), faces=tpl.faces, labels=labels)
-    conf = getattr(ch, "label_confidence", None)
-    if conf is not None:
-        out.label_confidence = np.asarray(conf)[nearest]
-    return out, [interp(p) for p in posed]
+    return _on_new_mesh(ch, interp(ch.rest), tpl.faces, tpl.map), [interp(p) for p in posed]
 
 
 def _remesh_one(ch: Character, posed: list[np.ndarray], rng: np.random.Generator, cfg: RemeshConfig,
