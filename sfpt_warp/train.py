@@ -36,7 +36,7 @@ from .batch import collate_pairs
 from .checkpoint import load_optimizer, load_tensors, optimizer_tensors, save_json, save_tensors
 from .errors import InputError
 from .losses import LossConfig, total_loss
-from .model import SFPT
+from .model import SFPT, MaskedBatchNorm
 
 
 @dataclass
@@ -69,6 +69,7 @@ class TrainConfig:
     num_workers: int = 0  # > 0: build batches in that many background processes (CPU sources)
     init_weights: str | None = None  # fresh runs start from these weights (.safetensors; "bundled" = shipped)
     freeze: list = field(default_factory=list)  # SFPT parts kept fixed, in eval mode: "skinning", "encoder", "decoder"
+    norm_eval: list = field(default_factory=list)  # parts that train with their BatchNorms on running statistics
 
     @classmethod
     def from_json(cls, path: str | os.PathLike) -> "TrainConfig":
@@ -237,11 +238,20 @@ def freeze_parts(model: SFPT, names) -> None:
             p.requires_grad_(False)
 
 
-def train_mode(model: SFPT, frozen) -> None:
-    """Training mode for everything but the frozen parts (eval mode: running statistics)."""
+def train_mode(model: SFPT, frozen, norm_eval=()) -> None:
+    """Training mode for everything but the frozen parts (eval mode: running statistics) and the
+    BatchNorm layers of the ``norm_eval`` parts, which normalise with their running statistics (and
+    leave them unchanged) while the parts' weights still train: the features such a part passes on
+    are the ones it passes on at inference, so there is no train/inference normalisation mismatch."""
     model.train()
     for n in frozen:
         getattr(model, n).eval()
+    for n in norm_eval:
+        if n not in FREEZABLE:
+            raise InputError(f"norm_eval: unknown part {n!r}; choose from {list(FREEZABLE)}")
+        for mod in getattr(model, n).modules():
+            if isinstance(mod, MaskedBatchNorm):
+                mod.eval()
 
 
 # ----------------------------------------------------------------------------- plots
@@ -390,7 +400,7 @@ def train(cfg: TrainConfig, sources: dict | None = None, val_sets: dict | None =
                dynamic_ncols=True)
     window_t, window_n = time.time(), 0
     stop_reason = "steps"
-    train_mode(model, cfg.freeze)
+    train_mode(model, cfg.freeze, cfg.norm_eval)
     batches = _batch_stream(cfg, sources, rank, per_rank, state["step"], device)
     while state["step"] < cfg.steps:
         step = state["step"]

@@ -199,3 +199,29 @@ def test_frozen_parts_stay_fixed_and_in_eval_mode(tmp_path):
     assert m.skinning.training and not m.encoder.training and not any(p.requires_grad for p in m.encoder.parameters())
     with pytest.raises(InputError, match="unknown part"):
         freeze_parts(m, ["head"])
+
+
+def test_norm_eval_trains_weights_on_running_statistics(tmp_path):
+    """norm_eval: the part's weights (and BatchNorm affine terms) train, its running statistics
+    stay as loaded, and its BatchNorm layers alone are in eval mode."""
+    from sfpt_warp.model import SFPT, MaskedBatchNorm
+    from sfpt_warp.train import train_mode
+    from sfpt_warp.weights import DEFAULT_WEIGHTS
+
+    train(_cfg(tmp_path / "b", steps=3, init_weights="bundled", freeze=["skinning"],
+               norm_eval=["encoder", "decoder"]))
+    before = load_tensors(DEFAULT_WEIGHTS)
+    after = {k[6:]: v for k, v in load_tensors(Path(tmp_path / "b" / "run") / "last.safetensors").items()
+             if k.startswith("model.")}
+    stats = [k for k in before if k.endswith(("running_mean", "running_var", "num_batches_tracked"))]
+    assert stats and all(torch.equal(before[k], after[k]) for k in stats)
+    weights = [k for k in before if k.startswith(("encoder.", "decoder.")) and k not in stats]
+    assert any(not torch.equal(before[k], after[k]) for k in weights)
+    assert all(torch.equal(before[k], after[k]) for k in before if k.startswith("skinning."))
+    m = SFPT()
+    train_mode(m, [], ["encoder"])
+    assert m.encoder.training and m.decoder.training
+    norms = [mod for mod in m.encoder.modules() if isinstance(mod, MaskedBatchNorm)]
+    assert norms and not any(mod.training for mod in norms)
+    with pytest.raises(InputError, match="unknown part"):
+        train_mode(m, [], ["head"])

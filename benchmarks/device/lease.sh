@@ -3,7 +3,8 @@
 # .gpuwhl_min (trimesh, roma, tqdm, fast-simplification wheels), .annyslim (anny without the data
 # files its compact cache replaces) and .gpuz (motion bank + anny cache + train characters, gzipped):
 # installs everything in the machine's temp dir (kept on a warm machine: benchmarks/device/paths.sh),
-# runs the CUDA tests, then trains MINUTES.
+# runs the CUDA tests, then trains MINUTES (with CONFIG, default train.sh's).
+# Usage: bash benchmarks/device/lease.sh MINUTES [CONFIG]
 # Later calls on the same machine need no carried files: `bash benchmarks/device/train.sh MINUTES`.
 set -uo pipefail
 minutes=${1:-7}
@@ -19,4 +20,4 @@ nvidia-smi --query-gpu=name,memory.total,driver_version --format=csv,noheader
 timeout 100 python3 -m pytest -q -p no:cacheprovider tests/test_bridge.py tests/test_kernels_centroids.py \
   tests/test_kernels_skinning.py tests/test_kernels_edges.py tests/test_kernels_procrustes.py tests/test_mesh_closest.py \
   -k cuda 2>&1 | tail -6 | tee "$out/cuda_tests.txt"
-GPU_DATA=$gpu_data bash benchmarks/device/train.sh "$minutes"
+GPU_DATA=$gpu_data bash benchmarks/device/train.sh "$minutes" ${2:-}
