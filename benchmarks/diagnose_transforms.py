@@ -28,6 +28,35 @@ from sfpt_warp.transfer import load_model
 from sfpt_warp.weights import DEFAULT_WEIGHTS
 
 
+def joint_translations(V, W, C, R, t0, mask, lam=1e-2, min_share=0.05):
+    """Part translations that make adjacent parts agree at their joints, given rotations R.
+
+    Joint of parts j, k = the rest vertices weighted by W_j W_k; both parts must carry it to the
+    same posed point: R_j (J − c_j) + c_j + t_j = R_k (J − c_k) + c_k + t_k (weight A_jk = Σ W_j W_k,
+    pairs with A_jk < min_share × min(mass_j, mass_k) dropped), plus λ × mass_k |t_k − t0_k|².
+    A weighted graph Laplacian solve, float64, per sample. V (B, N, 3), W (B, N, K), C (B, K, 3),
+    R (B, K, 3, 3), t0 (B, K, 3), mask (B, N) -> (B, K, 3).
+    """
+    dtype = t0.dtype
+    V, W, C, R, t0 = (x.double() for x in (V, W, C, R, t0))
+    W = W * mask.double()[..., None]
+    B, N, K = W.shape
+    A = torch.einsum("bnj,bnk->bjk", W, W)
+    J = torch.einsum("bnj,bnk,bnd->bjkd", W, W, V) / A.clamp_min(1e-12)[..., None]
+    mass = W.sum(1)
+    keep = A >= min_share * torch.minimum(mass[:, :, None], mass[:, None, :])
+    eye = torch.eye(K, dtype=torch.bool)
+    A = torch.where(keep & ~eye, A, torch.zeros_like(A))
+    # posed joint as carried by part j: p_j = R_j (J - c_j) + c_j + t_j ; want p_j = p_k
+    Pj = torch.einsum("bjde,bjke->bjkd", R, J - C[:, :, None]) + C[:, :, None]  # (B, K, K, 3) part j carries J_jk
+    e = Pj - Pj.transpose(1, 2)  # (B, j, k, 3): p_j - p_k without translations
+    # minimise sum_jk A_jk |e_jk + t_j - t_k|^2 / 2 + lam sum_k m_k |t_k - t0_k|^2
+    L = torch.diag_embed(A.sum(2)) - A
+    M = torch.diag_embed(lam * mass)
+    rhs = -(A[..., None] * e).sum(2) + lam * mass[..., None] * t0
+    return torch.linalg.solve(L + M, rhs).to(dtype)
+
+
 def main(argv=None) -> int:
     p = argparse.ArgumentParser(description=__doc__, formatter_class=argparse.RawDescriptionHelpFormatter)
     p.add_argument("--shared-dir", default=os.environ.get("SFPT_SHARED_DIR"))
@@ -74,6 +103,12 @@ def main(argv=None) -> int:
             ("network R, t shifted to the ground truth's whole-body displacement", pmd(R_net, t_net + (d_gt - d_net)[:, None])),
             ("network R, t shifted to the source's whole-body displacement", pmd(R_net, t_net + (d_src - d_net)[:, None])),
         ]
+        for lam in (1e-3, 1e-2, 1e-1):
+            t_j = joint_translations(tgt.verts, W, C, R_net, t_net, mask, lam)
+            rows.append((f"network R + joint-consistent t (prior λ {lam:g})", pmd(R_net, t_j)))
+        predj = OPS.lbs(tgt.verts, W, C, R_net, t_j, n_verts=n)
+        d_j = centroid(predj, m3) - centroid(tgt.verts, m3)
+        rows.append(("  the same, shifted to the ground truth's whole-body displacement", pmd(R_net, t_j + (d_gt - d_j)[:, None])))
         mass = W.sum(1)
         cos = ((torch.einsum("bkij,bkij->bk", R_net, R_fit) - 1) / 2).clamp(-1, 1)
         ang = torch.rad2deg(torch.arccos(cos))

@@ -141,6 +141,18 @@ def matrix_to_quaternion(R: torch.Tensor) -> torch.Tensor:
     return torch.where(q[..., 3:4] < 0, -q, q)
 
 
+def quat_mul(a: torch.Tensor, b: torch.Tensor) -> torch.Tensor:
+    """Hamilton product a ⊗ b of quaternions (..., 4) xyzw: rotate by b, then by a."""
+    ax, ay, az, aw = a.unbind(-1)
+    bx, by, bz, bw = b.unbind(-1)
+    return torch.stack([
+        aw * bx + ax * bw + ay * bz - az * by,
+        aw * by - ax * bz + ay * bw + az * bx,
+        aw * bz + ax * by - ay * bx + az * bw,
+        aw * bw - ax * bx - ay * by - az * bz,
+    ], -1)  # fmt: skip
+
+
 def quaternion_to_matrix(q: torch.Tensor) -> torch.Tensor:
     """Quaternions xyzw (normalised here) → (..., 3, 3) rotation matrices acting on column vectors."""
     x, y, z, w = F.normalize(q, dim=-1).unbind(-1)
@@ -424,10 +436,28 @@ class TransformationDecoder(nn.Module):
         with torch.no_grad():
             self.net[-1].bias.copy_(torch.tensor([0, 0, 0, 0, 0, 0, 1.0]))
 
-    def forward(self, dz_src: torch.Tensor, z_tgt: torch.Tensor, t_src: torch.Tensor):
-        """(B, K, 128), (B, K, 128), (B, K, 7) → translations (B, K, 3), unit quaternions (B, K, 4)."""
+        self.anchor = False
+
+    def _raw(self, dz_src, z_tgt, t_src):
         out = self.net(torch.cat([dz_src, z_tgt, t_src], dim=-1))
         return out[..., :3], F.normalize(out[..., 3:], dim=-1, eps=1e-8)
+
+    def forward(self, dz_src: torch.Tensor, z_tgt: torch.Tensor, t_src: torch.Tensor):
+        """(B, K, 128), (B, K, 128), (B, K, 7) → translations (B, K, 3), unit quaternions (B, K, 4).
+
+        With ``anchor`` set, the output is composed with the inverse of the decoder's output for
+        no motion (``dz = 0``, identity source transforms) on the same target, so a source at rest
+        gives the identity on any target: ``q = q_d ⊗ q_a*``, ``t = t_d − R(q) t_a`` (transforms
+        about the part centres).
+        """
+        t, q = self._raw(dz_src, z_tgt, t_src)
+        if not self.anchor:
+            return t, q
+        ident = torch.zeros_like(t_src)
+        ident[..., 6] = 1
+        t_a, q_a = self._raw(torch.zeros_like(dz_src), z_tgt, ident)
+        q = quat_mul(q, q_a * q_a.new_tensor([-1.0, -1.0, -1.0, 1.0]))
+        return t - (quaternion_to_matrix(q) @ t_a[..., None])[..., 0], q
 
 
 # ----------------------------------------------------------------------------------------------

@@ -35,6 +35,7 @@ import torch
 import torch.nn.functional as F
 
 from sfpt_warp.errors import InputError
+from sfpt_warp.model import quat_mul
 from sfpt_warp.ops import edge_length_loss, lbs
 
 __all__ = ["TRANS_SCALE", "RefineInfo", "quat_mul", "delta_quat", "refine_transforms", "refine_loss_terms"]
@@ -78,18 +79,6 @@ class RefineInfo:
 
 # ----------------------------------------------------------------------------------------------
 # Rotation helpers (xyzw)
-
-
-def quat_mul(a: torch.Tensor, b: torch.Tensor) -> torch.Tensor:
-    """Hamilton product a ⊗ b of quaternions (..., 4) xyzw: rotate by b, then by a."""
-    ax, ay, az, aw = a.unbind(-1)
-    bx, by, bz, bw = b.unbind(-1)
-    return torch.stack([
-        aw * bx + ax * bw + ay * bz - az * by,
-        aw * by - ax * bz + ay * bw + az * bx,
-        aw * bz + ax * by - ay * bx + az * bw,
-        aw * bw - ax * bx - ay * by - az * bz,
-    ], -1)  # fmt: skip
 
 
 def delta_quat(d: torch.Tensor) -> torch.Tensor:

@@ -70,6 +70,7 @@ class TrainConfig:
     init_weights: str | None = None  # fresh runs start from these weights (.safetensors; "bundled" = shipped)
     freeze: list = field(default_factory=list)  # SFPT parts kept fixed, in eval mode: "skinning", "encoder", "decoder"
     norm_eval: list = field(default_factory=list)  # parts that train with their BatchNorms on running statistics
+    decoder_anchor: bool = False  # TransformationDecoder.anchor: no motion decodes to the identity
 
     @classmethod
     def from_json(cls, path: str | os.PathLike) -> "TrainConfig":
@@ -367,6 +368,7 @@ def train(cfg: TrainConfig, sources: dict | None = None, val_sets: dict | None =
     torch.manual_seed(cfg.seed)  # identical initial weights on every rank
     run = Path(cfg.out_dir)
     model = SFPT().to(device)
+    model.decoder.anchor = cfg.decoder_anchor
     freeze_parts(model, cfg.freeze)
     trainable = [p for p in model.parameters() if p.requires_grad]
     opt = torch.optim.AdamW(trainable, lr=cfg.lr, weight_decay=cfg.weight_decay)

@@ -297,3 +297,39 @@ def test_masked_batchnorm_fused_path_matches_explicit_formulas_with_gradients():
     one = MaskedBatchNorm(4).double()  # one valid row: explicit path, variance 0, finite
     y = one(x, torch.zeros(2, 6, dtype=torch.bool).index_fill_(1, torch.tensor([0]), True)[:1].expand(2, 6) & (torch.arange(2)[:, None] == 0))
     assert torch.isfinite(y).all()
+
+
+def test_anchored_decoder_maps_no_motion_to_identity_and_composes():
+    """TransformationDecoder.anchor: zero motion (dz = 0, identity source transforms) gives the
+    identity transform on any target code; otherwise the raw output composed with the inverse of
+    the raw no-motion output (rotation q_d q_a*, translation t_d - R t_a), checked in float64."""
+    from sfpt_warp.model import TransformationDecoder, quaternion_to_matrix
+
+    torch.manual_seed(0)
+    dec = TransformationDecoder().double()
+    for p in dec.parameters():  # a decoder far from the identity initialisation
+        p.data.normal_(0, 0.3)
+    B, K = 3, 40
+    z = torch.randn(B, K, 128, dtype=torch.float64)
+    ident = torch.zeros(B, K, 7, dtype=torch.float64)
+    ident[..., 6] = 1
+    t_raw, q_raw = dec(torch.zeros(B, K, 128, dtype=torch.float64), z, ident)
+    assert (t_raw.norm(dim=-1) > 1e-3).all()  # unanchored: not the identity
+    dec.anchor = True
+    t0, q0 = dec(torch.zeros(B, K, 128, dtype=torch.float64), z, ident)
+    torch.testing.assert_close(t0, torch.zeros_like(t0), atol=1e-12, rtol=0)
+    torch.testing.assert_close(q0[..., 3].abs(), torch.ones(B, K, dtype=torch.float64), atol=1e-12, rtol=0)
+    dz, T = torch.randn(B, K, 128, dtype=torch.float64), torch.randn(B, K, 7, dtype=torch.float64)
+    t, q = dec(dz, z, T)
+    dec.anchor = False
+    td, qd = dec(dz, z, T)
+    Rd, Ra = quaternion_to_matrix(qd), quaternion_to_matrix(q_raw)
+    R = Rd @ Ra.transpose(-1, -2)
+    torch.testing.assert_close(quaternion_to_matrix(q), R, atol=1e-10, rtol=0)
+    torch.testing.assert_close(t, td - (R @ t_raw[..., None])[..., 0], atol=1e-10, rtol=0)
+    # as LBS transforms about a centre c: x -> R_d (R_a^T (x - c - t_a)) + c + t_d
+    x, c = torch.randn(B, K, 3, dtype=torch.float64), torch.randn(B, K, 3, dtype=torch.float64)
+    inv_a = (Ra.transpose(-1, -2) @ (x - c - t_raw)[..., None])[..., 0] + c
+    want = (Rd @ (inv_a - c)[..., None])[..., 0] + c + td
+    got = (quaternion_to_matrix(q) @ (x - c)[..., None])[..., 0] + c + t
+    torch.testing.assert_close(got, want, atol=1e-10, rtol=0)

@@ -3,7 +3,7 @@
 # .gpuwhl_min (trimesh, roma, tqdm, fast-simplification wheels), .annyslim (anny without the data
 # files its compact cache replaces) and .gpuz (motion bank + anny cache + train characters, gzipped):
 # installs everything in the machine's temp dir (kept on a warm machine: benchmarks/device/paths.sh),
-# runs the CUDA tests, then trains MINUTES (with CONFIG, default train.sh's).
+# runs the CUDA tests and (BENCH_TRANSFER=1, default) the transfer benchmark, then trains MINUTES (with CONFIG, default train.sh's).
 # Usage: bash benchmarks/device/lease.sh MINUTES [CONFIG]
 # Later calls on the same machine need no carried files: `bash benchmarks/device/train.sh MINUTES`.
 set -uo pipefail
@@ -20,4 +20,8 @@ nvidia-smi --query-gpu=name,memory.total,driver_version --format=csv,noheader
 timeout 100 python3 -m pytest -q -p no:cacheprovider tests/test_bridge.py tests/test_kernels_centroids.py \
   tests/test_kernels_skinning.py tests/test_kernels_edges.py tests/test_kernels_procrustes.py tests/test_mesh_closest.py \
   -k cuda 2>&1 | tail -6 | tee "$out/cuda_tests.txt"
+if [ "${BENCH_TRANSFER:-1}" = 1 ]; then  # one transfer (+ 300 refinement steps) on CUDA: docs/benchmarks.md
+  timeout 120 python3 benchmarks/bench_transfer.py --device cuda --reps 5 --refine --refine-steps 300 2>&1 \
+    | grep -v "^Module" | tee "$out/transfer_cuda.txt"
+fi
 GPU_DATA=$gpu_data bash benchmarks/device/train.sh "$minutes" ${2:-}

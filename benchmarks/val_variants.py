@@ -1,0 +1,65 @@
+"""Score network variants on the *validation* split (never the test split): anny val bodies x val
+clips (ordinary and stylized), and the val character groups (quaternius/cyberpunk, mesh2motion/fox).
+
+Used to choose between inference / architecture variants before anything touches the test split.
+
+    python benchmarks/val_variants.py --shared-dir ../shared [--weights W ...] [--anchor both]
+"""
+
+from __future__ import annotations
+
+import argparse
+import time
+
+import numpy as np
+
+
+def main(argv=None) -> int:
+    p = argparse.ArgumentParser(description=__doc__, formatter_class=argparse.RawDescriptionHelpFormatter)
+    p.add_argument("--shared-dir", required=True)
+    p.add_argument("--bank", default=None, help="motion bank (.safetensors) for the anny clips")
+    p.add_argument("--weights", nargs="*", default=[None], help="weights files (default: the shipped ones)")
+    p.add_argument("--anchor", choices=["off", "on", "both"], default="both",
+                   help="decoder zero-motion anchor (TransformationDecoder.anchor)")
+    p.add_argument("--n-anny", type=int, default=48)
+    p.add_argument("--n-char", type=int, default=24)
+    p.add_argument("--rest-self", action="store_true", help="also score each val character at rest onto itself")
+    a = p.parse_args(argv)
+
+    from sfpt_warp.evaluate.datasets import anny_split_pairs, character_pairs, load_bank  # noqa: F401
+    from sfpt_warp.evaluate.metrics import pmd
+    from sfpt_warp.evaluate.network import SFPTMethod
+
+    sets = {
+        "anny-val": anny_split_pairs(a.n_anny, "val", "ordinary", shared_dir=a.shared_dir, bank=a.bank),
+        "anny-val-stylized": anny_split_pairs(a.n_anny, "val", "stylized", shared_dir=a.shared_dir, bank=a.bank),
+        "val-cyberpunk": character_pairs(("quaternius/cyberpunk",), a.n_char, a.shared_dir),
+        "val-fox": character_pairs(("mesh2motion/fox",), min(a.n_char, 12), a.shared_dir),
+    }
+    if a.rest_self:
+        from dataclasses import replace
+
+        seen, rs = set(), []
+        for s in sets["val-cyberpunk"] + sets["val-fox"]:
+            if s.tgt.name not in seen:
+                seen.add(s.tgt.name)
+                rs.append(replace(s, src=s.tgt, src_posed=s.tgt.rest, tgt_posed=s.tgt.rest))
+        sets["val-chars-rest-self"] = rs
+    anchors = {"off": [False], "on": [True], "both": [False, True]}[a.anchor]
+    print("| weights | anchor | " + " | ".join(sets) + " |")
+    print("|---|---|" + "---|" * len(sets))
+    for w in a.weights:
+        m = SFPTMethod(weights=w, device="cpu")
+        for anchor in anchors:
+            m.model.decoder.anchor = anchor
+            t0 = time.time()
+            row = []
+            for name, data in sets.items():
+                preds = m.predict_batch(data)
+                row.append(np.mean([pmd(pr.verts, s.tgt_posed, s.tgt.rest) for s, pr in zip(data, preds)]))
+            print(f"| {w or 'shipped'} | {anchor} | " + " | ".join(f"{v:.2f}" for v in row) + f" |  ({time.time() - t0:.0f} s)")
+    return 0
+
+
+if __name__ == "__main__":
+    raise SystemExit(main())
