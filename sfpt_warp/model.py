@@ -31,6 +31,7 @@ __all__ = [
     "ops_in_use",
     "matrix_to_quaternion",
     "quaternion_to_matrix",
+    "quat_mul",
     "MaskedBatchNorm",
     "MLP",
     "EdgeConv",
@@ -42,6 +43,7 @@ __all__ = [
     "SFPTOutput",
     "SFPT",
     "count_parameters",
+    "with_optional_state",
 ]
 
 # ----------------------------------------------------------------------------------------------
@@ -435,8 +437,24 @@ class TransformationDecoder(nn.Module):
         )
         with torch.no_grad():
             self.net[-1].bias.copy_(torch.tensor([0, 0, 0, 0, 0, 0, 1.0]))
+        # saved with the weights, so a network trained anchored is loaded anchored
+        self.register_buffer("anchored", torch.zeros((), dtype=torch.bool))
+        self._anchor = False  # host copy of the buffer: forward never reads a device tensor
 
-        self.anchor = False
+    @property
+    def anchor(self) -> bool:
+        """Compose with the inverse no-motion output (see :meth:`forward`); stored in the weights."""
+        return self._anchor
+
+    @anchor.setter
+    def anchor(self, value: bool) -> None:
+        self._anchor = bool(value)
+        self.anchored.fill_(self._anchor)
+
+    def _load_from_state_dict(self, state_dict, prefix, *args, **kwargs):
+        super()._load_from_state_dict(state_dict, prefix, *args, **kwargs)
+        if prefix + "anchored" in state_dict:
+            self._anchor = bool(state_dict[prefix + "anchored"])
 
     def _raw(self, dz_src, z_tgt, t_src):
         out = self.net(torch.cat([dz_src, z_tgt, t_src], dim=-1))
@@ -571,6 +589,16 @@ class SFPT(nn.Module):
             )
             out.cycle_src_pred = back.tgt_pred
         return out
+
+
+# State-dict entries that weights written before they existed lack, with the value that reproduces
+# those weights' behaviour.
+OPTIONAL_STATE = {"decoder.anchored": lambda: torch.zeros((), dtype=torch.bool)}
+
+
+def with_optional_state(tensors: dict) -> dict:
+    """``tensors`` (an SFPT state dict) with the :data:`OPTIONAL_STATE` entries it lacks filled in."""
+    return {**{k: make() for k, make in OPTIONAL_STATE.items() if k not in tensors}, **tensors}
 
 
 def count_parameters(module: nn.Module) -> int:

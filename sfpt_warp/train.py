@@ -36,7 +36,7 @@ from .batch import collate_pairs
 from .checkpoint import load_optimizer, load_tensors, optimizer_tensors, save_json, save_tensors
 from .errors import InputError
 from .losses import LossConfig, total_loss
-from .model import SFPT, MaskedBatchNorm
+from .model import SFPT, MaskedBatchNorm, with_optional_state
 
 
 @dataclass
@@ -182,7 +182,7 @@ def load_checkpoint(run: Path, model: torch.nn.Module, opt: torch.optim.Optimize
     tensors = load_tensors(weights, device=device)
     if int(tensors.get("__step__", torch.tensor(state["step"]))) != state["step"]:  # pragma: no cover
         raise InputError("checkpoint tensors and state disagree", path=run)
-    model.load_state_dict({k[len("model."):]: v for k, v in tensors.items() if k.startswith("model.")})
+    model.load_state_dict(with_optional_state({k[len("model."):]: v for k, v in tensors.items() if k.startswith("model.")}))
     load_optimizer(opt, tensors, state.pop("optimizer"))
     return state
 
@@ -193,7 +193,7 @@ def init_from_weights(model: torch.nn.Module, weights: str) -> None:
     from .weights import DEFAULT_WEIGHTS
 
     path = DEFAULT_WEIGHTS if weights == "bundled" else Path(weights)
-    tensors = load_tensors(path, device="cpu")
+    tensors = with_optional_state(load_tensors(path, device="cpu"))
     own = model.state_dict()
     if set(tensors) != set(own) or any(tuple(tensors[k].shape) != tuple(own[k].shape) for k in own):
         raise InputError("init_weights do not fit the SFPT network (other keys or shapes)", path=path)
@@ -368,7 +368,6 @@ def train(cfg: TrainConfig, sources: dict | None = None, val_sets: dict | None =
     torch.manual_seed(cfg.seed)  # identical initial weights on every rank
     run = Path(cfg.out_dir)
     model = SFPT().to(device)
-    model.decoder.anchor = cfg.decoder_anchor
     freeze_parts(model, cfg.freeze)
     trainable = [p for p in model.parameters() if p.requires_grad]
     opt = torch.optim.AdamW(trainable, lr=cfg.lr, weight_decay=cfg.weight_decay)
@@ -377,6 +376,7 @@ def train(cfg: TrainConfig, sources: dict | None = None, val_sets: dict | None =
     resumed = state is not None
     if not resumed and cfg.init_weights:
         init_from_weights(model, cfg.init_weights)
+    model.decoder.anchor = cfg.decoder_anchor  # the config decides (over what the loaded weights say)
     if state is None:
         state = {"step": 0, "samples": 0, "best_val": None, "elapsed_s": 0.0, "config": dataclasses.asdict(cfg)}
     net = model

@@ -468,7 +468,7 @@ def load_model(weights, device="cpu"):
         InputError: missing / unreadable file, or tensors that do not fit the network.
     """
     from sfpt_warp.checkpoint import load_tensors
-    from sfpt_warp.model import SFPT
+    from sfpt_warp.model import SFPT, with_optional_state
 
     path = Path(weights)
     if path.suffix.lower() != ".safetensors":
@@ -477,6 +477,7 @@ def load_model(weights, device="cpu"):
     tensors = load_tensors(path, device="cpu")
     if tensors and all(k.startswith("model.") for k in tensors if not k.startswith("optim.")):
         tensors = {k[len("model."):]: v for k, v in tensors.items() if k.startswith("model.")}
+    tensors = with_optional_state(tensors)
     head = tensors.get("skinning.head.weight")
     if head is None:
         raise InputError("not SFPT weights (no skinning.head.weight tensor)", path)

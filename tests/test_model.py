@@ -333,3 +333,17 @@ def test_anchored_decoder_maps_no_motion_to_identity_and_composes():
     want = (Rd @ (inv_a - c)[..., None])[..., 0] + c + td
     got = (quaternion_to_matrix(q) @ (x - c)[..., None])[..., 0] + c + t
     torch.testing.assert_close(got, want, atol=1e-10, rtol=0)
+
+
+def test_anchor_flag_travels_with_the_weights(tmp_path):
+    """decoder.anchored is saved; weights without it (written before it existed) load unanchored."""
+    from sfpt_warp.checkpoint import load_tensors, save_tensors
+    from sfpt_warp.transfer import load_model
+    from sfpt_warp.weights import DEFAULT_WEIGHTS
+
+    assert "decoder.anchored" not in load_tensors(DEFAULT_WEIGHTS)
+    assert load_model(DEFAULT_WEIGHTS).decoder.anchor is False
+    m = load_model(DEFAULT_WEIGHTS)
+    m.decoder.anchor = True
+    save_tensors(tmp_path / "a.safetensors", dict(m.state_dict()))
+    assert load_model(tmp_path / "a.safetensors").decoder.anchor is True

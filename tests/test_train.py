@@ -164,8 +164,10 @@ def test_init_weights_start_a_fresh_run_from_given_weights(tmp_path):
 
     state = train(_cfg(tmp_path, steps=0, init_weights="bundled", val_sources={})).state
     assert state["step"] == 0
+    from sfpt_warp.model import with_optional_state
+
     got = load_tensors(Path(tmp_path / "run") / "best.safetensors")
-    want = load_tensors(DEFAULT_WEIGHTS)
+    want = with_optional_state(load_tensors(DEFAULT_WEIGHTS))  # + entries newer than those weights
     assert set(got) == set(want) and all(torch.equal(got[k], want[k]) for k in want)
     from sfpt_warp.checkpoint import save_tensors
 
@@ -225,3 +227,10 @@ def test_norm_eval_trains_weights_on_running_statistics(tmp_path):
     assert norms and not any(mod.training for mod in norms)
     with pytest.raises(InputError, match="unknown part"):
         train_mode(m, [], ["head"])
+
+
+def test_decoder_anchor_is_trained_and_saved(tmp_path):
+    """decoder_anchor: the run trains the anchored decoder from unanchored weights and saves the flag."""
+    train(_cfg(tmp_path / "a", steps=2, init_weights="bundled", decoder_anchor=True))
+    saved = load_tensors(Path(tmp_path / "a" / "run") / "last.safetensors")
+    assert bool(saved["model.decoder.anchored"])
