@@ -188,6 +188,9 @@ def _rows(mask: torch.Tensor, like: torch.Tensor) -> torch.Tensor:
     return mask.reshape(-1, *([1] * (like.dim() - 1)))
 
 
+_CHECK_EVERY = 10  # steps between the early-stop loop's reads of the device
+
+
 def _sync(device: torch.device) -> None:
     if device.type == "cuda":
         torch.cuda.synchronize(device)
@@ -281,10 +284,10 @@ def refine_transforms(
     active = torch.ones(B, dtype=torch.bool, device=device)
     stale = torch.zeros(B, dtype=torch.int64, device=device)
     n_steps = torch.zeros(B, dtype=torch.int64, device=device)
-    history: list[float] = []
+    history: list[torch.Tensor] = []  # per-step losses, kept on the device (read once at the end)
     early = tol > 0 and patience > 0
 
-    for _ in range(steps):
+    for i in range(steps):
         opt.zero_grad(set_to_none=True)
         # the loss at the current iterate; its gradient moves it (the step's result is scored next)
         _, _, _, terms = evaluate(True)
@@ -298,8 +301,8 @@ def refine_transforms(
                 keep.copy_(torch.where(_rows(better, p), p, keep))
             best_loss = torch.where(better, per, best_loss)
             stale = torch.where(improved, torch.zeros_like(stale), stale + 1)
-            history.append(float((per * active.to(dtype)).sum()))
-            frozen = [p.detach().clone() for p in params] if not bool(active.all()) else None
+            history.append((per * active.to(dtype)).sum())
+            frozen = [p.detach().clone() for p in params] if early else None
         opt.step()
         with torch.no_grad():
             if frozen is not None:  # stopped targets keep their parameters (Adam's momentum would move them)
@@ -308,7 +311,9 @@ def refine_transforms(
             n_steps += active.to(torch.int64)
             if early:
                 active &= stale < patience
-        if not bool(active.any()):
+        # the only host read of the loop, every _CHECK_EVERY steps (a GPU runs ahead in between);
+        # steps after the last target stopped change nothing (they are frozen and not counted)
+        if early and (i + 1) % _CHECK_EVERY == 0 and not bool(active.any()):
             break
 
     # score the last iterate too, then return every target's best
@@ -327,7 +332,7 @@ def refine_transforms(
         loss_init=loss_init, loss_final=loss_final,
         terms_init={k: v.detach() for k, v in terms_init.items()},
         terms_final={k: v.detach() for k, v in terms_final.items()},
-        history=history, time_s=elapsed, ms_per_target=1000.0 * elapsed / max(B, 1),
+        history=torch.stack(history)[:int(n_steps.max())].tolist() if history else [], time_s=elapsed, ms_per_target=1000.0 * elapsed / max(B, 1),
         weights=w.detach() if optimise_weights else None,
     )  # fmt: skip
     return F.normalize(q, dim=-1).detach(), t.detach(), info
