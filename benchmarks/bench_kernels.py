@@ -384,7 +384,7 @@ def main(argv=None) -> int:
     if dev.startswith("cuda"):
         bw = copy_bandwidth_gbs(dev)
         extra = ["", f"Copy bandwidth (device-to-device, read + write): **{bw:.0f} GB/s**."]
-        for label, flag in (("per-thread blend (default)", "0"), ("tiled blend (SFPT_LBS_TILED=1)", "1")):
+        for label, flag in (("per-thread blend (SFPT_LBS_TILED=0)", "0"), ("tiled blend (the CUDA default)", "1")):
             previous = os.environ.get("SFPT_LBS_TILED")
             os.environ["SFPT_LBS_TILED"] = flag
             try:

@@ -433,15 +433,16 @@ def blend(rest: wp.array, weights: wp.array, affine: wp.array, n_verts: wp.array
     ``affine`` (B,K) vec12 from :func:`part_affine`.
 
     ``tiled``: use :func:`blend_tiled_kernel` (coalesced weight reads through shared memory).
-    Default: off, unless the environment sets ``SFPT_LBS_TILED=1`` (then on CUDA while a
-    (TILE, K) weight tile fits in 48 KiB of shared memory). The tiled kernel is tested on CPU and
-    CUDA (H100); it becomes the CUDA default once it has been timed faster on a GPU.
+    Default: on CUDA while a (TILE, K) weight tile fits in 48 KiB of shared memory, unless the
+    environment sets ``SFPT_LBS_TILED=0``; the plain per-vertex kernel elsewhere. Tested on CPU and
+    CUDA (H100); timed on an H200 at B = 256, N = 20000, K = 40: 0.97 ms vs 1.27 ms for the plain
+    kernel (docs/benchmarks.md).
     """
     B, N = rest.shape
     device = rest.device
     if tiled is None:
         itemsize = 8 if rest.dtype == wp.vec3d else 4
-        tiled = (os.environ.get("SFPT_LBS_TILED") == "1" and device.is_cuda
+        tiled = (os.environ.get("SFPT_LBS_TILED", "1") != "0" and device.is_cuda
                  and TILE * weights.shape[2] * itemsize <= 48 * 1024)
     if not tiled:
         launch(blend_kernel, (B, N), [rest, weights, affine, n_verts], [out], device, stream)
