@@ -4,7 +4,10 @@
 
 The target is a bundled demo body subdivided once (4,904 vertices, 9,816 faces), so the network
 sees it decimated to <= 5,000 faces; the source is the bundled source body (1,229 vertices).
-First-use costs (Warp kernel compilation, model load) are reported separately. Prints a table.
+First-use costs (Warp kernel compilation, model load) are reported separately. The headline is a
+*new* target each time (``PoseTransfer``'s caches cleared); a second row times the same source rest
+and target again with another pose, which ``PoseTransfer`` serves from its content-keyed caches
+(the target's preparation and the network's rest half). Prints a table.
 """
 
 from __future__ import annotations
@@ -38,6 +41,7 @@ def main(argv=None) -> int:
     warnings.filterwarnings("ignore", message=".*decimated to")  # expected: the target is above 5k faces
     src_rest = trimesh.load(ASSETS_DIR / "source_rest.ply", process=False)
     src_pose = trimesh.load(ASSETS_DIR / "source_arms_up.ply", process=False)
+    src_other = trimesh.load(ASSETS_DIR / "source_wave.ply", process=False)
     tgt = trimesh.load(ASSETS_DIR / "target_heavy.ply", process=False).subdivide()
     t0 = time.perf_counter()
     pt = PoseTransfer.from_pretrained(device=a.device)
@@ -49,13 +53,23 @@ def main(argv=None) -> int:
     # warm: the target's preparation (weld, decimate, closest-point map back) is part of a transfer
     warm, stages = [], {"prepare target": [], "network + LBS + map back": []}
     for _ in range(a.reps):
+        pt.clear_cache()  # a new target every time: nothing reused but the model and kernels
         t0 = time.perf_counter()
         pt.transfer(src_rest, src_pose, tgt, refine=a.refine)
         _sync(a.device)
         warm.append(time.perf_counter() - t0)
+        pt.clear_cache()
         t1 = time.perf_counter()
         pt.prepare(tgt)
         stages["prepare target"].append(time.perf_counter() - t1)
+    # the same source rest and target again, other pose: served from PoseTransfer's caches
+    pt.transfer(src_rest, src_pose, tgt, refine=a.refine)
+    again = []
+    for i in range(a.reps):
+        t0 = time.perf_counter()
+        pt.transfer(src_rest, src_other if i % 2 else src_pose, tgt, refine=a.refine)
+        _sync(a.device)
+        again.append(time.perf_counter() - t0)
     med = statistics.median(warm)
     stages["network + LBS + map back"] = [w - p for w, p in zip(warm, stages["prepare target"])]
     dev = torch.cuda.get_device_name() if a.device.startswith("cuda") else f"{platform.machine()} CPU ({torch.get_num_threads()} threads)"
@@ -63,9 +77,11 @@ def main(argv=None) -> int:
     print("| what | ms |\n|---|---:|")
     print(f"| model load (first use) | {1e3 * t_load:.0f} |")
     print(f"| first transfer (kernel load included) | {1e3 * t_first:.0f} |")
-    print(f"| **warm transfer, median of {a.reps}** | **{1e3 * med:.0f}** |")
+    print(f"| **warm transfer, new target, median of {a.reps}** | **{1e3 * med:.0f}** |")
     for k, v in stages.items():
         print(f"| ... of which {k} | {1e3 * statistics.median(v):.0f} |")
+    print(f"| warm transfer, same source rest and target again (cached preparation and rest halves; "
+          f"another pose), median of {a.reps} | {1e3 * statistics.median(again):.0f} |")
     if a.refine:
         print(f"| refinement alone, {a.refine_steps} steps, no early stop (median of {a.reps}) | "
               f"{1e3 * refine_fixed_steps(pt, src_rest, src_pose, tgt, a.refine_steps, a.reps, a.device):.0f} |")

@@ -20,10 +20,12 @@ Part transforms act about part centres: ``v' = R_k (v - C_k) + C_k + t_k`` (docs
 
 from __future__ import annotations
 
+import hashlib
 import os
 import sys
 import time
 import warnings
+from collections import OrderedDict
 from dataclasses import dataclass, field, replace
 from pathlib import Path
 from typing import Any, Sequence
@@ -48,6 +50,8 @@ __all__ = [
     "load_model",
     "orientation_warnings",
     "predict_transforms",
+    "rest_halves",
+    "RestHalves",
     "transfer_cli",
 ]
 
@@ -206,11 +210,14 @@ class Prepared:
             file's axes).
         net: its ``NetworkMesh`` (welded, normalised, decimated; maps to and from the file).
         warnings: fixable problems found (already emitted as ``TransferWarning``).
+        key: digest of what was prepared (the mesh as read, its role, axes and the face budget);
+            equal keys = the same preparation (:class:`PoseTransfer`'s caches use it).
     """
 
     mesh: Mesh
     net: NetworkMesh
     warnings: list[str] = field(default_factory=list)
+    key: str = ""
 
     @property
     def name(self) -> str:
@@ -259,32 +266,57 @@ def _progress(total: int, desc: str):
     return tqdm(total=total, desc=desc, unit="frame", disable=None, leave=False)
 
 
+@dataclass
+class RestHalves:
+    """What SFPT computes from the two rest meshes alone (network space, on the model's device):
+    the source's skinning weights ``Ws`` (1, Ms, K) and their column-normalised pooling weights
+    ``Ws_pool``, the target's ``Wt`` (1, Mt, K), the encodings ``z_rest`` / ``z_tgt`` (1, K, 128)
+    and the target's part centres (1, K, 3)."""
+
+    Ws: torch.Tensor
+    Ws_pool: torch.Tensor
+    Wt: torch.Tensor
+    z_rest: torch.Tensor
+    z_tgt: torch.Tensor
+    centres: torch.Tensor
+
+
+@torch.no_grad()
+def rest_halves(model, src_rest, tgt_rest) -> RestHalves:
+    """The rest-mesh half of SFPT for one source and one target (``MeshBatch`` of one mesh each)."""
+    from sfpt_warp.model import OPS
+
+    _, Ws, Ws_t = model.skinning(src_rest)
+    _, Wt, Wt_t = model.skinning(tgt_rest)
+    z_rest = model.encoder(src_rest, Ws_t)
+    z_tgt = model.encoder(tgt_rest, Wt_t)
+    Wt = Wt.to(tgt_rest.verts.dtype)
+    centres = OPS.part_centroids(tgt_rest.verts, Wt, n_verts=tgt_rest.n_verts)  # (1, K, 3)
+    return RestHalves(Ws, Ws_t, Wt, z_rest, z_tgt, centres)
+
+
 @torch.no_grad()
 def predict_transforms(model, src_rest, src_frames: Sequence[np.ndarray], src_faces: np.ndarray,
-                       tgt_rest, batch_size: int = 8) -> Prediction:
+                       tgt_rest, batch_size: int = 8, halves: RestHalves | None = None) -> Prediction:
     """SFPT's prediction for T posed frames of one source and one target, rest halves computed once.
 
     Same result as ``model.transfer`` on each frame (tested), but the skinning of both rest
-    meshes and the encodings of the source rest and the target run once; only the posed source
-    is encoded per frame, ``batch_size`` frames per batch (B = frames).
+    meshes and the encodings of the source rest and the target run once (or not at all when
+    ``halves`` from :func:`rest_halves` is given); only the posed source is encoded per frame,
+    ``batch_size`` frames per batch (B = frames).
     Args:
         model: an ``SFPT`` in eval mode.
         src_rest, tgt_rest: ``MeshBatch`` of one mesh each (network space), on the model's device.
         src_frames: T arrays (M_s, 3) of the posed source at the network's resolution.
         src_faces: (F_s, 3) the source's network faces.
         batch_size: frames per network batch.
+        halves: this pair's :class:`RestHalves` (None = computed here).
     """
     from sfpt_warp.batch import collate_meshes
-    from sfpt_warp.model import OPS
 
     device = tgt_rest.device
-    _, Ws, Ws_t = model.skinning(src_rest)
-    _, Wt, Wt_t = model.skinning(tgt_rest)
-    z_rest = model.encoder(src_rest, Ws_t)
-    z_tgt = model.encoder(tgt_rest, Wt_t)
+    h = rest_halves(model, src_rest, tgt_rest) if halves is None else halves
     dt = tgt_rest.verts.dtype
-    Wt = Wt.to(dt)
-    centres = OPS.part_centroids(tgt_rest.verts, Wt, n_verts=tgt_rest.n_verts)  # (1, K, 3)
     quats, trans, s_rot, s_trans = [], [], [], []
     bar = _progress(len(src_frames), "network") if len(src_frames) > batch_size else None
     for a in range(0, len(src_frames), batch_size):
@@ -293,9 +325,9 @@ def predict_transforms(model, src_rest, src_frames: Sequence[np.ndarray], src_fa
         posed = collate_meshes([(f, src_faces) for f in chunk], device)
         rest_b = replace(src_rest, verts=src_rest.verts.expand(B, -1, -1).contiguous(),
                          n_verts=src_rest.n_verts.expand(B).contiguous())
-        z_posed = model.encoder(posed, Ws_t.expand(B, -1, -1).contiguous())
-        R, t, _, T = model.source_transforms(rest_b, posed, Ws.expand(B, -1, -1).contiguous())
-        tt, tq = model.decoder(z_posed - z_rest, z_tgt.expand(B, -1, -1), T)
+        z_posed = model.encoder(posed, h.Ws_pool.expand(B, -1, -1).contiguous())
+        R, t, _, T = model.source_transforms(rest_b, posed, h.Ws.expand(B, -1, -1).contiguous())
+        tt, tq = model.decoder(z_posed - h.z_rest, h.z_tgt.expand(B, -1, -1), T)
         quats.append(F.normalize(tq.to(dt), dim=-1))
         trans.append(tt.to(dt))
         s_rot.append(R)
@@ -304,8 +336,22 @@ def predict_transforms(model, src_rest, src_frames: Sequence[np.ndarray], src_fa
             bar.update(B)
     if bar is not None:
         bar.close()
-    return Prediction(Wt[0], centres[0], torch.cat(quats), torch.cat(trans), torch.cat(s_rot),
+    return Prediction(h.Wt[0], h.centres[0], torch.cat(quats), torch.cat(trans), torch.cat(s_rot),
                       torch.cat(s_trans))
+
+
+def _digest(*parts) -> str:
+    """Content digest of arrays (dtype, shape and bytes) and plain values."""
+    h = hashlib.blake2b(digest_size=16)
+    for x in parts:
+        if isinstance(x, np.ndarray):
+            a = np.ascontiguousarray(x)
+            h.update(f"{a.dtype.str}{a.shape}".encode())
+            h.update(a.data)
+        else:
+            h.update(repr(x).encode())
+        h.update(b"|")
+    return h.hexdigest()
 
 
 def _lbs_frames(verts: torch.Tensor, weights: torch.Tensor, centres: torch.Tensor,
@@ -503,6 +549,11 @@ class PoseTransfer:
         device: "cpu", "cuda", "cuda:N", or None = cuda if available else cpu.
         max_faces: the network's face budget; larger meshes are decimated (default 5000).
         batch_size: frames per network batch for sequences.
+        cache: how many prepared meshes (and as many source/target pairs' rest halves) to keep,
+            keyed by content: a repeated transfer onto the same target from the same source rest
+            skips the target's preparation and the network's rest half (0 = no cache). The
+            cached rest halves assume ``model`` does not change: call :meth:`clear_cache` after
+            changing its weights.
     Example:
         >>> pt = PoseTransfer.from_pretrained()
         >>> res = pt.transfer("src_rest.obj", "src_pose.obj", "target.glb")
@@ -510,19 +561,33 @@ class PoseTransfer:
     """
 
     def __init__(self, model, device=None, max_faces: int = DEFAULT_MAX_FACES,
-                 batch_size: int = 8):
+                 batch_size: int = 8, cache: int = 8):
         from sfpt_warp.model import SFPT
 
         if not isinstance(model, SFPT):
             raise InputError(f"PoseTransfer needs an sfpt_warp.model.SFPT, got "
                              f"{type(model).__name__}; use PoseTransfer.from_pretrained()")
-        if int(max_faces) < 4 or int(batch_size) < 1:
-            raise InputError(f"max_faces must be >= 4 and batch_size >= 1, got {max_faces}, "
-                             f"{batch_size}")
+        if int(max_faces) < 4 or int(batch_size) < 1 or int(cache) < 0:
+            raise InputError(f"max_faces must be >= 4, batch_size >= 1 and cache >= 0, got "
+                             f"{max_faces}, {batch_size}, {cache}")
         self.device = _pick_device(device)
         self.model = model.to(self.device).eval()
         self.max_faces = int(max_faces)
         self.batch_size = int(batch_size)
+        self.cache_size = int(cache)
+        self._prepared: OrderedDict[str, Prepared] = OrderedDict()
+        self._halves: OrderedDict[tuple[str, str], RestHalves] = OrderedDict()
+
+    def clear_cache(self) -> None:
+        """Forget the prepared meshes and rest halves kept for repeated transfers."""
+        self._prepared.clear()
+        self._halves.clear()
+
+    def _remember(self, store: OrderedDict, key, value) -> None:
+        if self.cache_size:
+            store[key] = value
+            while len(store) > self.cache_size:
+                store.popitem(last=False)
 
     @classmethod
     def from_pretrained(cls, weights=None, device=None, **kwargs) -> "PoseTransfer":
@@ -545,6 +610,13 @@ class PoseTransfer:
         Warnings (scale, topology, orientation) are emitted as ``TransferWarning`` and kept.
         """
         mesh = as_mesh(obj, up, front, role)
+        key = _digest(mesh.vertices, mesh.faces, role, mesh.path, up, front, self.max_faces)
+        hit = self._prepared.get(key)
+        if hit is not None:
+            self._prepared.move_to_end(key)
+            for m in hit.warnings:  # a cached preparation warns as the first one did
+                warnings.warn(m, TransferWarning, stacklevel=3)
+            return hit
         msgs = check_mesh(mesh.vertices, mesh.faces, path=mesh.path, name=role)
         net = prepare_for_network(mesh, max_faces=self.max_faces)
         msgs += orientation_warnings(mesh.vertices, role)
@@ -555,7 +627,9 @@ class PoseTransfer:
         where = f"{mesh.path}: " if mesh.path else ""
         for m in msgs:
             warnings.warn(where + m, TransferWarning, stacklevel=3)
-        return Prepared(mesh, net, [where + m for m in msgs])
+        prep = Prepared(mesh, net, [where + m for m in msgs], key)
+        self._remember(self._prepared, key, prep)
+        return prep
 
     def source_frames(self, src: Prepared, posed: Sequence, up: str = "+y", front: str = "+z"
                       ) -> tuple[list[np.ndarray], list[np.ndarray]]:
@@ -581,8 +655,17 @@ class PoseTransfer:
     def predict(self, src: Prepared, frames_net: Sequence[np.ndarray], tgt: Prepared,
                 refine: bool = False, refine_steps: int = 300) -> Prediction:
         """Network (and optional refinement) for T network-space frames of the source."""
-        pred = predict_transforms(self.model, self._batch(src), list(frames_net), src.net.faces,
-                                  self._batch(tgt), self.batch_size)
+        src_b, tgt_b = self._batch(src), self._batch(tgt)
+        pair = (src.key, tgt.key)
+        halves = self._halves.get(pair) if src.key and tgt.key else None
+        if halves is None:
+            halves = rest_halves(self.model, src_b, tgt_b)
+            if src.key and tgt.key:
+                self._remember(self._halves, pair, halves)
+        else:
+            self._halves.move_to_end(pair)
+        pred = predict_transforms(self.model, src_b, list(frames_net), src.net.faces, tgt_b,
+                                  self.batch_size, halves=halves)
         if refine:
             pred = self.refine(pred, tgt, refine_steps)
         return pred

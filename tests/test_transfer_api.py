@@ -231,3 +231,46 @@ def test_shared_rigged_characters(shared_dir, model):
     t = load_mesh(target)
     assert res.vertices.shape == t.vertices.shape and np.array_equal(res.faces, t.faces)
     assert np.isfinite(res.vertices).all() and fps > 0
+
+
+def test_repeated_transfer_reuses_preparation_and_rest_halves(chars, model):
+    """A second transfer onto the same target from the same source rest (other pose) is served
+    from the content-keyed caches and gives exactly the uncached result; a mesh edited in place
+    is a new key; cache=0 keeps nothing; a cached preparation re-emits its warnings."""
+    import warnings as W
+
+    sv, sp, sf, tv, tf = chars
+    pt = PoseTransfer(model, "cpu")
+    pose2 = 0.5 * (sv + sp)
+    first = pt.transfer((sv, sf), (sp, sf), (tv, tf))
+    assert len(pt._prepared) == 2 and len(pt._halves) == 1
+    calls = []
+    real = type(model.skinning).forward
+    try:  # count the skinning predictor's runs: a hit runs none
+        type(model.skinning).forward = lambda self, *a, **k: calls.append(1) or real(self, *a, **k)
+        again = pt.transfer((sv, sf), (pose2, sf), (tv, tf))
+    finally:
+        type(model.skinning).forward = real
+    assert calls == [] and len(pt._halves) == 1
+    fresh = PoseTransfer(model, "cpu", cache=0)
+    ref = fresh.transfer((sv, sf), (pose2, sf), (tv, tf))
+    assert not fresh._prepared and not fresh._halves
+    np.testing.assert_array_equal(again.vertices, ref.vertices)
+    np.testing.assert_array_equal(again.weights, ref.weights)
+    assert not np.array_equal(again.vertices, first.vertices)
+    moved = tv.copy()
+    moved[:, 0] *= 1.1  # an edited target: new preparation, new rest halves
+    wide = pt.transfer((sv, sf), (sp, sf), (moved, tf))
+    assert len(pt._prepared) == 3 and len(pt._halves) == 2
+    np.testing.assert_array_equal(wide.vertices, fresh.transfer((sv, sf), (sp, sf), (moved, tf)).vertices)
+    big = tv * 1e6  # a huge scale warns; the cached second preparation warns the same
+    with W.catch_warnings(record=True) as rec:
+        W.simplefilter("always")
+        pt.prepare((big, tf))
+        n1 = len(rec)
+        pt.prepare((big, tf))
+    assert n1 >= 1 and len(rec) == 2 * n1 and str(rec[0].message) == str(rec[n1].message)
+    pt.clear_cache()
+    assert not pt._prepared and not pt._halves
+    with pytest.raises(InputError, match="cache"):
+        PoseTransfer(model, "cpu", cache=-1)
