@@ -1,0 +1,30 @@
+"""Every shipped training config parses, and its parts fit together (no data needed)."""
+
+from __future__ import annotations
+
+from pathlib import Path
+
+import pytest
+
+from sfpt_warp.losses import LossConfig
+from sfpt_warp.train import FREEZABLE, TrainConfig, lr_at
+
+CONFIGS = sorted((Path(__file__).resolve().parents[1] / "configs").glob("*.json"))
+
+
+def test_there_are_configs():
+    assert len(CONFIGS) >= 5
+
+
+@pytest.mark.parametrize("path", CONFIGS, ids=lambda p: p.name)
+def test_config_is_consistent(path):
+    cfg = TrainConfig.from_json(path)  # unknown keys are an InputError
+    assert cfg.sources and set(cfg.mix) <= set(cfg.sources), (cfg.mix, list(cfg.sources))
+    assert abs(sum(cfg.mix.values()) - 1.0) < 1e-6
+    assert all(spec.get("kind") in ("anny", "rest_only", "toy") for spec in cfg.sources.values())
+    assert all(spec.get("kind") == "anny" for spec in cfg.val_sources.values())
+    assert set(cfg.freeze) <= set(FREEZABLE) and set(cfg.norm_eval) <= set(FREEZABLE)
+    assert not set(cfg.freeze) >= set(FREEZABLE), "everything frozen: nothing would train"
+    LossConfig(**cfg.loss)
+    assert cfg.steps > 0 and cfg.batch_size > 0 and 0 < lr_at(cfg, 0) <= cfg.lr
+    assert cfg.out_dir.startswith("runs/")
