@@ -3,8 +3,7 @@
 # reduced grid (the target points), then one pose transfer (+ refinement) on CUDA.
 set -uo pipefail
 source benchmarks/device/paths.sh || exit 1
-python3 -m pip install -q --no-index --no-deps --no-compile --target "$site" .gpuwhl/*.whl
-ln -sfn "$PWD/kernels" "$site/sfpt_kernels"  # the kernels/ directory is imported as sfpt_kernels
+sfpt_install .gpuwhl
 export SFPT_TEST_DEVICES=cuda
 out=${OUT:-device_out}
 mkdir -p "$out"

@@ -9,10 +9,9 @@
 set -uo pipefail
 minutes=${1:-7}
 source benchmarks/device/paths.sh || exit 1
-python3 -m pip install -q --no-index --no-deps --no-compile --target "$site" .gpuwhl_min/*.whl
+sfpt_install .gpuwhl_min
 tar xzf .annyslim/anny-slim.tar.gz -C "$site"
 mkdir -p "$gpu_data" && tar xzf .gpuz/gpu.tar.gz -C "$gpu_data"
-ln -sfn "$PWD/kernels" "$site/sfpt_kernels"  # kernels/ is imported as sfpt_kernels
 export SFPT_TEST_DEVICES=cuda
 out=${OUT:-device_out}
 mkdir -p "$out"

@@ -4,8 +4,7 @@
 # target (+ 300 refinement steps), then the kernel benchmark's target points (BENCH_S seconds).
 set -uo pipefail
 source benchmarks/device/paths.sh || exit 1
-python3 -m pip install -q --no-index --no-deps --no-compile --target "$site" .gpuwhl_min/*.whl
-ln -sfn "$PWD/kernels" "$site/sfpt_kernels"  # kernels/ is imported as sfpt_kernels
+sfpt_install .gpuwhl_min
 out=${OUT:-device_out}
 mkdir -p "$out"
 nvidia-smi --query-gpu=name,memory.total,driver_version --format=csv,noheader | tee "$out/gpu.txt"

@@ -21,3 +21,9 @@ sfpt_data_env() {
   export ANNY_CACHE_DIR=$gpu_data/anny_cache SFPT_MOTION_BANK=$gpu_data/motion_bank.safetensors \
          SFPT_CHARACTERS_PACK=$gpu_data/characters_train.safetensors SFPT_ANNY_SKINNING=lbs
 }
+
+# Install wheels (a folder of .whl files) into $site, and make kernels/ importable as sfpt_kernels.
+sfpt_install() {
+  python3 -m pip install -q --no-index --no-deps --no-compile --target "$site" "$1"/*.whl
+  ln -sfn "$PWD/kernels" "$site/sfpt_kernels"  # the kernels/ directory is imported as sfpt_kernels
+}
