@@ -26,7 +26,8 @@ def main(argv=None) -> int:
     p.add_argument("--rest-self", action="store_true", help="also score each val character at rest onto itself")
     a = p.parse_args(argv)
 
-    from sfpt_warp.evaluate.datasets import anny_split_pairs, character_pairs, load_bank  # noqa: F401
+    from eval_test import rest_self_pairs  # benchmarks/eval_test.py, beside this script
+    from sfpt_warp.evaluate.datasets import anny_split_pairs, character_pairs
     from sfpt_warp.evaluate.metrics import pmd
     from sfpt_warp.evaluate.network import SFPTMethod
 
@@ -37,14 +38,8 @@ def main(argv=None) -> int:
         "val-fox": character_pairs(("mesh2motion/fox",), min(a.n_char, 12), a.shared_dir),
     }
     if a.rest_self:
-        from dataclasses import replace
-
-        seen, rs = set(), []
-        for s in sets["val-cyberpunk"] + sets["val-fox"]:
-            if s.tgt.name not in seen:
-                seen.add(s.tgt.name)
-                rs.append(replace(s, src=s.tgt, src_posed=s.tgt.rest, tgt_posed=s.tgt.rest))
-        sets["val-chars-rest-self"] = rs
+        chars = sets["val-cyberpunk"] + sets["val-fox"]
+        sets["val-chars-rest-self"] = rest_self_pairs(chars, len(chars))
     anchors = {"off": [False], "on": [True], "both": [False, True]}[a.anchor]
     print("| weights | anchor | " + " | ".join(sets) + " |")
     print("|---|---|" + "---|" * len(sets))
