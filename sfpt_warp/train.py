@@ -229,13 +229,19 @@ def validate(model: SFPT, samples: list, device, batch_size: int = 8) -> dict:
 FREEZABLE = ("skinning", "encoder", "decoder")
 
 
+def _parts(model: SFPT, names, option: str) -> list:
+    """The SFPT parts named in config option ``option``; an unknown name is an InputError."""
+    for n in names:
+        if n not in FREEZABLE:
+            raise InputError(f"{option}: unknown part {n!r}; choose from {list(FREEZABLE)}")
+    return [getattr(model, n) for n in names]
+
+
 def freeze_parts(model: SFPT, names) -> None:
     """Keep the named parts of ``model`` fixed: no gradients, and (see :func:`train_mode`) eval
     mode, so their BatchNorm layers use the running statistics, as at inference."""
-    for n in names:
-        if n not in FREEZABLE:
-            raise InputError(f"freeze: unknown part {n!r}; choose from {list(FREEZABLE)}")
-        for p in getattr(model, n).parameters():
+    for part in _parts(model, names, "freeze"):
+        for p in part.parameters():
             p.requires_grad_(False)
 
 
@@ -245,12 +251,10 @@ def train_mode(model: SFPT, frozen, norm_eval=()) -> None:
     leave them unchanged) while the parts' weights still train: the features such a part passes on
     are the ones it passes on at inference, so there is no train/inference normalisation mismatch."""
     model.train()
-    for n in frozen:
-        getattr(model, n).eval()
-    for n in norm_eval:
-        if n not in FREEZABLE:
-            raise InputError(f"norm_eval: unknown part {n!r}; choose from {list(FREEZABLE)}")
-        for mod in getattr(model, n).modules():
+    for part in _parts(model, frozen, "freeze"):
+        part.eval()
+    for part in _parts(model, norm_eval, "norm_eval"):
+        for mod in part.modules():
             if isinstance(mod, MaskedBatchNorm):
                 mod.eval()
 

@@ -583,8 +583,16 @@ class PoseTransfer:
         self._prepared.clear()
         self._halves.clear()
 
+    @staticmethod
+    def _recall(store: OrderedDict, key):
+        """The cached value of ``key`` (now the most recently used), or None."""
+        if key is None or key not in store:
+            return None
+        store.move_to_end(key)
+        return store[key]
+
     def _remember(self, store: OrderedDict, key, value) -> None:
-        if self.cache_size:
+        if self.cache_size and key is not None:
             store[key] = value
             while len(store) > self.cache_size:
                 store.popitem(last=False)
@@ -611,9 +619,8 @@ class PoseTransfer:
         """
         mesh = as_mesh(obj, up, front, role)
         key = _digest(mesh.vertices, mesh.faces, role, mesh.path, up, front, self.max_faces)
-        hit = self._prepared.get(key)
+        hit = self._recall(self._prepared, key)
         if hit is not None:
-            self._prepared.move_to_end(key)
             for m in hit.warnings:  # a cached preparation warns as the first one did
                 warnings.warn(m, TransferWarning, stacklevel=3)
             return hit
@@ -656,14 +663,11 @@ class PoseTransfer:
                 refine: bool = False, refine_steps: int = 300) -> Prediction:
         """Network (and optional refinement) for T network-space frames of the source."""
         src_b, tgt_b = self._batch(src), self._batch(tgt)
-        pair = (src.key, tgt.key)
-        halves = self._halves.get(pair) if src.key and tgt.key else None
+        pair = (src.key, tgt.key) if src.key and tgt.key else None  # Prepared made elsewhere: no key
+        halves = self._recall(self._halves, pair)
         if halves is None:
             halves = rest_halves(self.model, src_b, tgt_b)
-            if src.key and tgt.key:
-                self._remember(self._halves, pair, halves)
-        else:
-            self._halves.move_to_end(pair)
+            self._remember(self._halves, pair, halves)
         pred = predict_transforms(self.model, src_b, list(frames_net), src.net.faces, tgt_b,
                                   self.batch_size, halves=halves)
         if refine:
