@@ -38,6 +38,23 @@ def load_tensors(path: str | os.PathLike, device: str | torch.device = "cpu") ->
         raise InputError(f"not a readable .safetensors file ({type(e).__name__}: {e})", path=p) from None
 
 
+def load_fitting(model: torch.nn.Module, tensors: dict[str, torch.Tensor], path: str | os.PathLike,
+                 what: str = "weights") -> None:
+    """``model.load_state_dict(tensors)`` after checking that they fit: the same keys and shapes.
+
+    Raises InputError naming ``path`` with the counts (and first examples) of missing, unexpected
+    and mis-shaped tensors, instead of torch's long RuntimeError."""
+    own = model.state_dict()
+    missing = sorted(set(own) - set(tensors))
+    unexpected = sorted(set(tensors) - set(own))
+    bad = [k for k in own if k in tensors and tuple(own[k].shape) != tuple(tensors[k].shape)]
+    if missing or unexpected or bad:
+        raise InputError(f"{what} do not fit the SFPT network: {len(missing)} missing (e.g. "
+                         f"{missing[:2]}), {len(unexpected)} unexpected (e.g. {unexpected[:2]}), "
+                         f"{len(bad)} with other shapes (e.g. {bad[:2]})", path=path)
+    model.load_state_dict(tensors)
+
+
 def save_json(path: str | os.PathLike, obj) -> None:
     """Write ``obj`` as pretty JSON atomically."""
     text = json.dumps(obj, indent=2, sort_keys=True)

@@ -33,7 +33,7 @@ from tqdm.auto import tqdm
 
 from . import NUM_PARTS
 from .batch import collate_pairs
-from .checkpoint import load_optimizer, load_tensors, optimizer_tensors, save_json, save_tensors
+from .checkpoint import load_fitting, load_optimizer, load_tensors, optimizer_tensors, save_json, save_tensors
 from .errors import InputError
 from .losses import LossConfig, total_loss
 from .model import SFPT, MaskedBatchNorm, with_optional_state
@@ -193,11 +193,7 @@ def init_from_weights(model: torch.nn.Module, weights: str) -> None:
     from .weights import DEFAULT_WEIGHTS
 
     path = DEFAULT_WEIGHTS if weights == "bundled" else Path(weights)
-    tensors = with_optional_state(load_tensors(path, device="cpu"))
-    own = model.state_dict()
-    if set(tensors) != set(own) or any(tuple(tensors[k].shape) != tuple(own[k].shape) for k in own):
-        raise InputError("init_weights do not fit the SFPT network (other keys or shapes)", path=path)
-    model.load_state_dict(tensors)
+    load_fitting(model, with_optional_state(load_tensors(path, device="cpu")), path, what="init_weights")
 
 
 def model_weights(model: torch.nn.Module) -> dict[str, torch.Tensor]:

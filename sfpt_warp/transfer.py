@@ -513,7 +513,7 @@ def load_model(weights, device="cpu"):
     Raises:
         InputError: missing / unreadable file, or tensors that do not fit the network.
     """
-    from sfpt_warp.checkpoint import load_tensors
+    from sfpt_warp.checkpoint import load_fitting, load_tensors
     from sfpt_warp.model import SFPT, with_optional_state
 
     path = Path(weights)
@@ -528,16 +528,7 @@ def load_model(weights, device="cpu"):
     if head is None:
         raise InputError("not SFPT weights (no skinning.head.weight tensor)", path)
     model = SFPT(num_parts=int(head.shape[0]))
-    missing, unexpected = [], []
-    own = model.state_dict()
-    missing = sorted(set(own) - set(tensors))
-    unexpected = sorted(set(tensors) - set(own))
-    bad = [k for k in own if k in tensors and tuple(own[k].shape) != tuple(tensors[k].shape)]
-    if missing or unexpected or bad:
-        raise InputError(f"weights do not fit the SFPT network: {len(missing)} missing (e.g. "
-                         f"{missing[:2]}), {len(unexpected)} unexpected (e.g. {unexpected[:2]}), "
-                         f"{len(bad)} with other shapes (e.g. {bad[:2]})", path)
-    model.load_state_dict(tensors)
+    load_fitting(model, tensors, path)
     return model.to(device).eval()
 
 
