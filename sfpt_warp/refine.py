@@ -302,12 +302,10 @@ def refine_transforms(
             best_loss = torch.where(better, per, best_loss)
             stale = torch.where(improved, torch.zeros_like(stale), stale + 1)
             history.append((per * active.to(dtype)).sum())
-            frozen = [p.detach().clone() for p in params] if early else None
+        # a stopped target's parameters may still drift (Adam's momentum); they are never scored
+        # again, so it returns its best iterate up to its stop, whatever the other targets do
         opt.step()
         with torch.no_grad():
-            if frozen is not None:  # stopped targets keep their parameters (Adam's momentum would move them)
-                for p, f in zip(params, frozen):
-                    p.copy_(torch.where(_rows(active, p), p, f))
             n_steps += active.to(torch.int64)
             if early:
                 active &= stale < patience
@@ -316,11 +314,11 @@ def refine_transforms(
         if early and (i + 1) % _CHECK_EVERY == 0 and not bool(active.any()):
             break
 
-    # score the last iterate too, then return every target's best
+    # score the last iterate of the targets still running too, then return every target's best
     with torch.no_grad():
         _, _, _, terms = evaluate(False)
         per = _total(terms, w_prior, w_edge, w_pseudo)
-        better = per < best_loss
+        better = (per < best_loss) & active
         for p, keep in zip(params, best):
             p.copy_(torch.where(_rows(better, p), p, keep))
         q, t, w, terms_final = evaluate(False)

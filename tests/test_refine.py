@@ -127,8 +127,10 @@ def test_early_stopping_stops(device):
     rest, w, c, edges, _ = _inputs(device)
     q0, t0 = _identity(1, 3, device)
     t0[0, 1, 0] = 0.03
-    _, _, info = refine_transforms(rest, w, c, q0, t0, edges, steps=300, tol=1e-3, patience=10)
-    assert bool(info.converged[0]) and 10 <= int(info.steps[0]) < 300
+    # a weak prior lets the edge term pull the displaced part back: real progress, then a stop
+    _, _, info = refine_transforms(rest, w, c, q0, t0, edges, steps=300, tol=1e-3, patience=10, w_prior=0.1)
+    assert bool(info.converged[0]) and 10 < int(info.steps[0]) < 300
+    assert float(info.loss_final[0]) < 0.5 * float(info.loss_init[0])
     assert info.time_s > 0 and info["steps"] is info.steps
     _, _, full = refine_transforms(rest, w, c, q0, t0, edges, steps=40, tol=0)
     assert int(full.steps[0]) == 40 and not bool(full.converged[0])
@@ -158,7 +160,7 @@ def test_padded_batch_equals_one_at_a_time(device):
     q0[1, 0] = torch.tensor([0.1, 0, 0, math.sqrt(1 - 0.01)], dtype=F64)
     n_verts = torch.tensor([N, len(v2)], dtype=torch.int32)
     n_edges = torch.tensor([E, len(e2)], dtype=torch.int32)
-    kw = dict(steps=60, tol=1e-4, patience=5)
+    kw = dict(steps=60, tol=1e-4, patience=5, w_prior=0.1)  # both improve, then stop at different steps
     qb, tb, ib = refine_transforms(torch.cat([rest, rest2]), torch.cat([w, wt2]), torch.cat([c, c2]), q0, t0,
                                    torch.cat([edges, ed2]), n_verts=n_verts, n_edges=n_edges, **kw)
     qa, ta, ia = refine_transforms(rest, w, c, q0[:1], t0[:1], edges, **kw)
@@ -167,6 +169,8 @@ def test_padded_batch_equals_one_at_a_time(device):
     torch.testing.assert_close(qb, torch.cat([qa, qs]), atol=1e-9, rtol=0)
     torch.testing.assert_close(tb, torch.cat([ta, ts]), atol=1e-9, rtol=0)
     assert ib.steps.tolist() == [int(ia.steps[0]), int(is_.steps[0])]
+    assert ib.steps[0] != ib.steps[1] and bool(ib.converged.all())  # one stops while the other runs on
+    assert bool((ib.loss_final < 0.5 * ib.loss_init).all())
 
 
 def test_optimise_weights_returns_simplex_weights(device):
