@@ -83,13 +83,17 @@ def main(argv=None) -> int:
     print(f"| warm transfer, same source rest and target again (cached preparation and rest halves; "
           f"another pose), median of {a.reps} | {1e3 * statistics.median(again):.0f} |")
     if a.refine:
-        print(f"| refinement alone, {a.refine_steps} steps, no early stop (median of {a.reps}) | "
-              f"{1e3 * refine_fixed_steps(pt, src_rest, src_pose, tgt, a.refine_steps, a.reps, a.device):.0f} |")
+        graphs = (False, True) if a.device.startswith("cuda") else (False,)  # eager and CUDA graph side by side
+        for graph in graphs:
+            ms = 1e3 * refine_fixed_steps(pt, src_rest, src_pose, tgt, a.refine_steps, a.reps, a.device, graph)
+            how = ", CUDA graph" if graph else (", eager" if len(graphs) > 1 else "")
+            print(f"| refinement alone, {a.refine_steps} steps, no early stop{how} (median of {a.reps}) | {ms:.0f} |")
     return 0
 
 
-def refine_fixed_steps(pt, src_rest, src_pose, tgt, steps: int, reps: int, device: str) -> float:
-    """Median seconds of ``steps`` refinement steps on the network's prediction, early stop off."""
+def refine_fixed_steps(pt, src_rest, src_pose, tgt, steps: int, reps: int, device: str, graph: bool = False) -> float:
+    """Median seconds of ``steps`` refinement steps on the network's prediction, early stop off
+    (``graph``: the steps as a captured CUDA graph, capture included)."""
     from sfpt_warp.mesh.topology import unique_edges
     from sfpt_warp.refine import refine_transforms
 
@@ -103,7 +107,7 @@ def refine_fixed_steps(pt, src_rest, src_pose, tgt, steps: int, reps: int, devic
         t0 = time.perf_counter()
         _, _, info = refine_transforms(rest, pred.weights, pred.centres.reshape(1, -1, 3).contiguous(), pred.quats, pred.translations,
                                        edges, source=(pred.src_rot.to(dt), pred.src_trans.to(dt)), steps=steps,
-                                       tol=0.0)
+                                       tol=0.0, graph=graph)
         _sync(device)
         times.append(time.perf_counter() - t0)
         assert int(info.steps.max()) == steps, info.steps

@@ -28,8 +28,11 @@ Early stopping per target: a target stops once its loss has not improved on its 
 
 from __future__ import annotations
 
+import os
 import time
+import warnings
 from dataclasses import dataclass, field
+from typing import Callable
 
 import torch
 import torch.nn.functional as F
@@ -196,6 +199,68 @@ def _sync(device: torch.device) -> None:
         torch.cuda.synchronize(device)
 
 
+_WARMUP = 3  # eager steps before a CUDA graph is captured (lazy state: Adam's moments, gradients, kernels)
+
+
+def _use_graph(graph: bool | None, device: torch.device, steps: int) -> bool:
+    """Whether the steps run as a CUDA graph: ``graph`` if given (True needs CUDA), else on CUDA
+    when there are steps left after the warm-up and ``SFPT_REFINE_GRAPH`` is not "0"."""
+    if graph is None:
+        return device.type == "cuda" and steps > _WARMUP + 1 and os.environ.get("SFPT_REFINE_GRAPH", "1") != "0"
+    if graph and device.type != "cuda":
+        raise InputError(f"refine_transforms: graph=True needs CUDA tensors, got {device}")
+    return bool(graph)
+
+
+_SIDE_STREAMS: dict = {}
+
+
+def _side_stream(device: torch.device) -> torch.cuda.Stream:
+    """One side stream per CUDA device for the warm-up steps (torch's recipe before a capture)."""
+    key = torch.device(device).index or 0
+    if key not in _SIDE_STREAMS:
+        _SIDE_STREAMS[key] = torch.cuda.Stream(device)
+    return _SIDE_STREAMS[key]
+
+
+class _GraphedStep:
+    """Call ``step`` (a closure that updates its tensors in place and reads nothing back): the first
+    :data:`_WARMUP` calls eagerly on a side stream, then once captured in a CUDA graph, replayed
+    from then on (one launch instead of ~60 kernels and their Python). Where the capture fails
+    (a new op that syncs), it warns once and goes on eagerly: same results, eager speed."""
+
+    def __init__(self, step: Callable[[], None], device: torch.device):
+        self.step, self.device, self.calls = step, device, 0
+        self.graph: torch.cuda.CUDAGraph | None = None
+        self.eager = False
+
+    def __call__(self) -> None:
+        if self.graph is not None:
+            self.graph.replay()
+        elif self.eager:
+            self.step()
+        elif self.calls < _WARMUP:
+            side, main = _side_stream(self.device), torch.cuda.current_stream(self.device)
+            side.wait_stream(main)
+            with torch.cuda.stream(side):
+                self.step()
+            main.wait_stream(side)
+            self.calls += 1
+        else:
+            graph = torch.cuda.CUDAGraph()
+            try:
+                with torch.cuda.graph(graph):
+                    self.step()
+            except Exception as e:  # noqa: BLE001 - any capture failure: fall back, do not fail the user
+                warnings.warn(f"refine_transforms: CUDA graph capture failed ({type(e).__name__}: {e}); "
+                              "running the steps eagerly", RuntimeWarning, stacklevel=3)
+                self.eager = True
+                self.step()
+                return
+            self.graph = graph
+            graph.replay()
+
+
 # ----------------------------------------------------------------------------------------------
 # The optimiser
 
@@ -218,6 +283,7 @@ def refine_transforms(
     tol: float = 1e-4,
     patience: int = 20,
     optimise_weights: bool = False,
+    graph: bool | None = None,
 ) -> tuple[torch.Tensor, torch.Tensor, RefineInfo]:
     """Polish the K part transforms of B targets by Adam on prior + edge (+ pseudo) terms.
 
@@ -236,6 +302,9 @@ def refine_transforms(
         tol, patience: early stop of a target once its best loss has not improved by more than
             ``tol`` (relative) for ``patience`` steps (``tol=0`` or ``patience=0``: never stop early).
         optimise_weights: also optimise a per-vertex logit offset of the weights.
+        graph: run the steps as one captured CUDA graph after 3 eager warm-up steps (same
+            arithmetic, a fraction of the launch cost); None (default) = on CUDA unless the
+            environment sets ``SFPT_REFINE_GRAPH=0``; True needs CUDA tensors.
 
     Returns:
         quats (B, K, 4) xyzw unit, translations (B, K, 3) (detached, same dtype/device as the
@@ -266,7 +335,8 @@ def refine_transforms(
     u = torch.zeros(B, K, 3, device=device, dtype=dtype, requires_grad=True)
     o = torch.zeros(B, N, K, device=device, dtype=dtype, requires_grad=True) if optimise_weights else None
     params = [d, u] + ([o] if o is not None else [])
-    opt = torch.optim.Adam(params, lr=lr)
+    use_graph = _use_graph(graph, device, steps)
+    opt = torch.optim.Adam(params, lr=lr, capturable=use_graph)
 
     def evaluate(with_grad: bool):
         with torch.set_grad_enabled(with_grad):
@@ -279,15 +349,17 @@ def refine_transforms(
 
     _, _, _, terms_init = evaluate(False)
     loss_init = _total(terms_init, w_prior, w_edge, w_pseudo).detach()
+    # the loop's state: updated in place only (so that one step can be captured in a CUDA graph)
     best_loss = loss_init.clone()
     best = [p.detach().clone() for p in params]
     active = torch.ones(B, dtype=torch.bool, device=device)
     stale = torch.zeros(B, dtype=torch.int64, device=device)
     n_steps = torch.zeros(B, dtype=torch.int64, device=device)
-    history: list[torch.Tensor] = []  # per-step losses, kept on the device (read once at the end)
+    history = torch.zeros(max(steps, 1), dtype=dtype, device=device)  # per-step losses (read at the end)
     early = tol > 0 and patience > 0
 
-    for i in range(steps):
+    def step() -> None:
+        """One Adam step of the still-active targets; reads nothing back from the device."""
         opt.zero_grad(set_to_none=True)
         # the loss at the current iterate; its gradient moves it (the step's result is scored next)
         _, _, _, terms = evaluate(True)
@@ -299,18 +371,22 @@ def refine_transforms(
             better = (per < best_loss) & active
             for p, keep in zip(params, best):
                 keep.copy_(torch.where(_rows(better, p), p, keep))
-            best_loss = torch.where(better, per, best_loss)
-            stale = torch.where(improved, torch.zeros_like(stale), stale + 1)
-            history.append((per * active.to(dtype)).sum())
+            best_loss.copy_(torch.where(better, per, best_loss))
+            stale.copy_(torch.where(improved, torch.zeros_like(stale), stale + 1))
+            history.index_copy_(0, n_steps.max().reshape(1), (per * active.to(dtype)).sum().reshape(1))
         # a stopped target's parameters may still drift (Adam's momentum); they are never scored
         # again, so it returns its best iterate up to its stop, whatever the other targets do
         opt.step()
         with torch.no_grad():
-            n_steps += active.to(torch.int64)
+            n_steps.add_(active.to(torch.int64))
             if early:
-                active &= stale < patience
+                active.logical_and_(stale < patience)
+
+    runner = _GraphedStep(step, device) if use_graph else step
+    for i in range(steps):
+        runner()
         # the only host read of the loop, every _CHECK_EVERY steps (a GPU runs ahead in between);
-        # steps after the last target stopped change nothing (they are frozen and not counted)
+        # steps after the last target stopped change nothing that is returned (nor counted)
         if early and (i + 1) % _CHECK_EVERY == 0 and not bool(active.any()):
             break
 
@@ -330,7 +406,7 @@ def refine_transforms(
         loss_init=loss_init, loss_final=loss_final,
         terms_init={k: v.detach() for k, v in terms_init.items()},
         terms_final={k: v.detach() for k, v in terms_final.items()},
-        history=torch.stack(history)[:int(n_steps.max())].tolist() if history else [], time_s=elapsed, ms_per_target=1000.0 * elapsed / max(B, 1),
+        history=history[:int(n_steps.max())].tolist(), time_s=elapsed, ms_per_target=1000.0 * elapsed / max(B, 1),
         weights=w.detach() if optimise_weights else None,
     )  # fmt: skip
     return F.normalize(q, dim=-1).detach(), t.detach(), info

@@ -5,6 +5,7 @@ errors, and one real anny pair (noisy ground-truth transforms) where PMD must dr
 from __future__ import annotations
 
 import math
+import warnings
 
 import numpy as np
 import pytest
@@ -140,8 +141,9 @@ def test_early_stopping_stops(device):
     torch.testing.assert_close(t, t0)
 
 
-def test_padded_batch_equals_one_at_a_time(device):
-    """B=2: a short tube padded to a long one's size; each result equals its unpadded single run."""
+def _padded_pair(device):
+    """B=2: the 3-part tube and a short tube padded to its size, each with displaced parts.
+    Returns (batched refine_transforms arguments, (first alone), (second alone unpadded))."""
     rest, w, c, edges, _ = _inputs(device)
     v2, f2 = tube_mesh(0.08, 10, 8)
     e2 = unique_edges(f2)
@@ -158,19 +160,49 @@ def test_padded_batch_equals_one_at_a_time(device):
     q0, t0 = _identity(2, 3, device)
     t0[0, 1, 0], t0[1, 2, 2] = 0.03, -0.02
     q0[1, 0] = torch.tensor([0.1, 0, 0, math.sqrt(1 - 0.01)], dtype=F64)
-    n_verts = torch.tensor([N, len(v2)], dtype=torch.int32)
-    n_edges = torch.tensor([E, len(e2)], dtype=torch.int32)
+    n_verts = torch.tensor([N, len(v2)], dtype=torch.int32, device=device)
+    n_edges = torch.tensor([E, len(e2)], dtype=torch.int32, device=device)
+    batch = (torch.cat([rest, rest2]), torch.cat([w, wt2]), torch.cat([c, c2]), q0, t0, torch.cat([edges, ed2]))
+    first = (rest, w, c, q0[:1], t0[:1], edges)
+    second = (rest2[:, : len(v2)], wt2[:, : len(v2)], c2, q0[1:], t0[1:], ed2[:, : len(e2)])
+    return batch, dict(n_verts=n_verts, n_edges=n_edges), first, second
+
+
+def test_padded_batch_equals_one_at_a_time(device):
+    """B=2: a short tube padded to a long one's size; each result equals its unpadded single run."""
+    batch, counts, first, second = _padded_pair(device)
     kw = dict(steps=60, tol=1e-4, patience=5, w_prior=0.1)  # both improve, then stop at different steps
-    qb, tb, ib = refine_transforms(torch.cat([rest, rest2]), torch.cat([w, wt2]), torch.cat([c, c2]), q0, t0,
-                                   torch.cat([edges, ed2]), n_verts=n_verts, n_edges=n_edges, **kw)
-    qa, ta, ia = refine_transforms(rest, w, c, q0[:1], t0[:1], edges, **kw)
-    qs, ts, is_ = refine_transforms(rest2[:, : len(v2)], wt2[:, : len(v2)], c2, q0[1:], t0[1:],
-                                    ed2[:, : len(e2)], **kw)
+    qb, tb, ib = refine_transforms(*batch, **counts, **kw)
+    qa, ta, ia = refine_transforms(*first, **kw)
+    qs, ts, is_ = refine_transforms(*second, **kw)
     torch.testing.assert_close(qb, torch.cat([qa, qs]), atol=1e-9, rtol=0)
     torch.testing.assert_close(tb, torch.cat([ta, ts]), atol=1e-9, rtol=0)
     assert ib.steps.tolist() == [int(ia.steps[0]), int(is_.steps[0])]
     assert ib.steps[0] != ib.steps[1] and bool(ib.converged.all())  # one stops while the other runs on
     assert bool((ib.loss_final < 0.5 * ib.loss_init).all())
+
+
+def test_cuda_graph_matches_eager(device):
+    """On CUDA the steps run as one captured graph (the default there): same iterates, same stops,
+    same history as the eager loop, with and without early stopping; graph=True needs CUDA."""
+    batch, counts, _, _ = _padded_pair(device)
+    if device == "cpu":
+        with pytest.raises(InputError, match="graph=True needs CUDA"):
+            refine_transforms(*batch, **counts, steps=10, graph=True)
+        return
+    for kw in (dict(steps=60, tol=0.0, w_prior=0.1), dict(steps=60, tol=1e-4, patience=5, w_prior=0.1),
+               dict(steps=40, tol=0.0, optimise_weights=True)):
+        with warnings.catch_warnings():
+            warnings.simplefilter("error")  # a failed capture warns: that is a failure here
+            qg, tg, ig = refine_transforms(*batch, **counts, **kw, graph=True)
+        qe, te, ie = refine_transforms(*batch, **counts, **kw, graph=False)
+        torch.testing.assert_close(qg, qe, atol=1e-9, rtol=0)
+        torch.testing.assert_close(tg, te, atol=1e-9, rtol=0)
+        assert ig.steps.tolist() == ie.steps.tolist()
+        np.testing.assert_allclose(ig.history, ie.history, rtol=1e-9, atol=1e-12)
+        assert len(ig.history) == int(ig.steps.max())
+        if kw.get("optimise_weights"):
+            torch.testing.assert_close(ig.weights, ie.weights, atol=1e-9, rtol=0)
 
 
 def test_optimise_weights_returns_simplex_weights(device):
