@@ -1,12 +1,12 @@
 #!/usr/bin/env bash
 # On the GPU machine: train for MINUTES (resuming the run folder kept on that machine), then copy
-# the small files of the run to $OUT. Usage: bash benchmarks/device/train.sh MINUTES [CONFIG]
+# the small files of the run to $OUT. Usage: [RUN_NAME=name] bash benchmarks/device/train.sh MINUTES [CONFIG]
 set -uo pipefail
 minutes=${1:-8}
 config=${2:-configs/train_gpu_finetune.json}
 source benchmarks/device/paths.sh || exit 1
 sfpt_data_env
-run="$(python3 -c 'import tempfile; print(tempfile.gettempdir())')/sfpt_run"  # survives between calls on a warm machine
+run="$(python3 -c 'import tempfile; print(tempfile.gettempdir())')/${RUN_NAME:-sfpt_run}"  # survives between calls on a warm machine; RUN_NAME=x: another run
 if [ -d .resume ] && [ ! -f "$run/last.json" ]; then  # a fresh machine: continue a run from carried checkpoint files
   mkdir -p "$run" && cp .resume/* "$run"/
 fi
