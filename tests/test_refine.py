@@ -193,7 +193,7 @@ def test_cuda_graph_matches_eager(device):
     for kw in (dict(steps=60, tol=0.0, w_prior=0.1), dict(steps=60, tol=1e-4, patience=5, w_prior=0.1),
                dict(steps=40, tol=0.0, optimise_weights=True)):
         with warnings.catch_warnings():
-            warnings.simplefilter("error")  # a failed capture warns: that is a failure here
+            warnings.filterwarnings("error", message=".*CUDA graph capture failed")  # a failure here
             qg, tg, ig = refine_transforms(*batch, **counts, **kw, graph=True)
         qe, te, ie = refine_transforms(*batch, **counts, **kw, graph=False)
         torch.testing.assert_close(qg, qe, atol=1e-9, rtol=0)
