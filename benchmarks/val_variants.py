@@ -4,11 +4,13 @@ clips (ordinary and stylized), and the val character groups (quaternius/cyberpun
 Used to choose between inference / architecture variants before anything touches the test split.
 
     python benchmarks/val_variants.py --shared-dir ../shared [--weights W ...] [--anchor both]
+        [--correction 0,0 1,1 0.5,1]
 """
 
 from __future__ import annotations
 
 import argparse
+import itertools
 import time
 
 import numpy as np
@@ -21,6 +23,9 @@ def main(argv=None) -> int:
     p.add_argument("--weights", nargs="*", default=[None], help="weights files (default: the shipped ones)")
     p.add_argument("--anchor", choices=["off", "on", "both"], default="both",
                    help="decoder zero-motion anchor (TransformationDecoder.anchor)")
+    p.add_argument("--correction", nargs="*", default=None, metavar="A_ROT,A_TRANS",
+                   help="decoder self-correction strengths to score (TransformationDecoder.correction); "
+                        "default: the weights' own")
     p.add_argument("--n-anny", type=int, default=48)
     p.add_argument("--n-char", type=int, default=24)
     p.add_argument("--rest-self", action="store_true", help="also score each val character at rest onto itself")
@@ -41,18 +46,21 @@ def main(argv=None) -> int:
         chars = sets["val-cyberpunk"] + sets["val-fox"]
         sets["val-chars-rest-self"] = rest_self_pairs(chars, len(chars))
     anchors = {"off": [False], "on": [True], "both": [False, True]}[a.anchor]
-    print("| weights | anchor | " + " | ".join(sets) + " |")
-    print("|---|---|" + "---|" * len(sets))
+    corrections = [None] if a.correction is None else [tuple(float(v) for v in c.split(",")) for c in a.correction]
+    print("| weights | anchor | self-correction | " + " | ".join(sets) + " |")
+    print("|---|---|---|" + "---|" * len(sets))
     for w in a.weights:
         m = SFPTMethod(weights=w, device="cpu")
-        for anchor in anchors:
+        for anchor, corr in itertools.product(anchors, corrections):
             m.model.decoder.anchor = anchor
+            if corr is not None:
+                m.model.decoder.correction = corr
             t0 = time.time()
             row = []
             for name, data in sets.items():
                 preds = m.predict_batch(data)
                 row.append(np.mean([pmd(pr.verts, s.tgt_posed, s.tgt.rest) for s, pr in zip(data, preds)]))
-            print(f"| {w or 'shipped'} | {anchor} | " + " | ".join(f"{v:.2f}" for v in row) + f" |  ({time.time() - t0:.0f} s)")
+            print(f"| {w or 'shipped'} | {anchor} | {m.model.decoder.correction} | " + " | ".join(f"{v:.2f}" for v in row) + f" |  ({time.time() - t0:.0f} s)")
     return 0
 
 

@@ -440,6 +440,9 @@ class TransformationDecoder(nn.Module):
         # saved with the weights, so a network trained anchored is loaded anchored
         self.register_buffer("anchored", torch.zeros((), dtype=torch.bool))
         self._anchor = False  # host copy of the buffer: forward never reads a device tensor
+        # (rotation, translation) strengths of the source self-correction, saved with the weights
+        self.register_buffer("self_correction", torch.zeros(2))
+        self._correction = (0.0, 0.0)  # host copy
 
     @property
     def anchor(self) -> bool:
@@ -451,23 +454,68 @@ class TransformationDecoder(nn.Module):
         self._anchor = bool(value)
         self.anchored.fill_(self._anchor)
 
+    @property
+    def correction(self) -> tuple[float, float]:
+        """(α_rot, α_trans) in [0, 1] of the source self-correction (see :meth:`forward`); (0, 0) =
+        off. Stored in the weights as ``decoder.self_correction``."""
+        return self._correction
+
+    @correction.setter
+    def correction(self, value) -> None:
+        a_rot, a_trans = (float(v) for v in value)
+        if not (0.0 <= a_rot <= 1.0 and 0.0 <= a_trans <= 1.0):
+            raise ValueError(f"self-correction strengths must lie in [0, 1], got {(a_rot, a_trans)}")
+        self._correction = (a_rot, a_trans)
+        self.self_correction.copy_(torch.tensor(self._correction))
+
     def _load_from_state_dict(self, state_dict, prefix, *args, **kwargs):
         super()._load_from_state_dict(state_dict, prefix, *args, **kwargs)
         if prefix + "anchored" in state_dict:
             self._anchor = bool(state_dict[prefix + "anchored"])
+        if prefix + "self_correction" in state_dict:
+            self._correction = tuple(float(v) for v in state_dict[prefix + "self_correction"])
 
     def _raw(self, dz_src, z_tgt, t_src):
         out = self.net(torch.cat([dz_src, z_tgt, t_src], dim=-1))
         return out[..., :3], F.normalize(out[..., 3:], dim=-1, eps=1e-8)
 
-    def forward(self, dz_src: torch.Tensor, z_tgt: torch.Tensor, t_src: torch.Tensor):
+    def forward(self, dz_src: torch.Tensor, z_tgt: torch.Tensor, t_src: torch.Tensor,
+                z_src: torch.Tensor | None = None):
         """(B, K, 128), (B, K, 128), (B, K, 7) → translations (B, K, 3), unit quaternions (B, K, 4).
 
         With ``anchor`` set, the output is composed with the inverse of the decoder's output for
         no motion (``dz = 0``, identity source transforms) on the same target, so a source at rest
         gives the identity on any target: ``q = q_d ⊗ q_a*``, ``t = t_d − R(q) t_a`` (transforms
         about the part centres).
+
+        With a self-correction ``(α_r, α_t) ≠ (0, 0)`` (:attr:`correction`), ``z_src`` (B, K, 128),
+        the source's rest code, is required: the decoder also transfers the source onto *itself*,
+        whose right answer is known (``t_src`` = its Procrustes transforms ``(t^s, q^s)``), and
+        the target's output is corrected by that error, ``t = t̂ + α_t (t^s − t̂^s)``,
+        ``q = nlerp(1, q^s ⊗ q̂^s*, α_r) ⊗ q̂`` (nlerp: normalised linear blend with the identity,
+        in the w ≥ 0 hemisphere; exact at α = 0 and 1, smooth everywhere). Where the decoder's
+        error depends on the pose more than on the target, this cancels it; a source posed onto
+        itself becomes exact for α = (1, 1).
         """
+        t, q = self._decode(dz_src, z_tgt, t_src)
+        a_rot, a_trans = self._correction
+        if a_rot == 0.0 and a_trans == 0.0:
+            return t, q
+        if z_src is None:
+            raise ValueError("TransformationDecoder: the self-correction needs z_src (the source's rest code)")
+        t_s, q_s = self._decode(dz_src, z_src, t_src)
+        true_t, true_q = t_src[..., :3], F.normalize(t_src[..., 3:], dim=-1, eps=1e-8)
+        t = t + a_trans * (true_t - t_s)
+        if a_rot:
+            err = quat_mul(true_q, q_s * q_s.new_tensor([-1.0, -1.0, -1.0, 1.0]))
+            err = torch.where(err[..., 3:] < 0, -err, err)
+            ident = torch.zeros_like(err)
+            ident[..., 3] = 1
+            q = quat_mul(F.normalize(torch.lerp(ident, err, a_rot), dim=-1, eps=1e-8), q)
+        return t, q
+
+    def _decode(self, dz_src, z_tgt, t_src):
+        """The decoder's (anchored, where set) output before any self-correction."""
         t, q = self._raw(dz_src, z_tgt, t_src)
         if not self.anchor:
             return t, q
@@ -557,7 +605,7 @@ class SFPT(nn.Module):
         z_rest = self.encoder(src_rest, Ws_t)
         z_tgt = self.encoder(tgt_rest, Wt_t)
         R, t, q, T = self.source_transforms(src_rest, src_posed, Ws)
-        tgt_t, tgt_q = self.decoder(z_posed - z_rest, z_tgt, T)
+        tgt_t, tgt_q = self.decoder(z_posed - z_rest, z_tgt, T, z_src=z_rest)
         # The geometric ops take one float dtype (that of the meshes), also under autocast.
         dt = tgt_rest.verts.dtype
         Ws, Wt, tgt_t, tgt_q = Ws.to(dt), Wt.to(dt), tgt_t.to(dt), F.normalize(tgt_q.to(dt), dim=-1)
@@ -593,7 +641,8 @@ class SFPT(nn.Module):
 
 # State-dict entries that weights written before they existed lack, with the value that reproduces
 # those weights' behaviour.
-OPTIONAL_STATE = {"decoder.anchored": lambda: torch.zeros((), dtype=torch.bool)}
+OPTIONAL_STATE = {"decoder.anchored": lambda: torch.zeros((), dtype=torch.bool),
+                  "decoder.self_correction": lambda: torch.zeros(2)}
 
 
 def with_optional_state(tensors: dict) -> dict:

@@ -71,6 +71,13 @@ class TrainConfig:
     freeze: list = field(default_factory=list)  # SFPT parts kept fixed, in eval mode: "skinning", "encoder", "decoder"
     norm_eval: list = field(default_factory=list)  # parts that train with their BatchNorms on running statistics
     decoder_anchor: bool = False  # TransformationDecoder.anchor: no motion decodes to the identity
+    decoder_correction: list | None = None  # [α_rot, α_trans]: TransformationDecoder.correction (None: the weights')
+
+    def __post_init__(self):
+        c = self.decoder_correction
+        if c is not None and (not isinstance(c, (list, tuple)) or len(c) != 2
+                              or not all(isinstance(v, (int, float)) and 0 <= v <= 1 for v in c)):
+            raise InputError(f"decoder_correction must be [alpha_rot, alpha_trans] with values in [0, 1], got {c!r}")
 
     @classmethod
     def from_json(cls, path: str | os.PathLike) -> "TrainConfig":
@@ -377,6 +384,8 @@ def train(cfg: TrainConfig, sources: dict | None = None, val_sets: dict | None =
     if not resumed and cfg.init_weights:
         init_from_weights(model, cfg.init_weights)
     model.decoder.anchor = cfg.decoder_anchor  # the config decides (over what the loaded weights say)
+    if cfg.decoder_correction is not None:
+        model.decoder.correction = cfg.decoder_correction
     if state is None:
         state = {"step": 0, "samples": 0, "best_val": None, "elapsed_s": 0.0, "config": dataclasses.asdict(cfg)}
     net = model

@@ -327,7 +327,7 @@ def predict_transforms(model, src_rest, src_frames: Sequence[np.ndarray], src_fa
                          n_verts=src_rest.n_verts.expand(B).contiguous())
         z_posed = model.encoder(posed, h.Ws_pool.expand(B, -1, -1).contiguous())
         R, t, _, T = model.source_transforms(rest_b, posed, h.Ws.expand(B, -1, -1).contiguous())
-        tt, tq = model.decoder(z_posed - h.z_rest, h.z_tgt.expand(B, -1, -1), T)
+        tt, tq = model.decoder(z_posed - h.z_rest, h.z_tgt.expand(B, -1, -1), T, z_src=h.z_rest.expand(B, -1, -1))
         quats.append(F.normalize(tq.to(dt), dim=-1))
         trans.append(tt.to(dt))
         s_rot.append(R)

@@ -12,6 +12,7 @@ import trimesh
 
 from sfpt_warp.batch import MeshBatch, PairBatch, collate_meshes, collate_pairs
 from sfpt_warp.data.sample import Character, PairSample
+from sfpt_warp.errors import InputError
 from sfpt_warp.losses import LossConfig, total_loss
 from sfpt_warp.model import (
     OP_NAMES, SFPT, EdgeConv, MaskedBatchNorm, count_parameters, matrix_to_quaternion, ops_in_use,
@@ -347,3 +348,79 @@ def test_anchor_flag_travels_with_the_weights(tmp_path):
     m.decoder.anchor = True
     save_tensors(tmp_path / "a.safetensors", dict(m.state_dict()))
     assert load_model(tmp_path / "a.safetensors").decoder.anchor is True
+
+
+def _random_decoder():
+    from sfpt_warp.model import TransformationDecoder
+
+    torch.manual_seed(1)
+    dec = TransformationDecoder().double()
+    for p in dec.parameters():  # far from the identity initialisation
+        p.data.normal_(0, 0.3)
+    return dec
+
+
+def test_self_correction_formula_and_exact_self_transfer():
+    """TransformationDecoder.correction (α_r, α_t): the target's output corrected by the decoder's
+    error on the source itself, t = t̂ + α_t (t^s − t̂^s), q = nlerp(1, q^s q̂^s*, α_r) ⊗ q̂ (float64,
+    recomputed here); with (1, 1) a source decoded onto itself returns its own transforms exactly."""
+    from sfpt_warp.model import quat_mul
+
+    dec = _random_decoder()
+    B, K = 2, 40
+    g = torch.Generator().manual_seed(0)
+    dz, z_t, z_s = (torch.randn(B, K, 128, generator=g, dtype=torch.float64) for _ in range(3))
+    T = torch.randn(B, K, 7, generator=g, dtype=torch.float64)
+    t_hat, q_hat = dec(dz, z_t, T)
+    t_self, q_self = dec(dz, z_s, T)
+    t_s, q_s = T[..., :3], T[..., 3:] / T[..., 3:].norm(dim=-1, keepdim=True)
+    conj = torch.tensor([-1.0, -1.0, -1.0, 1.0], dtype=torch.float64)
+    for a_r, a_t in [(1.0, 1.0), (0.5, 1.0), (0.0, 0.75), (0.3, 0.0)]:
+        dec.correction = (a_r, a_t)
+        t, q = dec(dz, z_t, T, z_src=z_s)
+        torch.testing.assert_close(t, t_hat + a_t * (t_s - t_self), atol=1e-12, rtol=0)
+        err = quat_mul(q_s, q_self * conj)
+        err = err * torch.where(err[..., 3:] < 0, -1.0, 1.0)
+        blend = (1 - a_r) * torch.tensor([0, 0, 0, 1.0], dtype=torch.float64) + a_r * err
+        want = quat_mul(blend / blend.norm(dim=-1, keepdim=True), q_hat)
+        torch.testing.assert_close(q, want, atol=1e-12, rtol=0)
+        assert torch.allclose(q.norm(dim=-1), torch.ones(B, K, dtype=torch.float64), atol=1e-12)
+    dec.correction = (1.0, 1.0)
+    t, q = dec(dz, z_s, T, z_src=z_s)  # the source onto itself: its own transforms
+    torch.testing.assert_close(t, t_s, atol=1e-12, rtol=0)
+    torch.testing.assert_close((q * q_s).sum(-1).abs(), torch.ones(B, K, dtype=torch.float64), atol=1e-12, rtol=0)
+    # gradients are finite where the decoder's self-error is exactly the identity (nlerp has no kink there)
+    dec.correction = (0.5, 1.0)
+    dzg = dz.clone().requires_grad_(True)
+    t, q = dec(dzg, z_s, torch.cat([t_self, q_self], -1).detach(), z_src=z_s)
+    (t.sum() + q.sum()).backward()
+    assert torch.isfinite(dzg.grad).all()
+
+
+def test_self_correction_needs_the_source_code_and_travels_with_the_weights(tmp_path):
+    """Off by default (older weights load with (0, 0)); on, the source's rest code is required;
+    strengths outside [0, 1] are refused; the setting is saved in the weights."""
+    from sfpt_warp.checkpoint import load_tensors, save_tensors
+    from sfpt_warp.train import TrainConfig
+    from sfpt_warp.transfer import load_model
+    from sfpt_warp.weights import DEFAULT_WEIGHTS
+
+    dec = _random_decoder()
+    z, T = torch.randn(1, 40, 128, dtype=torch.float64), torch.randn(1, 40, 7, dtype=torch.float64)
+    assert dec.correction == (0.0, 0.0)
+    dec(z, z, T)  # off: no source code needed
+    dec.correction = (0.0, 1.0)
+    with pytest.raises(ValueError, match="needs z_src"):
+        dec(z, z, T)
+    for bad in [(1.5, 0.0), (0.0, -0.1)]:
+        with pytest.raises(ValueError, match=r"\[0, 1\]"):
+            dec.correction = bad
+    with pytest.raises(InputError, match="decoder_correction"):
+        TrainConfig(decoder_correction=[1.0])
+    m = load_model(DEFAULT_WEIGHTS)
+    m.decoder.correction = (0.5, 1.0)
+    save_tensors(tmp_path / "c.safetensors", dict(m.state_dict()))
+    assert load_model(tmp_path / "c.safetensors").decoder.correction == (0.5, 1.0)
+    old = {k: v for k, v in load_tensors(DEFAULT_WEIGHTS).items() if k != "decoder.self_correction"}
+    save_tensors(tmp_path / "old.safetensors", old)
+    assert load_model(tmp_path / "old.safetensors").decoder.correction == (0.0, 0.0)

@@ -35,10 +35,13 @@ def _lbs64(v, w, R, C, t):
     return np.einsum("nk,nka->na", w, per)
 
 
-def test_batched_frames_equal_model_transfer(chars, model, device):
-    """predict_transforms (rest halves once, B = frames) gives SFPT.transfer's numbers per frame."""
+@pytest.mark.parametrize("correction", [(0.0, 0.0), (0.5, 1.0)])
+def test_batched_frames_equal_model_transfer(chars, model, device, correction):
+    """predict_transforms (rest halves once, B = frames) gives SFPT.transfer's numbers per frame,
+    with and without the decoder's self-correction (both paths hand it the source's rest code)."""
     sv, sp, sf, tv, tf = chars
     m = model.to(device)
+    m.decoder.correction = correction
     src, tgt = collate_meshes([(sv, sf)], device), collate_meshes([(tv, tf)], device)
     frames = [sp.astype(np.float32), (0.5 * (sv + sp)).astype(np.float32)]
     pred = predict_transforms(m, src, frames, sf, tgt, batch_size=2)
@@ -49,6 +52,7 @@ def test_batched_frames_equal_model_transfer(chars, model, device):
         torch.testing.assert_close(pred.translations[i], ref.tgt_trans[0], atol=2e-5, rtol=1e-4)
         torch.testing.assert_close(pred.weights, ref.tgt_weights[0], atol=1e-6, rtol=1e-5)
         torch.testing.assert_close(pred.centres, ref.tgt_centres[0], atol=1e-6, rtol=1e-5)
+    model.decoder.correction = (0.0, 0.0)
     model.to("cpu")
 
 
