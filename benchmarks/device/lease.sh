@@ -4,7 +4,7 @@
 # files its compact cache replaces) and .gpuz (motion bank + anny cache + train characters, gzipped):
 # installs everything in the machine's temp dir (kept on a warm machine: benchmarks/device/paths.sh),
 # runs the CUDA tests and (BENCH_TRANSFER=1, default) the transfer benchmark, then trains MINUTES (with CONFIG, default train.sh's).
-# Usage: bash benchmarks/device/lease.sh MINUTES [CONFIG]
+# Usage: bash benchmarks/device/lease.sh MINUTES [CONFIG]   (MINUTES=0: no training)
 # Later calls on the same machine need no carried files: `bash benchmarks/device/train.sh MINUTES`.
 set -uo pipefail
 minutes=${1:-7}
@@ -23,4 +23,6 @@ if [ "${BENCH_TRANSFER:-1}" = 1 ]; then  # one transfer (+ 300 refinement steps)
   timeout 120 python3 benchmarks/bench_transfer.py --device cuda --reps 5 --refine --refine-steps 300 2>&1 \
     | grep -v "^Module" | tee "$out/transfer_cuda.txt"
 fi
-GPU_DATA=$gpu_data bash benchmarks/device/train.sh "$minutes" ${2:-}
+if [ "$minutes" != 0 ]; then  # 0: install, test and time only
+  GPU_DATA=$gpu_data bash benchmarks/device/train.sh "$minutes" ${2:-}
+fi
