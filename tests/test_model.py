@@ -342,7 +342,9 @@ def test_anchor_flag_travels_with_the_weights(tmp_path):
     from sfpt_warp.transfer import load_model
     from sfpt_warp.weights import DEFAULT_WEIGHTS
 
-    assert "decoder.anchored" not in load_tensors(DEFAULT_WEIGHTS)
+    old = {k: v for k, v in load_tensors(DEFAULT_WEIGHTS).items() if k != "decoder.anchored"}
+    save_tensors(tmp_path / "old.safetensors", old)  # weights written before the anchor existed
+    assert load_model(tmp_path / "old.safetensors").decoder.anchor is False
     assert load_model(DEFAULT_WEIGHTS).decoder.anchor is False
     m = load_model(DEFAULT_WEIGHTS)
     m.decoder.anchor = True
@@ -422,5 +424,6 @@ def test_self_correction_needs_the_source_code_and_travels_with_the_weights(tmp_
     save_tensors(tmp_path / "c.safetensors", dict(m.state_dict()))
     assert load_model(tmp_path / "c.safetensors").decoder.correction == (0.5, 1.0)
     old = {k: v for k, v in load_tensors(DEFAULT_WEIGHTS).items() if k != "decoder.self_correction"}
-    save_tensors(tmp_path / "old.safetensors", old)
+    save_tensors(tmp_path / "old.safetensors", old)  # weights written before the correction existed
     assert load_model(tmp_path / "old.safetensors").decoder.correction == (0.0, 0.0)
+    assert load_model(DEFAULT_WEIGHTS).decoder.correction == (1.0, 1.0)  # the shipped (stage-4) weights

@@ -192,7 +192,8 @@ def test_frozen_parts_stay_fixed_and_in_eval_mode(tmp_path):
              if k.startswith("model.")}
     for k in before:
         same = torch.equal(before[k], after[k])
-        assert same == (not k.startswith("decoder.")), k  # running_mean / running_var included
+        # running_mean / running_var included; the decoder's flag buffers (anchor, correction) stay
+        assert same == (not k.startswith("decoder.net.")), k
     from sfpt_warp.model import SFPT
 
     m = SFPT()
