@@ -4,7 +4,7 @@ clips (ordinary and stylized), and the val character groups (quaternius/cyberpun
 Used to choose between inference / architecture variants before anything touches the test split.
 
     python benchmarks/val_variants.py --shared-dir ../shared [--weights W ...] [--anchor both]
-        [--correction 0,0 1,1 0.5,1]
+        [--correction 0,0 1,1 0.5,1] [--source-fit 0,0 3,0 3,1]
 """
 
 from __future__ import annotations
@@ -25,6 +25,9 @@ def main(argv=None) -> int:
                    help="decoder zero-motion anchor (TransformationDecoder.anchor)")
     p.add_argument("--correction", nargs="*", default=None, metavar="A_ROT,A_TRANS",
                    help="decoder self-correction strengths to score (TransformationDecoder.correction); "
+                        "default: the weights' own")
+    p.add_argument("--source-fit", nargs="*", default=None, metavar="STEPS,MU",
+                   help="joint LBS fit of the source transforms to score (SFPT.source_fit_setting); "
                         "default: the weights' own")
     p.add_argument("--n-anny", type=int, default=48)
     p.add_argument("--n-char", type=int, default=24)
@@ -47,20 +50,23 @@ def main(argv=None) -> int:
         sets["val-chars-rest-self"] = rest_self_pairs(chars, len(chars))
     anchors = {"off": [False], "on": [True], "both": [False, True]}[a.anchor]
     corrections = [None] if a.correction is None else [tuple(float(v) for v in c.split(",")) for c in a.correction]
-    print("| weights | anchor | self-correction | " + " | ".join(sets) + " |")
-    print("|---|---|---|" + "---|" * len(sets))
+    fits = [None] if a.source_fit is None else [(int(c.split(",")[0]), float(c.split(",")[1])) for c in a.source_fit]
+    print("| weights | anchor | self-correction | source fit | " + " | ".join(sets) + " |")
+    print("|---|---|---|---|" + "---|" * len(sets))
     for w in a.weights:
         m = SFPTMethod(weights=w, device="cpu")
-        for anchor, corr in itertools.product(anchors, corrections):
+        for anchor, corr, fit in itertools.product(anchors, corrections, fits):
             m.model.decoder.anchor = anchor
             if corr is not None:
                 m.model.decoder.correction = corr
+            if fit is not None:
+                m.model.source_fit_setting = fit
             t0 = time.time()
             row = []
             for name, data in sets.items():
                 preds = m.predict_batch(data)
                 row.append(np.mean([pmd(pr.verts, s.tgt_posed, s.tgt.rest) for s, pr in zip(data, preds)]))
-            print(f"| {w or 'shipped'} | {anchor} | {m.model.decoder.correction} | " + " | ".join(f"{v:.2f}" for v in row) + f" |  ({time.time() - t0:.0f} s)")
+            print(f"| {w or 'shipped'} | {anchor} | {m.model.decoder.correction} | {m.model.source_fit_setting} | " + " | ".join(f"{v:.2f}" for v in row) + f" |  ({time.time() - t0:.0f} s)")
     return 0
 
 

@@ -577,15 +577,48 @@ class SFPT(nn.Module):
         self.skinning = SkinningPredictor(num_parts)
         self.encoder = MeshEncoder()
         self.decoder = TransformationDecoder()
+        # (Gauss-Newton steps, prior strength μ) of the joint LBS fit of T^s, saved with the weights
+        self.register_buffer("source_fit", torch.zeros(2))
+        self._source_fit = (0, 0.0)  # host copy
+
+    @property
+    def source_fit_setting(self) -> tuple[int, float]:
+        """(steps, μ) of the joint LBS fit that refines the source's Procrustes transforms
+        (:func:`sfpt_warp.source_fit.fit_lbs_transforms`); (0, ·) = Procrustes only. Stored in the
+        weights as ``source_fit``."""
+        return self._source_fit
+
+    @source_fit_setting.setter
+    def source_fit_setting(self, value) -> None:
+        steps, mu = value
+        if int(steps) != steps or steps < 0 or not (float(mu) >= 0.0):
+            raise ValueError(f"source fit: steps must be an integer >= 0 and mu >= 0, got {value}")
+        self._source_fit = (int(steps), float(mu))
+        self.source_fit.copy_(torch.tensor([float(steps), float(mu)]))
+
+    def _load_from_state_dict(self, state_dict, prefix, *args, **kwargs):
+        super()._load_from_state_dict(state_dict, prefix, *args, **kwargs)
+        if prefix + "source_fit" in state_dict:
+            steps, mu = (float(v) for v in state_dict[prefix + "source_fit"])
+            self._source_fit = (int(steps), mu)
 
     def source_transforms(self, rest: MeshBatch, posed: MeshBatch, weights: torch.Tensor):
         """Part transforms of the source from its rest and posed meshes (weights detached).
 
+        Weighted Procrustes per part, then, where :attr:`source_fit_setting` asks for it, the
+        joint LBS fit of all parts to the posed mesh (``sfpt_warp.source_fit``).
         Returns (R (B, K, 3, 3), t (B, K, 3), q (B, K, 4) xyzw, T (B, K, 7) = [t, q] decoder input).
         """
-        R, t = OPS.weighted_procrustes(rest.verts, posed.verts, weights.detach().to(rest.verts.dtype),
-                                       n_verts=rest.n_verts,
+        W = weights.detach().to(rest.verts.dtype)
+        R, t = OPS.weighted_procrustes(rest.verts, posed.verts, W, n_verts=rest.n_verts,
                                        hard=self.hard_source_parts)
+        steps, mu = self._source_fit
+        if steps:
+            from sfpt_warp.source_fit import fit_lbs_transforms
+
+            C = OPS.part_centroids(rest.verts, W, n_verts=rest.n_verts)
+            R, t, _ = fit_lbs_transforms(rest.verts, posed.verts, W, C, R, t, n_verts=rest.n_verts,
+                                         iters=steps, mu=mu)
         q = matrix_to_quaternion(R)
         return R, t, q, torch.cat([t, q], dim=-1)
 
@@ -642,7 +675,8 @@ class SFPT(nn.Module):
 # State-dict entries that weights written before they existed lack, with the value that reproduces
 # those weights' behaviour.
 OPTIONAL_STATE = {"decoder.anchored": lambda: torch.zeros((), dtype=torch.bool),
-                  "decoder.self_correction": lambda: torch.zeros(2)}
+                  "decoder.self_correction": lambda: torch.zeros(2),
+                  "source_fit": lambda: torch.zeros(2)}
 
 
 def with_optional_state(tensors: dict) -> dict:

@@ -1,0 +1,179 @@
+"""The joint LBS fit of the part transforms (sfpt_warp.source_fit), against float64 references."""
+
+from __future__ import annotations
+
+import math
+
+import pytest
+import torch
+
+from sfpt_warp.model import SFPT, quaternion_to_matrix, with_optional_state
+from sfpt_warp.reference import part_centroids, weighted_procrustes
+from sfpt_warp.source_fit import _moments, _skew, fit_lbs_transforms, lbs_residual
+
+D = torch.float64
+
+
+def _case(B=2, N=200, K=5, seed=0, sharp=3.0):
+    g = torch.Generator().manual_seed(seed)
+    x = torch.randn(B, N, 3, generator=g, dtype=D) * 0.3
+    W = torch.softmax(torch.randn(B, N, K, generator=g, dtype=D) * sharp, -1)
+    C = part_centroids(x, W)
+    R = quaternion_to_matrix(torch.randn(B, K, 4, generator=g, dtype=D))
+    t = torch.randn(B, K, 3, generator=g, dtype=D) * 0.1
+    return x, W, C, R, t, g
+
+
+def _pose(x, W, C, R, t):
+    r, _ = lbs_residual(x, torch.zeros_like(x), W, C, R, t, torch.ones(x.shape[:2], dtype=x.dtype))
+    return r
+
+
+def test_moments_match_the_definition():
+    x, W, *_ = _case(B=2, N=50, K=4)
+    M0, M1, M2 = _moments(W, x)
+    torch.testing.assert_close(M0, torch.einsum("bnk,bnl->bkl", W, W))
+    torch.testing.assert_close(M1, torch.einsum("bnk,bnl,bni->bkli", W, W, x))
+    torch.testing.assert_close(M2, torch.einsum("bnk,bnl,bni,bnj->bklij", W, W, x, x))
+
+
+def test_recovers_the_transforms_that_made_the_pose():
+    x, W, C, R_true, t_true, _ = _case()
+    p = _pose(x, W, C, R_true, t_true)
+    R0, t0 = weighted_procrustes(x, p, W)  # per-part: biased with soft weights
+    assert (R0 - R_true).abs().max() > 1e-2
+    R, t, info = fit_lbs_transforms(x, p, W, C, R0, t0, iters=8)
+    assert (info.mse_final < 1e-20).all() and (info.mse_init > 1e-4).all()
+    torch.testing.assert_close(R, R_true, atol=1e-9, rtol=0)
+    torch.testing.assert_close(t, t_true, atol=1e-9, rtol=0)
+
+
+def test_a_half_turn_part_is_recovered():
+    x, W, C, R_true, t_true, _ = _case(K=4, sharp=4.0, seed=3)
+    R_true[:, 2] = torch.diag(torch.tensor([1.0, -1.0, -1.0], dtype=D))  # 180° about x
+    p = _pose(x, W, C, R_true, t_true)
+    R0, t0 = weighted_procrustes(x, p, W)
+    R, t, info = fit_lbs_transforms(x, p, W, C, R0, t0, iters=10)
+    assert (info.mse_final < 1e-18).all()
+    torch.testing.assert_close(R, R_true, atol=1e-8, rtol=0)
+
+
+def test_one_undamped_step_is_the_gauss_newton_step_of_autograd():
+    """The normal equations from the moments equal JᵀJ and Jᵀr of autograd's Jacobian."""
+    x, W, C, R_true, t_true, g = _case(B=1, N=60, K=3, seed=5)
+    p = _pose(x, W, C, R_true, t_true) + 0.01 * torch.randn(x.shape, generator=g, dtype=D)
+    R0, t0 = weighted_procrustes(x, p, W)
+    n = x.shape[1]
+
+    def residual(delta):  # δ (K, 6) → r (N·3) / sqrt(n), rotation increments on the left
+        d = delta.reshape(-1, 6)
+        R = torch.linalg.matrix_exp(_skew(d[:, :3]))[None] @ R0
+        r, _ = lbs_residual(x, p, W, C, R, t0 + d[None, :, 3:], torch.ones(1, n, dtype=D))
+        return r.reshape(-1) / math.sqrt(n)
+
+    z = torch.zeros(3 * 6, dtype=D)
+    J = torch.autograd.functional.jacobian(residual, z)
+    step = -torch.linalg.solve(J.T @ J, J.T @ residual(z)).reshape(3, 6)
+    R_ref = torch.linalg.matrix_exp(_skew(step[:, :3]))[None] @ R0
+    R, t, info = fit_lbs_transforms(x, p, W, C, R0, t0, iters=1, damping=0.0)
+    assert info.accepted.item() == 1
+    torch.testing.assert_close(R, R_ref, atol=1e-10, rtol=0)
+    torch.testing.assert_close(t, t0 + step[None, :, 3:], atol=1e-10, rtol=0)
+
+
+def test_energy_never_rises_and_the_prior_holds_the_start():
+    x, W, C, R_true, t_true, g = _case(seed=2)
+    p = _pose(x, W, C, R_true, t_true) + 0.05 * torch.randn(x.shape, generator=g, dtype=D)  # not representable
+    R0, t0 = weighted_procrustes(x, p, W)
+    moved = []
+    for mu in (0.0, 1.0, 1e4):
+        R, t, info = fit_lbs_transforms(x, p, W, C, R0, t0, iters=6, mu=mu)
+        assert (info.energy_final <= info.energy_init).all()
+        moved.append(((R - R0).abs().max().item(), (t - t0).abs().max().item()))
+    assert moved[0][0] > moved[1][0] > moved[2][0] and moved[2][0] < 1e-3 and moved[2][1] < 1e-3
+    # without a prior the data term drops; with the prior the data term drops less
+    _, _, i0 = fit_lbs_transforms(x, p, W, C, R0, t0, iters=6)
+    _, _, i1 = fit_lbs_transforms(x, p, W, C, R0, t0, iters=6, mu=1.0)
+    assert (i0.mse_final < i1.mse_final).all() and (i1.mse_final < i1.mse_init).all()
+
+
+def test_identity_and_an_empty_part_stay_put():
+    x, W, C, *_ = _case(K=5)
+    W = W.clone()
+    W[..., 3] = 0.0
+    W = W / W.sum(-1, keepdim=True)
+    C = part_centroids(x, W)
+    R0 = torch.eye(3, dtype=D).expand(2, 5, 3, 3).clone()
+    t0 = torch.zeros(2, 5, 3, dtype=D)
+    R, t, info = fit_lbs_transforms(x, x.clone(), W, C, R0, t0, iters=3)
+    torch.testing.assert_close(R, R0, atol=1e-12, rtol=0)
+    torch.testing.assert_close(t, t0, atol=1e-12, rtol=0)
+    # a posed mesh: the empty part has no data and must not move (nor become NaN)
+    R_true = quaternion_to_matrix(torch.randn(2, 5, 4, dtype=D, generator=torch.Generator().manual_seed(1)))
+    p = _pose(x, W, C, R_true, torch.zeros(2, 5, 3, dtype=D))
+    R1, t1 = weighted_procrustes(x, p, W)
+    R, t, info = fit_lbs_transforms(x, p, W, C, R1, t1, iters=5)
+    assert torch.isfinite(R).all() and torch.isfinite(t).all()
+    torch.testing.assert_close(R[:, 3], R1[:, 3], atol=1e-9, rtol=0)
+    torch.testing.assert_close(t[:, 3], t1[:, 3], atol=1e-9, rtol=0)
+
+
+def test_padded_batch_equals_each_mesh_alone_and_float32_in_float32_out():
+    x, W, C, R_true, t_true, g = _case(B=2, N=120, K=4, seed=7)
+    p = _pose(x, W, C, R_true, t_true) + 0.02 * torch.randn(x.shape, generator=g, dtype=D)
+    n = torch.tensor([120, 80])
+    x2, p2, W2 = x.clone(), p.clone(), W.clone()
+    x2[1, 80:], p2[1, 80:], W2[1, 80:] = 1e3, -1e3, 0.25  # garbage in the padding
+    C2 = part_centroids(x2, W2, n_verts=n)
+    R0, t0 = weighted_procrustes(x2, p2, W2, n_verts=n)
+    R, t, _ = fit_lbs_transforms(x2, p2, W2, C2, R0, t0, n_verts=n, iters=4, mu=0.5)
+    for b in range(2):
+        m = int(n[b])
+        Rb, tb, _ = fit_lbs_transforms(x2[b:b + 1, :m], p2[b:b + 1, :m], W2[b:b + 1, :m], C2[b:b + 1],
+                                       R0[b:b + 1], t0[b:b + 1], iters=4, mu=0.5)
+        torch.testing.assert_close(R[b:b + 1], Rb, atol=1e-10, rtol=0)
+        torch.testing.assert_close(t[b:b + 1], tb, atol=1e-10, rtol=0)
+    R32, t32, _ = fit_lbs_transforms(x.float(), p.float(), W.float(), C.float(), R0.float(), t0.float(), iters=2)
+    assert R32.dtype == torch.float32 and t32.dtype == torch.float32
+
+
+def test_model_setting_travels_with_the_weights_and_lowers_the_source_error():
+    from sfpt_warp.batch import collate_meshes
+    from sfpt_warp.evaluate.synthetic import tube_mesh
+
+    torch.manual_seed(0)
+    m = SFPT().eval()
+    assert m.source_fit_setting == (0, 0.0)
+    assert "source_fit" in with_optional_state({})
+    with pytest.raises(ValueError):
+        m.source_fit_setting = (-1, 0.0)
+    with pytest.raises(ValueError):
+        m.source_fit_setting = (2, -1.0)
+    m.source_fit_setting = (4, 0.0)
+    m2 = SFPT()
+    m2.load_state_dict(m.state_dict())
+    assert m2.source_fit_setting == (4, 0.0)
+
+    verts, faces = tube_mesh(0.1)  # a tube along +Y; two parts blended over its middle third
+    verts = torch.as_tensor(verts, dtype=torch.float32)
+    s_up = torch.sigmoid(verts[:, 1] * 12.0)
+    W = torch.zeros(1, len(verts), 40)
+    W[0, :, 0], W[0, :, 1] = 1 - s_up, s_up
+    C = part_centroids(verts[None], W)
+    a = 0.6
+    R_true = torch.eye(3).repeat(1, 40, 1, 1)
+    R_true[0, 1] = torch.tensor([[1, 0, 0], [0, math.cos(a), -math.sin(a)], [0, math.sin(a), math.cos(a)]])
+    t_true = torch.zeros(1, 40, 3)
+    t_true[0, 1, 2] = 0.05
+    bend = _pose(verts[None].double(), W.double(), C.double(), R_true.double(), t_true.double()).float()
+    rest = collate_meshes([(verts.numpy(), faces)], "cpu")
+    posed = collate_meshes([(bend[0].numpy(), faces)], "cpu")
+    errs = []
+    for setting in ((0, 0.0), (4, 0.0)):
+        m.source_fit_setting = setting
+        R, t, q, T = m.source_transforms(rest, posed, W)
+        r, _ = lbs_residual(rest.verts.double(), posed.verts.double(), W.double(), C.double(), R.double(),
+                            t.double(), rest.mask.double())
+        errs.append(r.square().sum(-1).mean().item())
+        assert T.shape == (1, 40, 7) and torch.isfinite(T).all()
+    assert errs[0] > 1e-5 and errs[1] < 1e-3 * errs[0]  # Procrustes per part is biased; the fit is exact
