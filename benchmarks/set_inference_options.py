@@ -1,0 +1,44 @@
+"""Write a weights file's inference settings (the buffers that travel with the weights), keeping
+every learned tensor and the metadata as they are.
+
+    python benchmarks/set_inference_options.py sfpt_warp/weights/sfpt_default.safetensors \
+        --source-fit 10,0.1 [--correction 1,1] [--out OTHER.safetensors]
+
+``--source-fit STEPS,MU``: the joint LBS fit of the source transforms (``SFPT.source_fit_setting``);
+``--correction A_ROT,A_TRANS``: the decoder's self-correction. Chosen on the validation split with
+``benchmarks/val_variants.py``. The file is written atomically (in place unless ``--out``).
+"""
+
+from __future__ import annotations
+
+import argparse
+
+from safetensors import safe_open
+
+
+def main(argv=None) -> int:
+    p = argparse.ArgumentParser(description=__doc__, formatter_class=argparse.RawDescriptionHelpFormatter)
+    p.add_argument("weights")
+    p.add_argument("--source-fit", default=None, metavar="STEPS,MU")
+    p.add_argument("--correction", default=None, metavar="A_ROT,A_TRANS")
+    p.add_argument("--out", default=None)
+    a = p.parse_args(argv)
+
+    from sfpt_warp.checkpoint import save_tensors
+    from sfpt_warp.transfer import load_model
+
+    with safe_open(a.weights, "pt") as f:
+        meta = f.metadata() or {}
+    model = load_model(a.weights, "cpu")  # checks keys and shapes
+    if a.source_fit is not None:
+        steps, mu = a.source_fit.split(",")
+        model.source_fit_setting = (int(steps), float(mu))
+    if a.correction is not None:
+        model.decoder.correction = tuple(float(v) for v in a.correction.split(","))
+    save_tensors(a.out or a.weights, model.state_dict(), metadata=meta)
+    print(f"{a.out or a.weights}: source fit {model.source_fit_setting}, self-correction {model.decoder.correction}")
+    return 0
+
+
+if __name__ == "__main__":
+    raise SystemExit(main())
