@@ -36,6 +36,7 @@ def main(argv=None) -> int:
     ap.add_argument("--device", default="cuda" if torch.cuda.is_available() else "cpu")
     ap.add_argument("--reps", type=int, default=5)
     ap.add_argument("--refine", action="store_true")
+    ap.add_argument("--weights", default=None, help="weights file (default: the shipped ones)")
     ap.add_argument("--refine-steps", type=int, default=300, help="with --refine: also time this many steps, no early stop")
     a = ap.parse_args(argv)
     warnings.filterwarnings("ignore", message=".*decimated to")  # expected: the target is above 5k faces
@@ -44,7 +45,7 @@ def main(argv=None) -> int:
     src_other = trimesh.load(ASSETS_DIR / "source_wave.ply", process=False)
     tgt = trimesh.load(ASSETS_DIR / "target_heavy.ply", process=False).subdivide()
     t0 = time.perf_counter()
-    pt = PoseTransfer.from_pretrained(device=a.device)
+    pt = PoseTransfer.from_pretrained(weights=a.weights, device=a.device)
     t_load = time.perf_counter() - t0
     t0 = time.perf_counter()
     pt.transfer(src_rest, src_pose, tgt, refine=a.refine)

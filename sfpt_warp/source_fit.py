@@ -6,17 +6,19 @@ importance*. But the mesh is posed by the *blend* of all parts, ``v'_i = Σ_k w_
 + C_k + t_k)``, so with soft weights the per-part answers are not the transforms that best
 reproduce the posed mesh. :func:`fit_lbs_transforms` starts from them and minimises, per mesh b,
 
-    E_b = mean_i ‖LBS(R, t)_i − p_i‖²  +  μ · Σ_k m_k (ρ² ‖log(R_k R0_kᵀ)‖² + ‖t_k − t0_k‖²)
+    E_b = mean_i ‖LBS(R, t)_i − p_i‖²  +  μ · Σ_k m_k (ρ² (3 − tr R_k R0_kᵀ) + ‖t_k − t0_k‖²)
 
-(m_k = Σ_i w_ik / n: the part's share of the vertices; ρ: a length that makes rotation angles
-comparable with translations; (R0, t0) the start), with a few Levenberg-Marquardt-damped
+(m_k = Σ_i w_ik / n: the part's share of the vertices; 3 − tr R R0ᵀ = 2 (1 − cos θ) ≈ θ², θ the
+angle between R_k and its start; ρ: a length that makes rotation angles comparable with
+translations; (R0, t0) the start), with a few Levenberg-Marquardt-damped
 Gauss-Newton steps on rotation increments ``R_k ← exp([ω_k]×) R_k`` and translation increments.
 The prior (μ > 0) keeps a part whose vertices are explained by its neighbours from being moved to
 compensate them (on the validation characters an unregularised fit transferred worse: docs/model.md).
 
 The normal equations are assembled from weight moments computed once per mesh,
-``M0_kl = Σ_i w_ik w_il``, ``M1_kl = Σ_i w_ik w_il v̄_i``, ``M2_kl = Σ_i w_ik w_il v̄_i v̄_iᵀ``, so an
-iteration costs one LBS residual (O(N K)) plus a (6K × 6K) solve, whatever N is.
+``M0_kl = Σ_i w_ik w_il``, ``M1_kl = Σ_i w_ik w_il v̄_i``, ``M2_kl = Σ_i w_ik w_il v̄_i v̄_iᵀ``, and the
+gradient from ``Σ_i w_ik v̄_i r_iᵀ``, so a step costs a few (N × K)·(K × 9) products (the LBS
+residual, the gradient) plus a (6K × 6K) solve.
 
 Shapes: rest, posed (B, N, 3) in height-1 units (the network's space), weights (B, N, K) rows on
 the simplex, centres (B, K, 3), rotations (B, K, 3, 3) (column-vector convention), translations
@@ -52,31 +54,44 @@ def _skew(v: torch.Tensor) -> torch.Tensor:
     return torch.stack([o, -z, y, z, o, -x, -y, x, o], dim=-1).reshape(*v.shape, 3)
 
 
-def _log_rotation(R: torch.Tensor) -> torch.Tensor:
-    """(..., 3, 3) rotations → (..., 3) rotation vectors (angle · axis, angle in [0, π])."""
-    from sfpt_warp.model import matrix_to_quaternion
+def _vee(M: torch.Tensor) -> torch.Tensor:
+    """(..., 3, 3) → (..., 3): (M_32 − M_23, M_13 − M_31, M_21 − M_12), twice the axial vector of
+    M's skew part (``_vee(_skew(a)) = 2a``)."""
+    return torch.stack([M[..., 2, 1] - M[..., 1, 2], M[..., 0, 2] - M[..., 2, 0], M[..., 1, 0] - M[..., 0, 1]], -1)
 
-    q = matrix_to_quaternion(R)
-    q = torch.where(q[..., 3:] < 0, -q, q)
-    s = q[..., :3].norm(dim=-1, keepdim=True)
-    angle = 2.0 * torch.atan2(s, q[..., 3:])
-    return torch.where(s > 1e-12, q[..., :3] * angle / s.clamp_min(1e-30), 2.0 * q[..., :3])
+
+def _exp(w: torch.Tensor) -> torch.Tensor:
+    """Rodrigues: (..., 3) rotation vectors → (..., 3, 3) rotations (exact at 0, any angle)."""
+    th2 = (w * w).sum(-1, keepdim=True)[..., None]
+    th = th2.sqrt()
+    small = th2 < 1e-12
+    a = torch.where(small, 1.0 - th2 / 6.0, torch.sin(th) / th.clamp_min(1e-30))
+    b = torch.where(small, 0.5 - th2 / 24.0, (1.0 - torch.cos(th)) / th2.clamp_min(1e-30))
+    S = _skew(w)
+    return torch.eye(3, dtype=w.dtype, device=w.device) + a * S + b * (S @ S)
+
+
+def _blend(W: torch.Tensor, R: torch.Tensor, C: torch.Tensor, t: torch.Tensor):
+    """Per-vertex blended affine map of LBS: A_i = Σ_k w_ik R_k (B, N, 3, 3), b_i = Σ_k w_ik (C_k + t_k − R_k C_k)."""
+    B, N, K = W.shape
+    A = (W @ R.reshape(B, K, 9)).reshape(B, N, 3, 3)
+    b = W @ (C + t - (R @ C[..., None])[..., 0])
+    return A, b
 
 
 def lbs_residual(rest, posed, weights, centres, rotations, translations, mask):
-    """(B, N, 3) LBS(R, t) − posed on valid rows (0 on padding), and a (B, N, K, 3) = R_k (v̄_i − C_k)."""
-    a = torch.einsum("bkij,bnkj->bnki", rotations, rest[:, :, None, :] - centres[:, None])
-    pred = torch.einsum("bnk,bnki->bni", weights, a + (centres + translations)[:, None])
-    return (pred - posed) * mask[..., None], a
+    """(B, N, 3) ``LBS(R, t) − posed`` on valid rows, 0 on padding (``mask`` (B, N) float)."""
+    A, b = _blend(weights, rotations, centres, translations)
+    return ((A @ rest[..., None])[..., 0] + b - posed) * mask[..., None]
 
 
-def _energy(r, mask, R, t, R0, t0, mass, mu, rho2):
-    n = mask.sum(1)
+def _energy(r, n, R, t, R0, t0, mass, mu, rho2):
+    """Objective and data term per mesh (B,); the rotation prior is ρ² (3 − tr R R0ᵀ) ≈ ρ² θ²."""
     data = (r * r).sum((1, 2)) / n
     if mu == 0:
         return data, data
-    prior = (mass * (rho2 * _log_rotation(R @ R0.transpose(-1, -2)).square().sum(-1)
-                     + (t - t0).square().sum(-1))).sum(-1)
+    cos_term = 3.0 - (R * R0).sum((-1, -2))  # 3 − tr(R R0ᵀ) = 2 (1 − cos θ)
+    prior = (mass * (rho2 * cos_term + (t - t0).square().sum(-1))).sum(-1)
     return data + mu * prior, data
 
 
@@ -99,7 +114,8 @@ def _moments(W: torch.Tensor, x: torch.Tensor):
 @torch.no_grad()
 def fit_lbs_transforms(rest: torch.Tensor, posed: torch.Tensor, weights: torch.Tensor, centres: torch.Tensor,
                        rotations: torch.Tensor, translations: torch.Tensor, n_verts: torch.Tensor | None = None,
-                       iters: int = 3, mu: float = 0.0, rho: float = 0.1, damping: float = 1e-3):
+                       iters: int = 3, mu: float = 0.0, rho: float = 0.1, damping: float = 1e-3,
+                       tol: float = 1e-6):
     """Refine part transforms so that LBS with ``weights`` reproduces ``posed`` (see the module).
 
     Args:
@@ -112,6 +128,8 @@ def fit_lbs_transforms(rest: torch.Tensor, posed: torch.Tensor, weights: torch.T
         mu: strength of the prior towards the start (0 = none).
         rho: length (height-1 units) that converts rotation angles into distances in the prior.
         damping: initial Levenberg-Marquardt damping, relative to the diagonal.
+        tol: stop early once every mesh's last accepted step lowered its objective by less than
+            this fraction (one host read per step; 0 = always ``iters`` steps).
     Returns:
         (rotations (B, K, 3, 3), translations (B, K, 3), FitInfo); a step that does not lower a
         mesh's objective is rejected for that mesh (its damping grows), so ``energy_final <=
@@ -133,8 +151,8 @@ def fit_lbs_transforms(rest: torch.Tensor, posed: torch.Tensor, weights: torch.T
     mass = W.sum(1) / n[:, None]  # (B, K)
     rho2 = float(rho) ** 2
 
-    r, a = lbs_residual(x, p, W, C, R, t, mask)
-    energy, mse = _energy(r, mask, R, t, R0, t0, mass, mu, rho2)
+    r = lbs_residual(x, p, W, C, R, t, mask)
+    energy, mse = _energy(r, n, R, t, R0, t0, mass, mu, rho2)
     info = FitInfo(energy.clone(), energy.clone(), mse.clone(), mse.clone(), torch.zeros(B, dtype=torch.long))
     if iters <= 0 or K == 0:
         return rotations, translations, info
@@ -148,42 +166,51 @@ def fit_lbs_transforms(rest: torch.Tensor, posed: torch.Tensor, weights: torch.T
     Q1 = M1 - M0[..., None] * Ck
     Q2 = M1 - M0[..., None] * Cl
     eye3 = torch.eye(3, dtype=dt, device=x.device)
+    H_tt = (M0[..., None, None] * eye3) / n[:, None, None, None, None]
+    if mu:
+        prior_d = mu * torch.cat([rho2 * mass[..., None].expand(B, K, 3), mass[..., None].expand(B, K, 3)], -1)
     lam = torch.full((B,), float(damping), dtype=dt, device=x.device)
+    done = torch.zeros(B, dtype=torch.bool, device=x.device)
     for _ in range(int(iters)):
-        # Gauss-Newton system, per mesh: (6K × 6K), unknowns per part [ω_k (3), τ_k (3)], scaled by 1/n.
-        S = torch.einsum("bkij,bkljm,blnm->bklin", R, P, R)  # R_k P_kl R_lᵀ
-        mk = torch.einsum("bkij,bklj->bkli", R, Q1)  # R_k Q1_kl
-        ml = torch.einsum("blij,bklj->bkli", R, Q2)  # R_l Q2_kl
+        # Gauss-Newton system per mesh, (6K × 6K), unknowns per part [ω_k (3), τ_k (3)], all / n.
+        # Linearised residual: r_i + Σ_k w_ik (ω_k × a_ik + τ_k), a_ik = R_k (v̄_i − C_k).
+        S = torch.einsum("bkij,bkljm,blnm->bklin", R, P, R) / n[:, None, None, None, None]  # Σ w w a_k a_lᵀ
+        mk = torch.einsum("bkij,bklj->bkli", R, Q1) / n[:, None, None, None]  # Σ w w a_k
+        ml = torch.einsum("blij,bklj->bkli", R, Q2) / n[:, None, None, None]  # Σ w w a_l
         trS = S.diagonal(dim1=-2, dim2=-1).sum(-1)
         H_rr = trS[..., None, None] * eye3 - S.transpose(-1, -2)
-        H_rt = _skew(mk)
-        H_tr = -_skew(ml)
-        H_tt = M0[..., None, None] * eye3
-        H = torch.cat([torch.cat([H_rr, H_rt], -1), torch.cat([H_tr, H_tt], -1)], -2)  # (B, K, K, 6, 6)
-        H = H.permute(0, 1, 3, 2, 4).reshape(B, 6 * K, 6 * K) / n[:, None, None]
-        Wr = W[..., None] * r[:, :, None, :]  # (B, N, K, 3)
-        g = torch.cat([torch.linalg.cross(a, Wr, dim=-1).sum(1), Wr.sum(1)], -1) / n[:, None, None]  # (B, K, 6)
+        H = torch.cat([torch.cat([H_rr, _skew(mk)], -1), torch.cat([-_skew(ml), H_tt], -1)], -2)
+        H = H.permute(0, 1, 3, 2, 4).reshape(B, 6 * K, 6 * K)
+        # g_k = Σ_i w_ik [a_ik × r_i ; r_i]. With G_k = Σ_i w_ik v̄_i r_iᵀ: Σ_i w_ik (R_k v̄_i) × r_i
+        # = (ε_abc (R_k G_k)_bc)_a = −vee(R_k G_k); the centre's part is (R_k C_k) × Σ_i w_ik r_i.
+        g_t = W.transpose(1, 2) @ r  # (B, K, 3)
+        G = (W.transpose(1, 2) @ (x[..., :, None] * r[..., None, :]).reshape(B, N, 9)).reshape(B, K, 3, 3)
+        g_r = -_vee(R @ G) - torch.linalg.cross((R @ C[..., None])[..., 0], g_t, dim=-1)
+        g = torch.cat([g_r, g_t], -1) / n[:, None, None]  # (B, K, 6)
         if mu:
-            prior_d = torch.cat([rho2 * mass[..., None].expand(B, K, 3), mass[..., None].expand(B, K, 3)], -1)
-            g = g + mu * prior_d * torch.cat([_log_rotation(R @ R0.transpose(-1, -2)), t - t0], -1)
-            H = H + torch.diag_embed(mu * prior_d.reshape(B, 6 * K))
-        g = g.reshape(B, 6 * K)
+            # half-gradient of μ m ρ² (3 − tr R R0ᵀ) w.r.t. a left increment ω: ½ μ m ρ² vee(R R0ᵀ)
+            # (= μ m ρ² φ for a small angle φ; the GN Hessian of the term is μ m ρ² I)
+            g = g + prior_d * torch.cat([0.5 * _vee(R @ R0.transpose(-1, -2)), t - t0], -1)
+            H = H + torch.diag_embed(prior_d.reshape(B, 6 * K))
         diag = H.diagonal(dim1=-2, dim2=-1)
         floor = 1e-12 * diag.mean(-1, keepdim=True).clamp_min(1e-30)  # empty parts: no motion
         A = H + torch.diag_embed(lam[:, None] * diag + floor)
-        delta = -torch.linalg.solve(A, g[..., None])[..., 0].reshape(B, K, 6)
-        R_new = torch.linalg.matrix_exp(_skew(delta[..., :3])) @ R
+        delta = -torch.linalg.solve(A, g.reshape(B, 6 * K, 1))[..., 0].reshape(B, K, 6)
+        R_new = _exp(delta[..., :3]) @ R
         t_new = t + delta[..., 3:]
-        r_new, a_new = lbs_residual(x, p, W, C, R_new, t_new, mask)
-        e_new, mse_new = _energy(r_new, mask, R_new, t_new, R0, t0, mass, mu, rho2)
+        r_new = lbs_residual(x, p, W, C, R_new, t_new, mask)
+        e_new, mse_new = _energy(r_new, n, R_new, t_new, R0, t0, mass, mu, rho2)
         ok = e_new < energy  # (B,)
         R = torch.where(ok[:, None, None, None], R_new, R)
         t = torch.where(ok[:, None, None], t_new, t)
         r = torch.where(ok[:, None, None], r_new, r)
-        a = torch.where(ok[:, None, None, None], a_new, a)
+        gain = torch.where(ok, (energy - e_new) / energy.clamp_min(1e-300), torch.zeros_like(energy))
         energy = torch.where(ok, e_new, energy)
         mse = torch.where(ok, mse_new, mse)
         lam = torch.where(ok, lam / 3.0, lam * 10.0)
         info.accepted += ok.long()
+        done = done | (ok & (gain < tol)) | (lam >= 1e4)  # converged, or no step lowers it any more
+        if tol > 0 and bool(done.all()):
+            break
     info.energy_final, info.mse_final = energy, mse
     return R.to(out_dtype), t.to(out_dtype), info

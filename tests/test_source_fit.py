@@ -25,8 +25,7 @@ def _case(B=2, N=200, K=5, seed=0, sharp=3.0):
 
 
 def _pose(x, W, C, R, t):
-    r, _ = lbs_residual(x, torch.zeros_like(x), W, C, R, t, torch.ones(x.shape[:2], dtype=x.dtype))
-    return r
+    return lbs_residual(x, torch.zeros_like(x), W, C, R, t, torch.ones(x.shape[:2], dtype=x.dtype))
 
 
 def test_moments_match_the_definition():
@@ -68,14 +67,14 @@ def test_one_undamped_step_is_the_gauss_newton_step_of_autograd():
     def residual(delta):  # δ (K, 6) → r (N·3) / sqrt(n), rotation increments on the left
         d = delta.reshape(-1, 6)
         R = torch.linalg.matrix_exp(_skew(d[:, :3]))[None] @ R0
-        r, _ = lbs_residual(x, p, W, C, R, t0 + d[None, :, 3:], torch.ones(1, n, dtype=D))
+        r = lbs_residual(x, p, W, C, R, t0 + d[None, :, 3:], torch.ones(1, n, dtype=D))
         return r.reshape(-1) / math.sqrt(n)
 
     z = torch.zeros(3 * 6, dtype=D)
     J = torch.autograd.functional.jacobian(residual, z)
     step = -torch.linalg.solve(J.T @ J, J.T @ residual(z)).reshape(3, 6)
     R_ref = torch.linalg.matrix_exp(_skew(step[:, :3]))[None] @ R0
-    R, t, info = fit_lbs_transforms(x, p, W, C, R0, t0, iters=1, damping=0.0)
+    R, t, info = fit_lbs_transforms(x, p, W, C, R0, t0, iters=1, damping=0.0, tol=0.0)
     assert info.accepted.item() == 1
     torch.testing.assert_close(R, R_ref, atol=1e-10, rtol=0)
     torch.testing.assert_close(t, t0 + step[None, :, 3:], atol=1e-10, rtol=0)
@@ -172,7 +171,7 @@ def test_model_setting_travels_with_the_weights_and_lowers_the_source_error():
     for setting in ((0, 0.0), (4, 0.0)):
         m.source_fit_setting = setting
         R, t, q, T = m.source_transforms(rest, posed, W)
-        r, _ = lbs_residual(rest.verts.double(), posed.verts.double(), W.double(), C.double(), R.double(),
+        r = lbs_residual(rest.verts.double(), posed.verts.double(), W.double(), C.double(), R.double(),
                             t.double(), rest.mask.double())
         errs.append(r.square().sum(-1).mean().item())
         assert T.shape == (1, 40, 7) and torch.isfinite(T).all()
