@@ -176,3 +176,31 @@ def test_model_setting_travels_with_the_weights_and_lowers_the_source_error():
         errs.append(r.square().sum(-1).mean().item())
         assert T.shape == (1, 40, 7) and torch.isfinite(T).all()
     assert errs[0] > 1e-5 and errs[1] < 1e-3 * errs[0]  # Procrustes per part is biased; the fit is exact
+
+
+def test_set_inference_options_writes_only_the_settings(tmp_path):
+    """benchmarks/set_inference_options.py: the shipped learned tensors and metadata unchanged."""
+    import sys
+    from pathlib import Path
+
+    from safetensors import safe_open
+
+    from sfpt_warp.checkpoint import load_tensors
+    from sfpt_warp.transfer import load_model
+    from sfpt_warp.weights import DEFAULT_WEIGHTS
+
+    sys.path.insert(0, str(Path(__file__).resolve().parents[1] / "benchmarks"))
+    try:
+        import set_inference_options
+    finally:
+        sys.path.pop(0)
+    out = tmp_path / "w.safetensors"
+    assert set_inference_options.main([str(DEFAULT_WEIGHTS), "--source-fit", "3,0.5", "--correction", "0.5,1",
+                                       "--out", str(out)]) == 0
+    m = load_model(out)
+    assert m.source_fit_setting == (3, 0.5) and m.decoder.correction == (0.5, 1.0)
+    a, b = load_tensors(DEFAULT_WEIGHTS), load_tensors(out)
+    changed = {k for k in b if k not in a or not torch.equal(a[k], b[k])}
+    assert changed <= {"source_fit", "decoder.self_correction"}
+    with safe_open(str(DEFAULT_WEIGHTS), "pt") as f0, safe_open(str(out), "pt") as f1:
+        assert f0.metadata() == f1.metadata()
