@@ -72,12 +72,18 @@ class TrainConfig:
     norm_eval: list = field(default_factory=list)  # parts that train with their BatchNorms on running statistics
     decoder_anchor: bool = False  # TransformationDecoder.anchor: no motion decodes to the identity
     decoder_correction: list | None = None  # [α_rot, α_trans]: TransformationDecoder.correction (None: the weights')
+    source_fit: list | None = None  # [steps, μ]: SFPT.source_fit_setting, the joint LBS fit of T^s (None: the weights')
 
     def __post_init__(self):
         c = self.decoder_correction
         if c is not None and (not isinstance(c, (list, tuple)) or len(c) != 2
                               or not all(isinstance(v, (int, float)) and 0 <= v <= 1 for v in c)):
             raise InputError(f"decoder_correction must be [alpha_rot, alpha_trans] with values in [0, 1], got {c!r}")
+        f = self.source_fit
+        if f is not None and (not isinstance(f, (list, tuple)) or len(f) != 2 or not isinstance(f[0], int)
+                              or isinstance(f[0], bool) or f[0] < 0
+                              or not isinstance(f[1], (int, float)) or not f[1] >= 0):
+            raise InputError(f"source_fit must be [steps (integer >= 0), mu (>= 0)], got {f!r}")
 
     @classmethod
     def from_json(cls, path: str | os.PathLike) -> "TrainConfig":
@@ -386,6 +392,8 @@ def train(cfg: TrainConfig, sources: dict | None = None, val_sets: dict | None =
     model.decoder.anchor = cfg.decoder_anchor  # the config decides (over what the loaded weights say)
     if cfg.decoder_correction is not None:
         model.decoder.correction = cfg.decoder_correction
+    if cfg.source_fit is not None:
+        model.source_fit_setting = cfg.source_fit
     if state is None:
         state = {"step": 0, "samples": 0, "best_val": None, "elapsed_s": 0.0, "config": dataclasses.asdict(cfg)}
     net = model

@@ -204,3 +204,13 @@ def test_set_inference_options_writes_only_the_settings(tmp_path):
     assert changed <= {"source_fit", "decoder.self_correction"}
     with safe_open(str(DEFAULT_WEIGHTS), "pt") as f0, safe_open(str(out), "pt") as f1:
         assert f0.metadata() == f1.metadata()
+
+
+def test_train_config_source_fit_is_validated():
+    from sfpt_warp.errors import InputError
+    from sfpt_warp.train import TrainConfig
+
+    assert TrainConfig(source_fit=[10, 0.1]).source_fit == [10, 0.1]
+    for bad in ([10], [1.5, 0.1], [-1, 0.1], [3, -0.5], [True, 0.1], "10,0.1"):
+        with pytest.raises(InputError, match="source_fit"):
+            TrainConfig(source_fit=bad)
