@@ -600,7 +600,7 @@ class SFPT(nn.Module):
         super()._load_from_state_dict(state_dict, prefix, *args, **kwargs)
         if prefix + "source_fit" in state_dict:
             steps, mu = (float(v) for v in state_dict[prefix + "source_fit"])
-            self._source_fit = (int(steps), mu)
+            self._source_fit = (int(steps), float(f"{mu:.6g}"))  # the float32 buffer, as written
 
     def source_transforms(self, rest: MeshBatch, posed: MeshBatch, weights: torch.Tensor):
         """Part transforms of the source from its rest and posed meshes (weights detached).
