@@ -71,7 +71,8 @@ frames are given: name_0000.obj, ...) or .glb (a skinned, animated glTF 2.0 asse
     p.add_argument("--refine", action="store_true", help="test-time refinement of the part transforms")
     p.add_argument("--device", default=None, help="cpu or cuda (default: cuda if available)")
     p.add_argument("--weights", default=None, help="model weights (.safetensors); default: bundled")
-    p.add_argument("--smooth", type=float, default=None, help="temporal smoothing strength for animations")
+    p.add_argument("--smooth", type=float, default=None, help="animations: Gaussian sigma, in frames, of the temporal smoothing of the part "
+                        "transforms (1 helps on held-out mocap, >= 2 flattens fast motion; default: none)")
     p.add_argument("--up", default="+y", help="up axis of the input files (default +y)")
     p.add_argument("--front", default="+z", help="front axis of the input files (default +z)")
     p.set_defaults(func=_run_transfer)
