@@ -214,3 +214,18 @@ def test_train_config_source_fit_is_validated():
     for bad in ([10], [1.5, 0.1], [-1, 0.1], [3, -0.5], [True, 0.1], "10,0.1"):
         with pytest.raises(InputError, match="source_fit"):
             TrainConfig(source_fit=bad)
+
+
+def test_every_device_matches_the_float64_cpu_fit(device):
+    """The fit on each test device (float32 in, float64 inside) equals the CPU float64 one."""
+    x, W, C, R_true, t_true, g = _case(B=2, N=150, K=6, seed=11)
+    p = _pose(x, W, C, R_true, t_true) + 0.02 * torch.randn(x.shape, generator=g, dtype=D)
+    R0, t0 = weighted_procrustes(x, p, W)
+    n = torch.tensor([150, 90])
+    R_ref, t_ref, info_ref = fit_lbs_transforms(x, p, W, C, R0, t0, n_verts=n, iters=5, mu=0.1)
+    args = [v.float().to(device) for v in (x, p, W, C, R0, t0)]
+    R, t, info = fit_lbs_transforms(*args, n_verts=n.to(device), iters=5, mu=0.1)
+    assert R.device.type == torch.device(device).type and R.dtype == torch.float32
+    torch.testing.assert_close(R.cpu().double(), R_ref, atol=2e-5, rtol=0)
+    torch.testing.assert_close(t.cpu().double(), t_ref, atol=2e-5, rtol=0)
+    assert (info.energy_final.cpu() <= info.energy_init.cpu()).all()
