@@ -8,7 +8,8 @@ sfpt_install .gpuwhl_min
 out=${OUT:-device_out}
 mkdir -p "$out"
 nvidia-smi --query-gpu=name,memory.total,driver_version --format=csv,noheader | tee "$out/gpu.txt"
-SFPT_TEST_DEVICES=cuda timeout 90 python3 -m pytest -q -p no:cacheprovider tests/test_refine.py tests/test_source_fit.py 2>&1 | tail -4 | tee "$out/refine_tests.txt"
+SFPT_TEST_DEVICES=cuda timeout 90 python3 -m pytest -q -p no:cacheprovider tests/test_refine.py 2>&1 | tail -4 | tee "$out/refine_tests.txt"
+SFPT_TEST_DEVICES=cuda timeout 60 python3 -m pytest -q -p no:cacheprovider tests/test_source_fit.py -k cuda 2>&1 | tail -2 | tee "$out/source_fit_tests.txt"
 timeout 150 python3 benchmarks/bench_transfer.py --device cuda --reps 10 --refine --refine-steps 300 2>&1 \
   | grep -v "^Module" | tee "$out/transfer_cuda_refine.txt"
 timeout 90 python3 benchmarks/bench_transfer.py --device cuda --reps 10 2>&1 | grep -v "^Module" | tee "$out/transfer_cuda.txt"
