@@ -602,11 +602,13 @@ class SFPT(nn.Module):
             steps, mu = (float(v) for v in state_dict[prefix + "source_fit"])
             self._source_fit = (int(steps), float(f"{mu:.6g}"))  # the float32 buffer, as written
 
-    def source_transforms(self, rest: MeshBatch, posed: MeshBatch, weights: torch.Tensor):
+    def source_transforms(self, rest: MeshBatch, posed: MeshBatch, weights: torch.Tensor,
+                          centres: torch.Tensor | None = None):
         """Part transforms of the source from its rest and posed meshes (weights detached).
 
         Weighted Procrustes per part, then, where :attr:`source_fit_setting` asks for it, the
-        joint LBS fit of all parts to the posed mesh (``sfpt_warp.source_fit``).
+        joint LBS fit of all parts to the posed mesh (``sfpt_warp.source_fit``), about
+        ``centres`` (B, K, 3): the part centres of ``weights`` on ``rest``, computed here if None.
         Returns (R (B, K, 3, 3), t (B, K, 3), q (B, K, 4) xyzw, T (B, K, 7) = [t, q] decoder input).
         """
         W = weights.detach().to(rest.verts.dtype)
@@ -616,7 +618,7 @@ class SFPT(nn.Module):
         if steps:
             from sfpt_warp.source_fit import fit_lbs_transforms
 
-            C = OPS.part_centroids(rest.verts, W, n_verts=rest.n_verts)
+            C = OPS.part_centroids(rest.verts, W, n_verts=rest.n_verts) if centres is None else centres
             R, t, _ = fit_lbs_transforms(rest.verts, posed.verts, W, C, R, t, n_verts=rest.n_verts,
                                          iters=steps, mu=mu)
         q = matrix_to_quaternion(R)
@@ -637,12 +639,12 @@ class SFPT(nn.Module):
         z_posed = self.encoder(src_posed, Ws_t)
         z_rest = self.encoder(src_rest, Ws_t)
         z_tgt = self.encoder(tgt_rest, Wt_t)
-        R, t, q, T = self.source_transforms(src_rest, src_posed, Ws)
-        tgt_t, tgt_q = self.decoder(z_posed - z_rest, z_tgt, T, z_src=z_rest)
         # The geometric ops take one float dtype (that of the meshes), also under autocast.
         dt = tgt_rest.verts.dtype
+        src_c = OPS.part_centroids(src_rest.verts, Ws.to(dt), n_verts=src_rest.n_verts)
+        R, t, q, T = self.source_transforms(src_rest, src_posed, Ws, centres=src_c)
+        tgt_t, tgt_q = self.decoder(z_posed - z_rest, z_tgt, T, z_src=z_rest)
         Ws, Wt, tgt_t, tgt_q = Ws.to(dt), Wt.to(dt), tgt_t.to(dt), F.normalize(tgt_q.to(dt), dim=-1)
-        src_c = OPS.part_centroids(src_rest.verts, Ws, n_verts=src_rest.n_verts)
         tgt_c = OPS.part_centroids(tgt_rest.verts, Wt, n_verts=tgt_rest.n_verts)
         pred = OPS.lbs(tgt_rest.verts, Wt, tgt_c, tgt_q, tgt_t, n_verts=tgt_rest.n_verts)
         return SFPTOutput(

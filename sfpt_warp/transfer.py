@@ -313,10 +313,12 @@ def predict_transforms(model, src_rest, src_frames: Sequence[np.ndarray], src_fa
         halves: this pair's :class:`RestHalves` (None = computed here).
     """
     from sfpt_warp.batch import collate_meshes
+    from sfpt_warp.model import OPS
 
     device = tgt_rest.device
     h = rest_halves(model, src_rest, tgt_rest) if halves is None else halves
     dt = tgt_rest.verts.dtype
+    src_c = OPS.part_centroids(src_rest.verts, h.Ws.to(src_rest.verts.dtype), n_verts=src_rest.n_verts)
     quats, trans, s_rot, s_trans = [], [], [], []
     bar = _progress(len(src_frames), "network") if len(src_frames) > batch_size else None
     for a in range(0, len(src_frames), batch_size):
@@ -326,7 +328,8 @@ def predict_transforms(model, src_rest, src_frames: Sequence[np.ndarray], src_fa
         rest_b = replace(src_rest, verts=src_rest.verts.expand(B, -1, -1).contiguous(),
                          n_verts=src_rest.n_verts.expand(B).contiguous())
         z_posed = model.encoder(posed, h.Ws_pool.expand(B, -1, -1).contiguous())
-        R, t, _, T = model.source_transforms(rest_b, posed, h.Ws.expand(B, -1, -1).contiguous())
+        R, t, _, T = model.source_transforms(rest_b, posed, h.Ws.expand(B, -1, -1).contiguous(),
+                                             centres=src_c.expand(B, -1, -1))
         tt, tq = model.decoder(z_posed - h.z_rest, h.z_tgt.expand(B, -1, -1), T, z_src=h.z_rest.expand(B, -1, -1))
         quats.append(F.normalize(tq.to(dt), dim=-1))
         trans.append(tt.to(dt))
