@@ -8,7 +8,7 @@ import pytest
 import torch
 
 from sfpt_warp.model import SFPT, quaternion_to_matrix, with_optional_state
-from sfpt_warp.reference import part_centroids, weighted_procrustes
+from sfpt_warp.reference import lbs, part_centroids, weighted_procrustes
 from sfpt_warp.source_fit import _moments, _skew, fit_lbs_transforms, lbs_residual
 
 D = torch.float64
@@ -25,7 +25,18 @@ def _case(B=2, N=200, K=5, seed=0, sharp=3.0):
 
 
 def _pose(x, W, C, R, t):
-    return lbs_residual(x, torch.zeros_like(x), W, C, R, t, torch.ones(x.shape[:2], dtype=x.dtype))
+    """The posed mesh by the plain-torch reference LBS (independent of the code under test)."""
+    return lbs(x, W, C, R, t)
+
+
+def test_residual_is_reference_lbs_minus_posed_and_zero_on_padding():
+    x, W, C, R, t, g = _case(B=2, N=40, K=4, seed=9)
+    p = torch.randn(x.shape, generator=g, dtype=D)
+    mask = torch.ones(2, 40, dtype=D)
+    mask[1, 25:] = 0
+    r = lbs_residual(x, p, W, C, R, t, mask)
+    torch.testing.assert_close(r, (lbs(x, W, C, R, t) - p) * mask[..., None])
+    assert (r[1, 25:] == 0).all()
 
 
 def test_moments_match_the_definition():
