@@ -38,6 +38,8 @@ def main(argv=None) -> int:
     ap.add_argument("--refine", action="store_true")
     ap.add_argument("--weights", default=None, help="weights file (default: the shipped ones)")
     ap.add_argument("--refine-steps", type=int, default=300, help="with --refine: also time this many steps, no early stop")
+    ap.add_argument("--profile", type=int, default=0, metavar="ROWS",
+                    help="also profile one warm new-target transfer (torch.profiler) and print the top ROWS ops")
     a = ap.parse_args(argv)
     warnings.filterwarnings("ignore", message=".*decimated to")  # expected: the target is above 5k faces
     src_rest = trimesh.load(ASSETS_DIR / "source_rest.ply", process=False)
@@ -89,7 +91,26 @@ def main(argv=None) -> int:
             ms = 1e3 * refine_fixed_steps(pt, src_rest, src_pose, tgt, a.refine_steps, a.reps, a.device, graph)
             how = ", CUDA graph" if graph else (", eager" if len(graphs) > 1 else "")
             print(f"| refinement alone, {a.refine_steps} steps, no early stop{how} (median of {a.reps}) | {ms:.0f} |")
+    if a.profile:
+        profile_transfer(pt, src_rest, src_pose, tgt, a.device, a.profile)
     return 0
+
+
+def profile_transfer(pt, src_rest, src_pose, tgt, device: str, rows: int) -> None:
+    """Print torch.profiler's top ``rows`` ops of one warm new-target transfer (by self time on the
+    device: CUDA time on a GPU, CPU time otherwise) and the count of op calls."""
+    from torch.profiler import ProfilerActivity, profile
+
+    cuda = device.startswith("cuda")
+    acts = [ProfilerActivity.CPU] + ([ProfilerActivity.CUDA] if cuda else [])
+    pt.clear_cache()
+    with profile(activities=acts) as prof:
+        pt.transfer(src_rest, src_pose, tgt)
+        _sync(device)
+    events = prof.key_averages()
+    calls = sum(e.count for e in events if e.key.startswith("aten::"))
+    print(f"\n## Profile of one warm new-target transfer ({calls} aten op calls)\n")
+    print(events.table(sort_by="self_cuda_time_total" if cuda else "self_cpu_time_total", row_limit=rows))
 
 
 def refine_fixed_steps(pt, src_rest, src_pose, tgt, steps: int, reps: int, device: str, graph: bool = False) -> float:

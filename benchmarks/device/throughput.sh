@@ -4,7 +4,7 @@
 # 1. a real training run of the full network (data workers included) for MINUTES in a scratch folder,
 #    median samples/s over the logged windows after the workers' start-up;
 # 2. the training step alone on pre-built batches (bench_train_step.py), fp32 + TF32 and bf16.
-# Usage: bash benchmarks/device/throughput.sh [MINUTES]
+# Usage: [STEP_BENCH=0] bash benchmarks/device/throughput.sh [MINUTES]   (STEP_BENCH=0: part 1 only)
 set -uo pipefail
 minutes=${1:-3}
 config=configs/throughput_2k5.json
@@ -26,5 +26,6 @@ if rows:
     print(f"full training, {len(rows)} windows after start-up: median {statistics.median(sps):.1f} samples/s "
           f"(min {min(sps):.1f}, max {max(sps):.1f}), last step {rows[-1]['step']}")
 PY
+[ "${STEP_BENCH:-1}" = 0 ] && exit 0
 timeout 240 python3 benchmarks/bench_train_step.py --config "$config" --batch-sizes "${BATCHES:-32,64}" \
   --precisions "${PRECISIONS:-fp32,bf16}" --steps 6 --warmup 2 --n-batches 2 --out "$out/train_step_2k5.md" 2>&1 | grep -v "^Module"
