@@ -56,6 +56,8 @@ examples:
   sfpt transfer --source-rest r.obj --source-posed f001.obj f002.obj f003.obj --target t.glb --out anim.glb
   # a folder of frames, refined, on the GPU
   sfpt transfer --source-rest r.obj --source-posed frames/ --target t.ply --out out.glb --refine --device cuda
+  # also score how reliable the transfer looks (transferred back onto the source: --check)
+  sfpt transfer --source-rest r.obj --source-posed pose.obj --target t.obj --out out.obj --check
 
 The output format follows the extension of --out: .obj, .ply (one file per frame when several
 frames are given: name_0000.obj, ...) or .glb (a skinned, animated glTF 2.0 asset).
@@ -73,6 +75,10 @@ frames are given: name_0000.obj, ...) or .glb (a skinned, animated glTF 2.0 asse
     p.add_argument("--weights", default=None, help="model weights (.safetensors); default: bundled")
     p.add_argument("--smooth", type=float, default=None, help="animations: Gaussian sigma, in frames, of the temporal smoothing of the part "
                         "transforms (1 helps on held-out mocap, >= 2 flattens fast motion; default: none)")
+    p.add_argument("--check", action="store_true",
+                   help="cycle check: transfer the result back onto the source and print how far it lands "
+                        "from the posed source (%% of its height; above 2 the transfer is likely unreliable "
+                        "and a warning is printed); one more network pass per frame")
     p.add_argument("--up", default="+y", help="up axis of the input files (default +y)")
     p.add_argument("--front", default="+z", help="front axis of the input files (default +z)")
     p.set_defaults(func=_run_transfer)

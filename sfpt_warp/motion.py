@@ -203,6 +203,8 @@ class SequenceResult:
         fps: frames per second (for the animated GLB); smooth: the Gaussian sigma (frames).
         up, front, norm_centre, norm_scale: the target file's axes and normalisation.
         warnings, timings: as in ``TransferResult``.
+        cycle_errors: (T,) the cycle check's per-frame errors (% of the source's height) of the
+            per-frame, unsmoothed transforms (``check=True``; ``sfpt_warp.cycle``), else None.
     """
 
     vertices: np.ndarray
@@ -223,6 +225,7 @@ class SequenceResult:
     warnings: list[str] = field(default_factory=list)
     timings: dict[str, float] = field(default_factory=dict)
     refine_info: Any = None
+    cycle_errors: np.ndarray | None = None
     _frame: Callable[[int], TransferResult] | None = field(default=None, repr=False)
 
     def __len__(self) -> int:
@@ -257,7 +260,7 @@ class SequenceResult:
 
 def transfer_sequence(pt: PoseTransfer, source_rest, frames: Sequence, target, smooth=None,
                       refine: bool = False, fps: float = 30.0, up: str = "+y", front: str = "+z",
-                      refine_steps: int = 300) -> SequenceResult:
+                      refine_steps: int = 300, check: bool = False) -> SequenceResult:
     """Transfer every frame of a source motion onto a target.
 
     Args:
@@ -268,6 +271,8 @@ def transfer_sequence(pt: PoseTransfer, source_rest, frames: Sequence, target, s
         smooth: Gaussian sigma in frames for the part transforms (None / 0 = per-frame result).
         refine: refine each frame's transforms (``sfpt_warp.refine``), before smoothing.
         fps: frame rate of the sequence (kept for the animated GLB).
+        check: run the cycle check on every frame (``SequenceResult.cycle_errors``), before
+            smoothing; warns when it flags frames.
     Returns:
         SequenceResult.
     """
@@ -276,7 +281,7 @@ def transfer_sequence(pt: PoseTransfer, source_rest, frames: Sequence, target, s
     if not (np.isfinite(fps) and fps > 0):
         raise InputError(f"fps must be a positive number, got {fps}")
     sigma = 0.0 if smooth is None else _check_sigma(smooth)
-    src, tgt, proj, pred, timings = pt.run(source_rest, frames, target, refine, up, front, refine_steps)
+    src, tgt, proj, pred, timings = pt.run(source_rest, frames, target, refine, up, front, refine_steps, check)
     t3 = time.perf_counter()
     raw_q, raw_t = _np(pred.quats), _np(pred.translations)
     q, t = smooth_transforms(raw_q, raw_t, sigma) if sigma > 0 else (raw_q, raw_t)
@@ -288,7 +293,10 @@ def transfer_sequence(pt: PoseTransfer, source_rest, frames: Sequence, target, s
     warn = src.warnings + tgt.warnings
 
     def make_frame(i: int) -> TransferResult:
-        return pt.result(proj[i], src, tgt, pred, i, quats=q[i], translations=t[i], warnings_=warn)
+        res = pt.result(proj[i], src, tgt, pred, i, quats=q[i], translations=t[i], warnings_=warn)
+        if pred.cycle_errors is not None:
+            res.cycle_error = float(pred.cycle_errors[i])
+        return res
 
     return SequenceResult(
         vertices=verts, faces=tgt.mesh.faces.copy(),
@@ -296,4 +304,5 @@ def transfer_sequence(pt: PoseTransfer, source_rest, frames: Sequence, target, s
         centres=_np(pred.centres), quats=q, translations=t, raw_quats=raw_q, raw_translations=raw_t,
         fps=float(fps), smooth=sigma, up=tgt.net.up, front=tgt.net.front,
         norm_centre=np.asarray(tgt.net.norm.centre, np.float64), norm_scale=float(tgt.net.norm.scale),
-        warnings=warn, timings=timings, refine_info=pred.refine_info, _frame=make_frame)
+        warnings=warn, timings=timings, refine_info=pred.refine_info, cycle_errors=pred.cycle_errors,
+        _frame=make_frame)

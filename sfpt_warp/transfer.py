@@ -242,6 +242,7 @@ class Prediction:
         quats: (T, K, 4) xyzw, translations: (T, K, 3): target part transforms.
         src_rot: (T, K, 3, 3), src_trans: (T, K, 3): source part transforms (weighted Procrustes).
         refine_info: what ``refine_transforms`` reported, or None.
+        cycle_errors: (T,) cycle-check errors (% of the source's height), or None.
     """
 
     weights: torch.Tensor
@@ -251,6 +252,7 @@ class Prediction:
     src_rot: torch.Tensor
     src_trans: torch.Tensor
     refine_info: Any = None
+    cycle_errors: np.ndarray | None = None
 
     @property
     def rotations(self) -> torch.Tensor:
@@ -397,6 +399,10 @@ class TransferResult:
             network_posed (M, 3): the network's mesh of the target (network space).
         source_posed (N_s, 3), source_faces: the posed source (project frame) for previews.
         warnings: fixable input problems found; timings: seconds per stage; refine_info.
+        cycle_error: with ``check=True``, the cycle check's score (% of the source's height;
+            ``sfpt_warp.cycle``): the result transferred back onto the source, compared with
+            the posed source; above ``sfpt_warp.cycle.UNRELIABLE_ABOVE`` the transfer is likely
+            unreliable. None without the check.
     """
 
     vertices: np.ndarray
@@ -423,6 +429,7 @@ class TransferResult:
     warnings: list[str] = field(default_factory=list)
     timings: dict[str, float] = field(default_factory=dict)
     refine_info: Any = None
+    cycle_error: float | None = None
 
     @property
     def n_verts(self) -> int:
@@ -533,6 +540,20 @@ def load_model(weights, device="cpu"):
     model = SFPT(num_parts=int(head.shape[0]))
     load_fitting(model, tensors, path)
     return model.to(device).eval()
+
+
+def _warn_cycle(errs: np.ndarray, tgt: Prepared) -> None:
+    """Warn (``TransferWarning``) when the cycle check flags frames as likely unreliable."""
+    from sfpt_warp.cycle import UNRELIABLE_ABOVE
+
+    bad = np.flatnonzero(errs > UNRELIABLE_ABOVE)
+    if len(bad):
+        where = f"{tgt.mesh.path}: " if tgt.mesh.path else ""
+        frames = "" if len(errs) == 1 else f" in {len(bad)} of {len(errs)} frames"
+        warnings.warn(f"{where}the cycle check flags this transfer as likely unreliable{frames} "
+                      f"(cycle error up to {errs[bad].max():.1f} % of the source's height, above "
+                      f"{UNRELIABLE_ABOVE:g}); look at the result before using it", TransferWarning,
+                      stacklevel=4)
 
 
 class PoseTransfer:
@@ -653,20 +674,36 @@ class PoseTransfer:
         return collate_meshes([(prep.net.vertices, prep.net.faces)], self.device,
                               names=[prep.name])
 
-    def predict(self, src: Prepared, frames_net: Sequence[np.ndarray], tgt: Prepared,
-                refine: bool = False, refine_steps: int = 300) -> Prediction:
-        """Network (and optional refinement) for T network-space frames of the source."""
-        src_b, tgt_b = self._batch(src), self._batch(tgt)
+    def _rest_halves(self, src: Prepared, tgt: Prepared, src_b, tgt_b) -> RestHalves:
+        """The pair's rest halves, from the cache when this pair was seen before."""
         pair = (src.key, tgt.key) if src.key and tgt.key else None  # Prepared made elsewhere: no key
         halves = self._recall(self._halves, pair)
         if halves is None:
             halves = rest_halves(self.model, src_b, tgt_b)
             self._remember(self._halves, pair, halves)
+        return halves
+
+    def predict(self, src: Prepared, frames_net: Sequence[np.ndarray], tgt: Prepared,
+                refine: bool = False, refine_steps: int = 300) -> Prediction:
+        """Network (and optional refinement) for T network-space frames of the source."""
+        src_b, tgt_b = self._batch(src), self._batch(tgt)
+        halves = self._rest_halves(src, tgt, src_b, tgt_b)
         pred = predict_transforms(self.model, src_b, list(frames_net), src.net.faces, tgt_b,
                                   self.batch_size, halves=halves)
         if refine:
             pred = self.refine(pred, tgt, refine_steps)
         return pred
+
+    def check(self, src: Prepared, frames_net: Sequence[np.ndarray], tgt: Prepared,
+              pred: Prediction) -> np.ndarray:
+        """Cycle check of ``pred`` (T frames): (T,) errors in % of the source's height, the
+        result transferred back onto the source vs the posed source (``sfpt_warp.cycle``)."""
+        from sfpt_warp.cycle import cycle_errors
+
+        src_b, tgt_b = self._batch(src), self._batch(tgt)
+        halves = self._rest_halves(src, tgt, src_b, tgt_b)
+        return cycle_errors(self.model, src_b, tgt_b, tgt.net.faces, halves, pred, list(frames_net),
+                            self.batch_size)
 
     def refine(self, pred: Prediction, tgt: Prepared, steps: int = 300) -> Prediction:
         """Test-time refinement of the T frames' part transforms (``sfpt_warp.refine``)."""
@@ -736,7 +773,8 @@ class PoseTransfer:
 
     # -- the one call ----------------------------------------------------------------------
     def transfer(self, source_rest, source_posed, target, refine: bool = False,
-                 up: str = "+y", front: str = "+z", refine_steps: int = 300) -> TransferResult:
+                 up: str = "+y", front: str = "+z", refine_steps: int = 300,
+                 check: bool = False) -> TransferResult:
         """Pose ``target`` like ``source_posed`` (a pose of ``source_rest``).
 
         Args:
@@ -746,6 +784,9 @@ class PoseTransfer:
                 it must have the source rest's vertices in the same order.
             refine: run test-time refinement of the part transforms (``sfpt_warp.refine``).
             up, front: axes of path / trimesh / array inputs (``Mesh`` objects keep their own).
+            check: also run the cycle check (``result.cycle_error``: one more encoder pass over
+                the posed target, the source fit and the decoder; ~+25 % on a new target, less
+                than double on a cached one) and warn when it flags the transfer.
         Returns:
             TransferResult on the target's own vertices (file order, axes, units).
         Raises:
@@ -753,17 +794,21 @@ class PoseTransfer:
             frames, bad arguments (message = file + problem + what to do).
         """
         src, tgt, proj, pred, timings = self.run(source_rest, [source_posed], target, refine, up, front,
-                                                 refine_steps)
-        return self.result(proj[0], src, tgt, pred, 0, warnings_=src.warnings + tgt.warnings,
-                           timings=timings)
+                                                 refine_steps, check)
+        res = self.result(proj[0], src, tgt, pred, 0, warnings_=src.warnings + tgt.warnings,
+                          timings=timings)
+        if pred.cycle_errors is not None:
+            res.cycle_error = float(pred.cycle_errors[0])
+        return res
 
     def run(self, source_rest, frames: Sequence, target, refine: bool = False, up: str = "+y",
-            front: str = "+z", refine_steps: int = 300):
-        """prepare → network → (refine) for T source frames, timed; shared by :meth:`transfer`
-        and ``sfpt_warp.motion.transfer_sequence``.
+            front: str = "+z", refine_steps: int = 300, check: bool = False):
+        """prepare → network → (refine) → (cycle check) for T source frames, timed; shared by
+        :meth:`transfer` and ``sfpt_warp.motion.transfer_sequence``.
 
         Returns (source Prepared, target Prepared, source frames in the project frame,
-        Prediction, timings dict with prepare_s, network_s and refine_s).
+        Prediction (with ``cycle_errors`` when ``check``), timings dict with prepare_s,
+        network_s, refine_s and check_s).
         """
         t0 = time.perf_counter()
         src = self.prepare(source_rest, "source rest", up, front)
@@ -776,6 +821,12 @@ class PoseTransfer:
         if refine:
             pred = self.refine(pred, tgt, refine_steps)
             timings["refine_s"] = time.perf_counter() - t2
+        if check:
+            t3 = time.perf_counter()
+            errs = self.check(src, net, tgt, pred)
+            pred = replace(pred, cycle_errors=errs)
+            timings["check_s"] = time.perf_counter() - t3
+            _warn_cycle(errs, tgt)
         return src, tgt, proj, pred, timings
 
 
@@ -840,6 +891,12 @@ def _source_inputs(items: Sequence[str], up: str, front: str):
     return [str(p) for p in paths], None, f"{len(paths)} frame{'s' if len(paths) > 1 else ''}"
 
 
+def _verdict(err: float) -> str:
+    from sfpt_warp.cycle import UNRELIABLE_ABOVE
+
+    return "likely unreliable" if err > UNRELIABLE_ABOVE else f"at most {UNRELIABLE_ABOVE:g}: no sign of trouble"
+
+
 def _say(msg: str) -> None:
     print(f"sfpt: {msg}", flush=True)
 
@@ -882,18 +939,20 @@ def transfer_cli(args) -> int:
             if args.smooth:
                 _say("--smooth ignored: a single frame")
             res = pt.transfer(args.source_rest, frames[0], args.target, refine=args.refine,
-                              up=up, front=front)
+                              up=up, front=front, check=args.check)
             t1 = time.perf_counter()
             res.save(out, fps=fps or 30.0)
             tim = ", ".join(f"{k[:-2]} {v:.1f} s" for k, v in res.timings.items())
             _say(f"wrote {out} ({res.n_verts} vertices, {len(res.faces)} faces, 1 pose; {tim}; "
                  f"write {time.perf_counter() - t1:.1f} s)")
+            if res.cycle_error is not None:
+                _say(f"cycle check: {res.cycle_error:.2f} % of the source's height ({_verdict(res.cycle_error)})")
         else:
             from sfpt_warp.motion import transfer_sequence
 
             seq = transfer_sequence(pt, args.source_rest, frames, args.target,
                                     smooth=args.smooth, refine=args.refine, fps=fps or 30.0,
-                                    up=up, front=front)
+                                    up=up, front=front, check=args.check)
             t1 = time.perf_counter()
             written = seq.save(out)
             dt_write = time.perf_counter() - t1
@@ -902,5 +961,9 @@ def transfer_cli(args) -> int:
             tim = ", ".join(f"{k[:-2]} {v:.1f} s" for k, v in seq.timings.items())
             _say(f"{len(seq)} frames at {seq.fps:g} fps, {seq.vertices.shape[1]} vertices "
                  f"each ({tim}; write {dt_write:.1f} s)")
+            if seq.cycle_errors is not None:
+                e = seq.cycle_errors
+                _say(f"cycle check: median {np.median(e):.2f}, worst {e.max():.2f} % of the source's height "
+                     f"(frame {int(e.argmax())}; {_verdict(float(e.max()))})")
     _say(f"done in {time.perf_counter() - t0:.1f} s")
     return 0

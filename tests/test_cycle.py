@@ -1,0 +1,128 @@
+"""The cycle check (sfpt_warp.cycle): reversed rest halves equal the network's, the cycle error
+equals a transfer back computed the long way, it is zero for a body at rest onto itself, it grows
+when the forward transforms are wrong, and the API / sequence / CLI report it."""
+
+from __future__ import annotations
+
+import subprocess
+import sys
+import warnings
+from dataclasses import replace
+
+import numpy as np
+import pytest
+import torch
+
+from sfpt_warp.cycle import UNRELIABLE_ABOVE, cycle_errors, reverse_halves
+from sfpt_warp.demo import ASSETS_DIR
+from sfpt_warp.model import quat_mul, quaternion_to_matrix
+from sfpt_warp.transfer import PoseTransfer, TransferWarning, _warn_cycle, rest_halves
+
+pytestmark = pytest.mark.filterwarnings("ignore::sfpt_warp.transfer.TransferWarning")
+
+REST, POSE, POSE2 = ASSETS_DIR / "source_rest.ply", ASSETS_DIR / "source_wave.ply", ASSETS_DIR / "source_lunge.ply"
+TARGET = ASSETS_DIR / "target_child.ply"
+
+
+@pytest.fixture(scope="module")
+def pt_cpu():
+    return PoseTransfer.from_pretrained(device="cpu")
+
+
+def _pt(pt_cpu, device):
+    return pt_cpu if device == "cpu" else PoseTransfer.from_pretrained(device=device)
+
+
+def _case(pt, poses=(POSE,)):
+    src, tgt = pt.prepare(REST, "source rest"), pt.prepare(TARGET)
+    _, net = pt.source_frames(src, list(poses))
+    return src, tgt, net, pt.predict(src, net, tgt)
+
+
+def test_reverse_halves_equal_the_networks(pt_cpu, device):
+    """Swapping the forward pair's rest halves gives what the network computes for the reversed pair."""
+    pt = _pt(pt_cpu, device)
+    src, tgt = pt.prepare(REST, "source rest"), pt.prepare(TARGET)
+    sb, tb = pt._batch(src), pt._batch(tgt)
+    fwd = rest_halves(pt.model, sb, tb)
+    want = rest_halves(pt.model, tb, sb)
+    got = reverse_halves(fwd, sb, tb)
+    for k in ("Ws", "Ws_pool", "Wt", "z_rest", "z_tgt", "centres"):
+        torch.testing.assert_close(getattr(got, k).double(), getattr(want, k).double(), atol=1e-5, rtol=1e-4,
+                                   msg=lambda m, k=k: f"{k}: {m}")
+
+
+def test_cycle_error_equals_the_transfer_back(pt_cpu, device):
+    """cycle_errors = mean distance (% height) between the posed source and the LBS of a plain
+    PoseTransfer.predict run the other way (target posed by the forward result → source rest)."""
+    pt = _pt(pt_cpu, device)
+    src, tgt, net, pred = _case(pt, (POSE, POSE2))
+    got = pt.check(src, net, tgt, pred)
+    posed_t = pt.pose(tgt, pred)[1]  # (T, M_t, 3) network space
+    back = pt.predict(tgt, list(posed_t), src)
+    posed_s = pt.pose(src, back)[1]
+    want = 100.0 * np.linalg.norm(posed_s - np.stack(net), axis=-1).mean(-1)
+    assert got.shape == (2,)
+    np.testing.assert_allclose(got, want, rtol=1e-3, atol=1e-4)
+    assert np.all(got > 0.05) and np.all(got < UNRELIABLE_ABOVE)  # a bundled case: reliable
+
+
+def test_rest_onto_itself_is_zero(pt_cpu):
+    """A body at rest onto itself: every transform is the identity, there and back."""
+    res = pt_cpu.transfer(REST, REST, REST, check=True)
+    assert res.cycle_error is not None and res.cycle_error < 1e-3
+
+
+def test_wrong_transforms_raise_the_cycle_error(pt_cpu):
+    """Corrupt the forward prediction (each part turned by a random 60° rotation): the round trip
+    lands far from the posed source, well above the network's own cycle error and the warning level."""
+    src, tgt, net, pred = _case(pt_cpu)
+    good = pt_cpu.check(src, net, tgt, pred)[0]
+    g = torch.Generator().manual_seed(0)
+    axis = torch.nn.functional.normalize(torch.randn(pred.quats.shape[:-1] + (3,), generator=g), dim=-1)
+    half = torch.tensor(np.pi / 6)
+    turn = torch.cat([axis * torch.sin(half), torch.cos(half).expand(axis.shape[:-1] + (1,))], -1)
+    bad_pred = replace(pred, quats=quat_mul(turn.to(pred.quats), pred.quats))
+    assert torch.allclose(quaternion_to_matrix(bad_pred.quats).det(), torch.ones(1), atol=1e-5)
+    bad = pt_cpu.check(src, net, tgt, bad_pred)[0]
+    assert bad > 3 * good and bad > UNRELIABLE_ABOVE, (good, bad)
+
+
+def test_api_sequence_and_warning(pt_cpu):
+    """transfer(check=True) fills result.cycle_error; transfer_sequence(check=True) gives one error
+    per frame, the frames' results carry theirs; without the check nothing is computed."""
+    from sfpt_warp.motion import transfer_sequence
+
+    res = pt_cpu.transfer(REST, POSE, TARGET)
+    assert res.cycle_error is None and "check_s" not in res.timings
+    res = pt_cpu.transfer(REST, POSE, TARGET, check=True)
+    assert 0 < res.cycle_error < UNRELIABLE_ABOVE and res.timings["check_s"] > 0
+    seq = transfer_sequence(pt_cpu, REST, [POSE, POSE2, POSE], TARGET, smooth=1.0, check=True)
+    assert seq.cycle_errors.shape == (3,)
+    np.testing.assert_allclose(seq.cycle_errors[0], seq.cycle_errors[2], rtol=1e-5)  # same pose
+    np.testing.assert_allclose(seq.cycle_errors[0], res.cycle_error, rtol=1e-4)
+    assert seq.frame(1).cycle_error == pytest.approx(float(seq.cycle_errors[1]))
+    assert transfer_sequence(pt_cpu, REST, [POSE, POSE2], TARGET).cycle_errors is None
+
+
+def test_warning_names_the_file_and_the_frames(pt_cpu):
+    tgt = pt_cpu.prepare(TARGET)
+    with warnings.catch_warnings(record=True) as got:
+        warnings.simplefilter("always")
+        _warn_cycle(np.array([0.5, UNRELIABLE_ABOVE + 1.0, 0.7]), tgt)
+        _warn_cycle(np.array([0.5, 1.0]), tgt)  # nothing flagged: silent
+    msgs = [str(w.message) for w in got if issubclass(w.category, TransferWarning)]
+    assert len(msgs) == 1
+    assert "target_child.ply" in msgs[0] and "1 of 3 frames" in msgs[0] and "likely unreliable" in msgs[0]
+
+
+def test_cli_check(tmp_path):
+    """sfpt transfer --check prints the score and its verdict, exit 0."""
+    out = tmp_path / "posed.obj"
+    r = subprocess.run([sys.executable, "-m", "sfpt_warp.cli", "transfer", "--source-rest", str(REST),
+                        "--source-posed", str(POSE), "--target", str(TARGET), "--out", str(out),
+                        "--device", "cpu", "--check"], capture_output=True, text=True)
+    assert r.returncode == 0, r.stderr
+    line = [s for s in r.stdout.splitlines() if "cycle check:" in s]
+    assert len(line) == 1 and "no sign of trouble" in line[0], r.stdout
+    assert out.is_file()
