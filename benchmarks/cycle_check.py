@@ -1,0 +1,109 @@
+"""How well the cycle check (sfpt_warp.cycle) flags bad transfers: per case the forward PMD
+against the ground truth and the cycle error (GT-free), on the validation split (where the
+threshold was chosen) or the test split (reported).
+
+    python benchmarks/cycle_check.py --shared-dir ../shared --bank .gpu/motion_bank.safetensors \
+        --split val [--thresholds 1.5 2 2.5 3] [--bad 5]
+
+Prints per set the mean PMD and cycle error and their correlation, then over all cases per
+threshold: how many transfers with PMD above ``--bad`` (% of height) are flagged, how many
+flagged ones are not that bad, and the mean PMD of the flagged and unflagged cases. The forward
+prediction and the cycle error are computed with the product's functions (rest halves,
+``predict_transforms``, ``cycle_errors``) on the samples' network-space meshes.
+"""
+
+from __future__ import annotations
+
+import argparse
+import time
+
+import numpy as np
+import torch
+
+
+def _score(model, sample, device):
+    from sfpt_warp.batch import collate_meshes
+    from sfpt_warp.cycle import cycle_errors
+    from sfpt_warp.transfer import _lbs_frames, predict_transforms, rest_halves
+
+    sb = collate_meshes([(sample.src.rest, sample.src.faces)], device)
+    tb = collate_meshes([(sample.tgt.rest, sample.tgt.faces)], device)
+    with torch.no_grad():
+        h = rest_halves(model, sb, tb)
+        frames = [np.asarray(sample.src_posed, np.float64)]
+        pred = predict_transforms(model, sb, frames, sample.src.faces, tb, halves=h)
+        posed = _lbs_frames(tb.verts[0], pred.weights, pred.centres, pred.quats, pred.translations)[0]
+        cyc = cycle_errors(model, sb, tb, sample.tgt.faces, h, pred, frames)[0]
+    return posed.double().cpu().numpy(), float(cyc)
+
+
+def main(argv=None) -> int:
+    p = argparse.ArgumentParser(description=__doc__, formatter_class=argparse.RawDescriptionHelpFormatter)
+    p.add_argument("--shared-dir", required=True)
+    p.add_argument("--bank", default=None, help="motion bank (.safetensors) for the anny clips")
+    p.add_argument("--split", choices=["val", "test"], default="val")
+    p.add_argument("--weights", default=None, help="weights file (default: the shipped ones)")
+    p.add_argument("--n-anny", type=int, default=24)
+    p.add_argument("--n-char", type=int, default=32)
+    p.add_argument("--thresholds", type=float, nargs="*", default=[1.5, 2.0, 2.5, 3.0])
+    p.add_argument("--bad", type=float, default=5.0, help="a transfer with PMD above this (%% height) is 'bad'")
+    a = p.parse_args(argv)
+
+    from sfpt_warp.evaluate.datasets import (ANIMAL_TEST_GROUPS, HUMANOID_TEST_GROUPS, anny_split_pairs,
+                                             character_pairs)
+    from sfpt_warp.evaluate.metrics import pmd
+    from sfpt_warp.transfer import load_model
+    from sfpt_warp.weights import DEFAULT_WEIGHTS
+
+    t0 = time.time()
+    anny = dict(shared_dir=a.shared_dir, bank=a.bank)
+    if a.split == "val":
+        sets = {
+            "anny-val": anny_split_pairs(a.n_anny, "val", "ordinary", **anny),
+            "anny-val-stylized": anny_split_pairs(a.n_anny, "val", "stylized", **anny),
+            "val-cyberpunk": character_pairs(("quaternius/cyberpunk",), a.n_char, a.shared_dir, progress=False),
+            "val-fox": character_pairs(("mesh2motion/fox",), a.n_char // 2, a.shared_dir, progress=False),
+        }
+    else:
+        sets = {
+            "anny-test": anny_split_pairs(a.n_anny, "test", "ordinary", **anny),
+            "anny-test-stylized": anny_split_pairs(a.n_anny, "test", "stylized", **anny),
+            "test-humanoids": character_pairs(HUMANOID_TEST_GROUPS, a.n_char, a.shared_dir, progress=False),
+            "test-animals": character_pairs(ANIMAL_TEST_GROUPS, a.n_char, a.shared_dir, progress=False),
+        }
+    model = load_model(a.weights or DEFAULT_WEIGHTS, "cpu")
+    print(f"## Cycle check on the {a.split} split ({a.weights or 'shipped weights'})\n")
+    print("| set | cases | PMD mean | cycle error mean (median, max) | correlation |")
+    print("|---|---:|---:|---:|---:|")
+    all_p, all_c = [], []
+    for name, data in sets.items():
+        ps, cs = [], []
+        for s in data:
+            posed, c = _score(model, s, "cpu")
+            ps.append(pmd(posed, s.tgt_posed, s.tgt.rest))
+            cs.append(c)
+        ps, cs = np.array(ps), np.array(cs)
+        all_p.append(ps)
+        all_c.append(cs)
+        print(f"| {name} | {len(ps)} | {ps.mean():.2f} | {cs.mean():.2f} ({np.median(cs):.2f}, {cs.max():.2f}) | "
+              f"{np.corrcoef(ps, cs)[0, 1]:.2f} |")
+    P, C = np.concatenate(all_p), np.concatenate(all_c)
+    rank = np.corrcoef(np.argsort(np.argsort(P)), np.argsort(np.argsort(C)))[0, 1]
+    bad = P > a.bad
+    print(f"\nAll {len(P)} cases: correlation {np.corrcoef(P, C)[0, 1]:.2f}, rank correlation {rank:.2f}; "
+          f"{int(bad.sum())} with PMD > {a.bad:g}.\n")
+    print(f"| flag above (cycle, % height) | flagged | PMD > {a.bad:g} flagged | flagged with PMD ≤ {a.bad:g} | "
+          "PMD mean flagged / not |")
+    print("|---:|---:|---:|---:|---:|")
+    for t in a.thresholds:
+        f = C > t
+        hi = P[f].mean() if f.any() else float("nan")
+        lo = P[~f].mean() if (~f).any() else float("nan")
+        print(f"| {t:g} | {int(f.sum())} | {int((f & bad).sum())} of {int(bad.sum())} | {int((f & ~bad).sum())} | "
+              f"{hi:.2f} / {lo:.2f} |")
+    print(f"\n({time.time() - t0:.0f} s)")
+    return 0
+
+
+if __name__ == "__main__":
+    raise SystemExit(main())
