@@ -3,13 +3,18 @@ against the ground truth and the cycle error (GT-free), on the validation split 
 threshold was chosen) or the test split (reported).
 
     python benchmarks/cycle_check.py --shared-dir ../shared --bank .gpu/motion_bank.safetensors \
-        --split val [--thresholds 1.5 2 2.5 3] [--bad 5]
+        --split val [--thresholds 1.5 2 2.5 3] [--bad 5] [--fusion]
 
 Prints per set the mean PMD and cycle error and their correlation, then over all cases per
 threshold: how many transfers with PMD above ``--bad`` (% of height) are flagged, how many
 flagged ones are not that bad, and the mean PMD of the flagged and unflagged cases. The forward
 prediction and the cycle error are computed with the product's functions (rest halves,
 ``predict_transforms``, ``cycle_errors``) on the samples' network-space meshes.
+
+``--fusion`` (a diagnostic, not a product feature): also the rotation-field baseline per case,
+and the PMD of the vertex blends ``(1 − α) sfpt + α rotfield`` with α = 0.5 everywhere, and with
+α gated by the cycle error, ``α = 0.5 · clip((cycle − 2) / 0.5, 0, 1)`` (the gate's numbers were
+chosen on the validation split).
 """
 
 from __future__ import annotations
@@ -47,6 +52,7 @@ def main(argv=None) -> int:
     p.add_argument("--n-char", type=int, default=32)
     p.add_argument("--thresholds", type=float, nargs="*", default=[1.5, 2.0, 2.5, 3.0])
     p.add_argument("--bad", type=float, default=5.0, help="a transfer with PMD above this (%% height) is 'bad'")
+    p.add_argument("--fusion", action="store_true", help="also score blends with the rotation-field baseline")
     a = p.parse_args(argv)
 
     from sfpt_warp.evaluate.datasets import (ANIMAL_TEST_GROUPS, HUMANOID_TEST_GROUPS, anny_split_pairs,
@@ -75,13 +81,23 @@ def main(argv=None) -> int:
     print(f"## Cycle check on the {a.split} split ({a.weights or 'shipped weights'})\n")
     print("| set | cases | PMD mean | cycle error mean (median, max) | correlation |")
     print("|---|---:|---:|---:|---:|")
-    all_p, all_c = [], []
+    all_p, all_c, fused = [], [], {}
+    if a.fusion:
+        from sfpt_warp.evaluate.baselines import RotationFieldTransfer
+        rotfield = RotationFieldTransfer()
     for name, data in sets.items():
-        ps, cs = [], []
+        ps, cs, fu = [], [], []
         for s in data:
             posed, c = _score(model, s, "cpu")
             ps.append(pmd(posed, s.tgt_posed, s.tgt.rest))
             cs.append(c)
+            if a.fusion:
+                r = rotfield.predict(s).verts
+                gate = 0.5 * np.clip((c - 2.0) / 0.5, 0.0, 1.0)
+                fu.append([pmd(r, s.tgt_posed, s.tgt.rest), pmd(0.5 * (posed + r), s.tgt_posed, s.tgt.rest),
+                           pmd((1 - gate) * posed + gate * r, s.tgt_posed, s.tgt.rest)])
+        if a.fusion:
+            fused[name] = (np.mean(ps), *np.mean(fu, axis=0))
         ps, cs = np.array(ps), np.array(cs)
         all_p.append(ps)
         all_c.append(cs)
@@ -101,6 +117,11 @@ def main(argv=None) -> int:
         lo = P[~f].mean() if (~f).any() else float("nan")
         print(f"| {t:g} | {int(f.sum())} | {int((f & bad).sum())} of {int(bad.sum())} | {int((f & ~bad).sum())} | "
               f"{hi:.2f} / {lo:.2f} |")
+    if a.fusion:
+        print("\n| set | sfpt | rotfield | blend α = 0.5 | blend gated by the cycle error |")
+        print("|---|---:|---:|---:|---:|")
+        for name, v in fused.items():
+            print(f"| {name} | " + " | ".join(f"{x:.2f}" for x in v) + " |")
     print(f"\n({time.time() - t0:.0f} s)")
     return 0
 
