@@ -114,6 +114,8 @@ class DemoReport:
         pmd: (target, pose) -> PMD of the transfer to the ground truth, % of the target's height.
         pmd_rest: (target, pose) -> PMD of the unposed target (baseline), same units.
         edge_change_gt: (target, pose) -> the ground truth's edge-length change, % (reference).
+        cycle: (target, pose) -> the cycle check's score (% of the source's height; no ground
+            truth used: ``sfpt_warp.cycle``), above 2 = flagged as likely unreliable.
         timings: seconds: "load" (model + weights), "transfer" (per target, dict), "write",
             "preview", "total".
         device: the torch device used; refine: whether refinement ran.
@@ -128,6 +130,7 @@ class DemoReport:
     pmd: dict = field(default_factory=dict)
     pmd_rest: dict = field(default_factory=dict)
     edge_change_gt: dict = field(default_factory=dict)
+    cycle: dict = field(default_factory=dict)
     timings: dict = field(default_factory=dict)
     device: str = "cpu"
     refine: bool = False
@@ -142,6 +145,7 @@ class DemoReport:
                 "edge_length_change_pct": keyed(self.edge_change),
                 "edge_length_change_ground_truth_pct": keyed(self.edge_change_gt),
                 "pmd_pct_height": keyed(self.pmd), "pmd_rest_baseline_pct_height": keyed(self.pmd_rest),
+                "cycle_error_pct_source_height": keyed(self.cycle),
                 "timings_s": {k: (round(v, 3) if not isinstance(v, dict) else
                                   {a: round(b, 3) for a, b in v.items()})
                               for k, v in self.timings.items()}}
@@ -238,14 +242,15 @@ def run_demo(out_dir="sfpt_demo", device="cpu", refine: bool = False, assets_dir
     preview_tgt = {}
     _say("per pose: edges = mean edge-length change vs the target's rest (ground truth's in "
          "brackets); PMD = mean vertex distance to the ground truth, % of the target's height "
-         "(leaving the target at rest in brackets)", verbose)
+         "(leaving the target at rest in brackets); cycle = the cycle check, computed without the "
+         "ground truth (above 2: flagged)", verbose)
     report.timings["transfer"] = {}
     t_write = 0.0
     bar = tqdm(assets.targets.items(), desc="targets", unit="target", disable=None, leave=False)
     for name, tgt_path in bar:
         t0 = time.perf_counter()
         seq = transfer_sequence(pt, assets.source_rest, [str(assets.poses[p]) for p in pose_names],
-                                str(tgt_path), refine=refine, fps=GLB_FPS)
+                                str(tgt_path), refine=refine, fps=GLB_FPS, check=True)
         report.timings["transfer"][name] = time.perf_counter() - t0
         t1 = time.perf_counter()
         rest = to_project_frame(seq.rest_vertices, seq.up, seq.front)
@@ -259,6 +264,7 @@ def run_demo(out_dir="sfpt_demo", device="cpu", refine: bool = False, assets_dir
             report.meshes[(name, pose)] = path
             preview_tgt[name][pose] = (posed, seq.faces)
             report.edge_change[(name, pose)] = 100.0 * edge_length_change(posed, rest, edges)
+            report.cycle[(name, pose)] = float(seq.cycle_errors[i])
             gt = assets.ground_truth.get((name, pose))
             if gt is not None and gt.shape == posed.shape:
                 report.pmd[(name, pose)] = pmd(posed, gt, rest)
@@ -301,6 +307,6 @@ def _target_line(name: str, seq, pose_names, report: DemoReport) -> str:
         if (name, p) in report.pmd:
             s = (f"{s} (truth {report.edge_change_gt[(name, p)]:.1f} %), PMD "
                  f"{report.pmd[(name, p)]:.2f} (at rest {report.pmd_rest[(name, p)]:.2f})")
-        parts.append(s)
+        parts.append(f"{s}, cycle {report.cycle[(name, p)]:.2f}")
     return (f"{name}: {seq.vertices.shape[1]} vertices, {len(seq)} poses in "
             f"{report.timings['transfer'][name]:.1f} s; " + "; ".join(parts))

@@ -219,6 +219,9 @@ def test_demo_transfer_beats_the_rest_baseline(demo_run, assets):
     # a transfer bends at the joints, it does not stretch the mesh
     assert all(0 < v < 15 for v in summary["edge_length_change_pct"].values())
     assert set(summary["edge_length_change_ground_truth_pct"]) == set(summary["pmd_pct_height"])
+    # the bundled cases pass the cycle check (computed without the ground truth)
+    cyc = summary["cycle_error_pct_source_height"]
+    assert set(cyc) == set(summary["pmd_pct_height"]) and all(0 < v < 2.0 for v in cyc.values()), cyc
 
 
 # ---------------------------------------------------------------------------------------------
