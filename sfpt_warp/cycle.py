@@ -28,7 +28,7 @@ from sfpt_warp.batch import MeshBatch
 from sfpt_warp.model import OPS, column_normalise
 from sfpt_warp.transfer import Prediction, RestHalves, _lbs_frames, predict_transforms
 
-__all__ = ["UNRELIABLE_ABOVE", "cycle_errors", "reverse_halves"]
+__all__ = ["UNRELIABLE_ABOVE", "cycle_distances", "cycle_errors", "reverse_halves"]
 
 UNRELIABLE_ABOVE = 2.0
 """Cycle error (% of the source's height) above which a transfer is flagged as likely unreliable
@@ -49,10 +49,10 @@ def reverse_halves(h: RestHalves, src_rest: MeshBatch, tgt_rest: MeshBatch) -> R
 
 
 @torch.no_grad()
-def cycle_errors(model, src_rest: MeshBatch, tgt_rest: MeshBatch, tgt_faces: np.ndarray,
-                 halves: RestHalves, pred: Prediction, src_frames: list[np.ndarray],
-                 batch_size: int = 8) -> np.ndarray:
-    """Per-frame cycle error of a forward prediction, in % of the source's height.
+def cycle_distances(model, src_rest: MeshBatch, tgt_rest: MeshBatch, tgt_faces: np.ndarray,
+                    halves: RestHalves, pred: Prediction, src_frames: list[np.ndarray],
+                    batch_size: int = 8) -> np.ndarray:
+    """Per-frame, per-vertex round-trip distances of a forward prediction, % of the source's height.
 
     Args:
         model: the ``SFPT`` that made ``pred`` (eval mode).
@@ -63,7 +63,8 @@ def cycle_errors(model, src_rest: MeshBatch, tgt_rest: MeshBatch, tgt_faces: np.
         src_frames: the T posed source frames (M_s, 3), network space, that ``pred`` was made from.
         batch_size: frames per network batch.
     Returns:
-        (T,) float64: mean_i ‖back_i − posed_i‖ · 100 over the source's network vertices.
+        (T, M_s) float64: ‖back_i − posed_i‖ · 100 on the source's network vertices, where
+        ``back`` is the source rest posed by the network from the target posed by ``pred``.
     """
     n_t, n_s = int(tgt_rest.n_verts[0]), int(src_rest.n_verts[0])
     dt = tgt_rest.verts.dtype
@@ -75,5 +76,10 @@ def cycle_errors(model, src_rest: MeshBatch, tgt_rest: MeshBatch, tgt_faces: np.
     posed_s = _lbs_frames(src_rest.verts[0, :n_s], back.weights.to(dt), back.centres.to(dt),
                           back.quats.to(dt), back.translations.to(dt)).to("cpu", torch.float64).numpy()
     given = np.stack([np.asarray(f, np.float64) for f in src_frames])
-    return 100.0 * np.linalg.norm(posed_s - given, axis=-1).mean(-1)
+    return 100.0 * np.linalg.norm(posed_s - given, axis=-1)
 
+
+def cycle_errors(*args, **kwargs) -> np.ndarray:
+    """(T,) the cycle error per frame: the mean over the source's network vertices of
+    :func:`cycle_distances` (same arguments), % of the source's height."""
+    return cycle_distances(*args, **kwargs).mean(-1)

@@ -295,7 +295,7 @@ def transfer_sequence(pt: PoseTransfer, source_rest, frames: Sequence, target, s
     def make_frame(i: int) -> TransferResult:
         res = pt.result(proj[i], src, tgt, pred, i, quats=q[i], translations=t[i], warnings_=warn)
         if pred.cycle_errors is not None:
-            res.cycle_error = float(pred.cycle_errors[i])
+            res.cycle_error, res.cycle_source = float(pred.cycle_errors[i]), pred.cycle_source[i]
         return res
 
     return SequenceResult(

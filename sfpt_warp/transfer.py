@@ -243,6 +243,8 @@ class Prediction:
         src_rot: (T, K, 3, 3), src_trans: (T, K, 3): source part transforms (weighted Procrustes).
         refine_info: what ``refine_transforms`` reported, or None.
         cycle_errors: (T,) cycle-check errors (% of the source's height), or None.
+        cycle_source: (T, N_s) the round-trip distances on the source file's vertices (same
+            units; the preview's colours), or None.
     """
 
     weights: torch.Tensor
@@ -253,6 +255,7 @@ class Prediction:
     src_trans: torch.Tensor
     refine_info: Any = None
     cycle_errors: np.ndarray | None = None
+    cycle_source: np.ndarray | None = None
 
     @property
     def rotations(self) -> torch.Tensor:
@@ -402,7 +405,8 @@ class TransferResult:
         cycle_error: with ``check=True``, the cycle check's score (% of the source's height;
             ``sfpt_warp.cycle``): the result transferred back onto the source, compared with
             the posed source; above ``sfpt_warp.cycle.UNRELIABLE_ABOVE`` the transfer is likely
-            unreliable. None without the check.
+            unreliable. None without the check. ``cycle_source``: (N_s,) the round trip's
+            distance per source vertex (same units), shown by :meth:`preview`.
     """
 
     vertices: np.ndarray
@@ -430,6 +434,7 @@ class TransferResult:
     timings: dict[str, float] = field(default_factory=dict)
     refine_info: Any = None
     cycle_error: float | None = None
+    cycle_source: np.ndarray | None = None
 
     @property
     def n_verts(self) -> int:
@@ -459,13 +464,21 @@ class TransferResult:
         return path
 
     def preview(self, path, size: int = 320) -> Path:
-        """PNG: (posed source,) target at rest and transferred, front and side views, part colours."""
+        """PNG: (posed source,) target at rest and transferred, front and side views, part colours;
+        after the cycle check the source is coloured by its round-trip distance (white at 0,
+        red at twice the warning level and above)."""
+        from sfpt_warp.cycle import UNRELIABLE_ABOVE
         from sfpt_warp.render import part_colors, render_views
 
         col = part_colors(self.weights)
         rest = to_project_frame(self.rest_vertices, self.up, self.front)
         meshes = []
-        if self.source_posed is not None:
+        if self.source_posed is not None and self.cycle_source is not None:
+            heat = np.clip(self.cycle_source / (2.0 * UNRELIABLE_ABOVE), 0.0, 1.0)[:, None]
+            shade = (1.0 - heat) * np.array([0.85, 0.85, 0.85]) + heat * np.array([0.85, 0.1, 0.1])
+            meshes.append((self.source_posed, self.source_faces, shade,
+                           f"source: round trip {self.cycle_error:.1f} %"))
+        elif self.source_posed is not None:
             meshes.append((self.source_posed, self.source_faces, None, "source"))
         meshes += [(rest, self.faces, col, "target rest"),
                    (self.project_vertices(), self.faces, col, "transferred")]
@@ -696,14 +709,15 @@ class PoseTransfer:
 
     def check(self, src: Prepared, frames_net: Sequence[np.ndarray], tgt: Prepared,
               pred: Prediction) -> np.ndarray:
-        """Cycle check of ``pred`` (T frames): (T,) errors in % of the source's height, the
-        result transferred back onto the source vs the posed source (``sfpt_warp.cycle``)."""
-        from sfpt_warp.cycle import cycle_errors
+        """Cycle check of ``pred`` (T frames): (T, M_s) round-trip distances on the source's
+        network vertices, % of the source's height (``sfpt_warp.cycle.cycle_distances``; their
+        mean per frame is the cycle error)."""
+        from sfpt_warp.cycle import cycle_distances
 
         src_b, tgt_b = self._batch(src), self._batch(tgt)
         halves = self._rest_halves(src, tgt, src_b, tgt_b)
-        return cycle_errors(self.model, src_b, tgt_b, tgt.net.faces, halves, pred, list(frames_net),
-                            self.batch_size)
+        return cycle_distances(self.model, src_b, tgt_b, tgt.net.faces, halves, pred, list(frames_net),
+                               self.batch_size)
 
     def refine(self, pred: Prediction, tgt: Prepared, steps: int = 300) -> Prediction:
         """Test-time refinement of the T frames' part transforms (``sfpt_warp.refine``)."""
@@ -798,7 +812,7 @@ class PoseTransfer:
         res = self.result(proj[0], src, tgt, pred, 0, warnings_=src.warnings + tgt.warnings,
                           timings=timings)
         if pred.cycle_errors is not None:
-            res.cycle_error = float(pred.cycle_errors[0])
+            res.cycle_error, res.cycle_source = float(pred.cycle_errors[0]), pred.cycle_source[0]
         return res
 
     def run(self, source_rest, frames: Sequence, target, refine: bool = False, up: str = "+y",
@@ -823,8 +837,10 @@ class PoseTransfer:
             timings["refine_s"] = time.perf_counter() - t2
         if check:
             t3 = time.perf_counter()
-            errs = self.check(src, net, tgt, pred)
-            pred = replace(pred, cycle_errors=errs)
+            dist = self.check(src, net, tgt, pred)
+            errs = dist.mean(-1)
+            pred = replace(pred, cycle_errors=errs,
+                           cycle_source=np.asarray(src.net.values_to_file(dist[..., None]))[..., 0])
             timings["check_s"] = time.perf_counter() - t3
             _warn_cycle(errs, tgt)
         return src, tgt, proj, pred, timings

@@ -15,6 +15,7 @@ import torch
 
 from sfpt_warp.cycle import UNRELIABLE_ABOVE, cycle_errors, reverse_halves
 from sfpt_warp.demo import ASSETS_DIR
+from sfpt_warp.mesh import load_mesh
 from sfpt_warp.model import quat_mul, quaternion_to_matrix
 from sfpt_warp.transfer import PoseTransfer, TransferWarning, _warn_cycle, rest_halves
 
@@ -57,13 +58,15 @@ def test_cycle_error_equals_the_transfer_back(pt_cpu, device):
     PoseTransfer.predict run the other way (target posed by the forward result → source rest)."""
     pt = _pt(pt_cpu, device)
     src, tgt, net, pred = _case(pt, (POSE, POSE2))
-    got = pt.check(src, net, tgt, pred)
+    dist = pt.check(src, net, tgt, pred)
     posed_t = pt.pose(tgt, pred)[1]  # (T, M_t, 3) network space
     back = pt.predict(tgt, list(posed_t), src)
     posed_s = pt.pose(src, back)[1]
-    want = 100.0 * np.linalg.norm(posed_s - np.stack(net), axis=-1).mean(-1)
-    assert got.shape == (2,)
-    np.testing.assert_allclose(got, want, rtol=1e-3, atol=1e-4)
+    want = 100.0 * np.linalg.norm(posed_s - np.stack(net), axis=-1)
+    assert dist.shape == (2, len(src.net.vertices))
+    np.testing.assert_allclose(dist, want, rtol=1e-3, atol=2e-3)
+    got = dist.mean(-1)
+    np.testing.assert_allclose(got, want.mean(-1), rtol=1e-3, atol=1e-4)
     assert np.all(got > 0.05) and np.all(got < UNRELIABLE_ABOVE)  # a bundled case: reliable
 
 
@@ -77,14 +80,14 @@ def test_wrong_transforms_raise_the_cycle_error(pt_cpu):
     """Corrupt the forward prediction (each part turned by a random 60° rotation): the round trip
     lands far from the posed source, well above the network's own cycle error and the warning level."""
     src, tgt, net, pred = _case(pt_cpu)
-    good = pt_cpu.check(src, net, tgt, pred)[0]
+    good = pt_cpu.check(src, net, tgt, pred).mean(-1)[0]
     g = torch.Generator().manual_seed(0)
     axis = torch.nn.functional.normalize(torch.randn(pred.quats.shape[:-1] + (3,), generator=g), dim=-1)
     half = torch.tensor(np.pi / 6)
     turn = torch.cat([axis * torch.sin(half), torch.cos(half).expand(axis.shape[:-1] + (1,))], -1)
     bad_pred = replace(pred, quats=quat_mul(turn.to(pred.quats), pred.quats))
     assert torch.allclose(quaternion_to_matrix(bad_pred.quats).det(), torch.ones(1), atol=1e-5)
-    bad = pt_cpu.check(src, net, tgt, bad_pred)[0]
+    bad = pt_cpu.check(src, net, tgt, bad_pred).mean(-1)[0]
     assert bad > 3 * good and bad > UNRELIABLE_ABOVE, (good, bad)
 
 
@@ -97,12 +100,34 @@ def test_api_sequence_and_warning(pt_cpu):
     assert res.cycle_error is None and "check_s" not in res.timings
     res = pt_cpu.transfer(REST, POSE, TARGET, check=True)
     assert 0 < res.cycle_error < UNRELIABLE_ABOVE and res.timings["check_s"] > 0
+    n_src = len(load_mesh(REST).vertices)
+    assert res.cycle_source.shape == (n_src,) and np.all(res.cycle_source >= 0)
+    assert res.cycle_error == pytest.approx(float(res.cycle_source.mean()), rel=0.25)  # network vs file vertices
     seq = transfer_sequence(pt_cpu, REST, [POSE, POSE2, POSE], TARGET, smooth=1.0, check=True)
     assert seq.cycle_errors.shape == (3,)
     np.testing.assert_allclose(seq.cycle_errors[0], seq.cycle_errors[2], rtol=1e-5)  # same pose
     np.testing.assert_allclose(seq.cycle_errors[0], res.cycle_error, rtol=1e-4)
     assert seq.frame(1).cycle_error == pytest.approx(float(seq.cycle_errors[1]))
     assert transfer_sequence(pt_cpu, REST, [POSE, POSE2], TARGET).cycle_errors is None
+
+
+def test_preview_colours_the_source_by_round_trip(pt_cpu, tmp_path):
+    """After the check the preview's source panel is shaded white → red by the per-vertex
+    round-trip distance: none of it red where the distances are 0, red where they are large."""
+    from PIL import Image
+
+    res = pt_cpu.transfer(REST, POSE, TARGET, check=True)
+    size = 160
+
+    def red_fraction(dist):
+        res.cycle_source = dist
+        a = np.asarray(Image.open(res.preview(tmp_path / "p.png", size=size)).convert("RGB")).astype(int)
+        panel = a[:, :size]  # the first column: the source
+        return ((panel[..., 0] - panel[..., 1]) > 100).mean()
+
+    n = len(res.cycle_source)
+    assert red_fraction(np.zeros(n)) == 0.0
+    assert red_fraction(np.full(n, 10.0)) > 0.02
 
 
 def test_warning_names_the_file_and_the_frames(pt_cpu):
