@@ -5,9 +5,10 @@
 The target is a bundled demo body subdivided once (4,904 vertices, 9,816 faces), so the network
 sees it decimated to <= 5,000 faces; the source is the bundled source body (1,229 vertices).
 First-use costs (Warp kernel compilation, model load) are reported separately. The headline is a
-*new* target each time (``PoseTransfer``'s caches cleared); a second row times the same source rest
-and target again with another pose, which ``PoseTransfer`` serves from its content-keyed caches
-(the target's preparation and the network's rest half). Prints a table.
+*new* target each time (``PoseTransfer``'s caches cleared); a second row a new target with the
+same source rest as before (whose preparation and rest half are cached); a third the same source
+rest and target again with another pose, which ``PoseTransfer`` serves from its content-keyed
+caches (both preparations and rest halves). Prints a table.
 """
 
 from __future__ import annotations
@@ -65,6 +66,17 @@ def main(argv=None) -> int:
         t1 = time.perf_counter()
         pt.prepare(tgt)
         stages["prepare target"].append(time.perf_counter() - t1)
+    # a new target each time (its vertices scaled by 1 + 1e-9·i: new content), the same source rest:
+    # the source's preparation and rest half come from the caches
+    pt.clear_cache()
+    pt.transfer(src_rest, src_pose, tgt, refine=a.refine)
+    same_src = []
+    for i in range(a.reps):
+        new_tgt = trimesh.Trimesh(tgt.vertices * (1.0 + 1e-9 * (i + 1)), tgt.faces, process=False)
+        t0 = time.perf_counter()
+        pt.transfer(src_rest, src_pose, new_tgt, refine=a.refine)
+        _sync(a.device)
+        same_src.append(time.perf_counter() - t0)
     # the same source rest and target again, other pose: served from PoseTransfer's caches
     pt.transfer(src_rest, src_pose, tgt, refine=a.refine)
     again = []
@@ -83,6 +95,8 @@ def main(argv=None) -> int:
     print(f"| **warm transfer, new target, median of {a.reps}** | **{1e3 * med:.0f}** |")
     for k, v in stages.items():
         print(f"| ... of which {k} | {1e3 * statistics.median(v):.0f} |")
+    print(f"| warm transfer, new target, same source rest as before (its preparation and rest half cached), "
+          f"median of {a.reps} | {1e3 * statistics.median(same_src):.0f} |")
     print(f"| warm transfer, same source rest and target again (cached preparation and rest halves; "
           f"another pose), median of {a.reps} | {1e3 * statistics.median(again):.0f} |")
     if a.refine:

@@ -52,6 +52,9 @@ __all__ = [
     "predict_transforms",
     "rest_halves",
     "RestHalves",
+    "mesh_half",
+    "MeshHalf",
+    "pair_halves",
     "transfer_cli",
 ]
 
@@ -286,18 +289,38 @@ class RestHalves:
     centres: torch.Tensor
 
 
+@dataclass
+class MeshHalf:
+    """What SFPT computes from one rest mesh alone (network space, on the model's device): its
+    skinning weights ``W`` (1, M, K), their column-normalised pooling weights ``W_pool``, its
+    rest encoding ``z`` (1, K, 128) and its part centres (1, K, 3). Independent of the other
+    character (eval mode), so a mesh's half serves it as a source and as a target."""
+
+    W: torch.Tensor
+    W_pool: torch.Tensor
+    z: torch.Tensor
+    centres: torch.Tensor
+
+
 @torch.no_grad()
-def rest_halves(model, src_rest, tgt_rest) -> RestHalves:
-    """The rest-mesh half of SFPT for one source and one target (``MeshBatch`` of one mesh each)."""
+def mesh_half(model, rest) -> MeshHalf:
+    """The rest-mesh half of SFPT for one mesh (``MeshBatch`` of one mesh)."""
     from sfpt_warp.model import OPS
 
-    _, Ws, Ws_t = model.skinning(src_rest)
-    _, Wt, Wt_t = model.skinning(tgt_rest)
-    z_rest = model.encoder(src_rest, Ws_t)
-    z_tgt = model.encoder(tgt_rest, Wt_t)
-    Wt = Wt.to(tgt_rest.verts.dtype)
-    centres = OPS.part_centroids(tgt_rest.verts, Wt, n_verts=tgt_rest.n_verts)  # (1, K, 3)
-    return RestHalves(Ws, Ws_t, Wt, z_rest, z_tgt, centres)
+    _, W, W_pool = model.skinning(rest)
+    z = model.encoder(rest, W_pool)
+    centres = OPS.part_centroids(rest.verts, W.to(rest.verts.dtype), n_verts=rest.n_verts)  # (1, K, 3)
+    return MeshHalf(W, W_pool, z, centres)
+
+
+def pair_halves(src: MeshHalf, tgt: MeshHalf) -> RestHalves:
+    """The :class:`RestHalves` of a (source, target) pair from the two meshes' halves."""
+    return RestHalves(src.W, src.W_pool, tgt.W.to(tgt.centres.dtype), src.z, tgt.z, tgt.centres)
+
+
+def rest_halves(model, src_rest, tgt_rest) -> RestHalves:
+    """The rest-mesh half of SFPT for one source and one target (``MeshBatch`` of one mesh each)."""
+    return pair_halves(mesh_half(model, src_rest), mesh_half(model, tgt_rest))
 
 
 @torch.no_grad()
@@ -577,11 +600,12 @@ class PoseTransfer:
         device: "cpu", "cuda", "cuda:N", or None = cuda if available else cpu.
         max_faces: the network's face budget; larger meshes are decimated (default 5000).
         batch_size: frames per network batch for sequences.
-        cache: how many prepared meshes (and as many source/target pairs' rest halves) to keep,
-            keyed by content: a repeated transfer onto the same target from the same source rest
-            skips the target's preparation and the network's rest half (0 = no cache). The
-            cached rest halves assume ``model`` does not change: call :meth:`clear_cache` after
-            changing its weights.
+        cache: how many prepared meshes (and as many meshes' rest halves: skinning weights,
+            rest encoding, part centres) to keep, keyed by content and role: a mesh seen before
+            in the same role (source rest or target) skips its preparation and its rest half, so
+            one source posed onto many targets runs the source's rest half once, and a repeated
+            transfer onto the same target skips both (0 = no cache). The cached rest halves
+            assume ``model`` does not change: call :meth:`clear_cache` after changing its weights.
     Example:
         >>> pt = PoseTransfer.from_pretrained()
         >>> res = pt.transfer("src_rest.obj", "src_pose.obj", "target.glb")
@@ -604,7 +628,7 @@ class PoseTransfer:
         self.batch_size = int(batch_size)
         self.cache_size = int(cache)
         self._prepared: OrderedDict[str, Prepared] = OrderedDict()
-        self._halves: OrderedDict[tuple[str, str], RestHalves] = OrderedDict()
+        self._halves: OrderedDict[str, MeshHalf] = OrderedDict()
 
     def clear_cache(self) -> None:
         """Forget the prepared meshes and rest halves kept for repeated transfers."""
@@ -687,14 +711,18 @@ class PoseTransfer:
         return collate_meshes([(prep.net.vertices, prep.net.faces)], self.device,
                               names=[prep.name])
 
+    def _mesh_half(self, prep: Prepared, batch) -> MeshHalf:
+        """One mesh's rest half, from the cache when this mesh was seen before in this role."""
+        key = prep.key or None  # a Prepared made elsewhere has no key: not cached
+        half = self._recall(self._halves, key)
+        if half is None:
+            half = mesh_half(self.model, batch)
+            self._remember(self._halves, key, half)
+        return half
+
     def _rest_halves(self, src: Prepared, tgt: Prepared, src_b, tgt_b) -> RestHalves:
-        """The pair's rest halves, from the cache when this pair was seen before."""
-        pair = (src.key, tgt.key) if src.key and tgt.key else None  # Prepared made elsewhere: no key
-        halves = self._recall(self._halves, pair)
-        if halves is None:
-            halves = rest_halves(self.model, src_b, tgt_b)
-            self._remember(self._halves, pair, halves)
-        return halves
+        """The pair's rest halves, each mesh's half from the cache when that mesh was seen before."""
+        return pair_halves(self._mesh_half(src, src_b), self._mesh_half(tgt, tgt_b))
 
     def predict(self, src: Prepared, frames_net: Sequence[np.ndarray], tgt: Prepared,
                 refine: bool = False, refine_steps: int = 300) -> Prediction:

@@ -247,7 +247,7 @@ def test_repeated_transfer_reuses_preparation_and_rest_halves(chars, model):
     pt = PoseTransfer(model, "cpu")
     pose2 = 0.5 * (sv + sp)
     first = pt.transfer((sv, sf), (sp, sf), (tv, tf))
-    assert len(pt._prepared) == 2 and len(pt._halves) == 1
+    assert len(pt._prepared) == 2 and len(pt._halves) == 2  # one rest half per mesh
     calls = []
     real = type(model.skinning).forward
     try:  # count the skinning predictor's runs: a hit runs none
@@ -255,7 +255,7 @@ def test_repeated_transfer_reuses_preparation_and_rest_halves(chars, model):
         again = pt.transfer((sv, sf), (pose2, sf), (tv, tf))
     finally:
         type(model.skinning).forward = real
-    assert calls == [] and len(pt._halves) == 1
+    assert calls == [] and len(pt._halves) == 2
     fresh = PoseTransfer(model, "cpu", cache=0)
     ref = fresh.transfer((sv, sf), (pose2, sf), (tv, tf))
     assert not fresh._prepared and not fresh._halves
@@ -264,8 +264,13 @@ def test_repeated_transfer_reuses_preparation_and_rest_halves(chars, model):
     assert not np.array_equal(again.vertices, first.vertices)
     moved = tv.copy()
     moved[:, 0] *= 1.1  # an edited target: new preparation, new rest halves
-    wide = pt.transfer((sv, sf), (sp, sf), (moved, tf))
-    assert len(pt._prepared) == 3 and len(pt._halves) == 2
+    calls.clear()
+    try:  # a new target from the same source rest: only the target's rest half runs
+        type(model.skinning).forward = lambda self, *a, **k: calls.append(1) or real(self, *a, **k)
+        wide = pt.transfer((sv, sf), (sp, sf), (moved, tf))
+    finally:
+        type(model.skinning).forward = real
+    assert calls == [1] and len(pt._prepared) == 3 and len(pt._halves) == 3
     np.testing.assert_array_equal(wide.vertices, fresh.transfer((sv, sf), (sp, sf), (moved, tf)).vertices)
     big = tv * 1e6  # a huge scale warns; the cached second preparation warns the same
     with W.catch_warnings(record=True) as rec:
