@@ -7,8 +7,9 @@ anything it was trained on, parts matched wrongly), the error of the forward tra
 again on the way back. On the validation split the cycle error follows the true error of the
 forward transfer (correlation 0.83-0.84 within the stylized-body and character sets, rank
 correlation 0.84 over all 96 cases), and every case with a forward error above 5 % of the
-height had a cycle error of at least :data:`UNRELIABLE_ABOVE` (docs/results.md). It is a
-warning light, not a measurement of the forward error.
+height had a cycle error above :data:`UNRELIABLE_ABOVE`; on the test split 21 of the 24 such
+cases were flagged, with 20 false alarms among the other 88 (docs/results.md). It is a warning
+light, not a measurement of the forward error.
 
 The backward pass reuses the forward pass's rest halves (the two characters' skinning weights
 and rest encodings, swapped), so it costs one encoder pass over the posed target, the source

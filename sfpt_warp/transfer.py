@@ -488,7 +488,7 @@ class TransferResult:
 
     def preview(self, path, size: int = 320) -> Path:
         """PNG: (posed source,) target at rest and transferred, front and side views, part colours;
-        after the cycle check the source is coloured by its round-trip distance (white at 0,
+        after the cycle check the source is coloured by its round-trip distance (light grey at 0,
         red at twice the warning level and above)."""
         from sfpt_warp.cycle import UNRELIABLE_ABOVE
         from sfpt_warp.render import part_colors, render_views
