@@ -14,7 +14,9 @@ prediction and the cycle error are computed with the product's functions (rest h
 ``--fusion`` (a diagnostic, not a product feature): also the rotation-field baseline per case,
 and the PMD of the vertex blends ``(1 − α) sfpt + α rotfield`` with α = 0.5 everywhere, and with
 α gated by the cycle error, ``α = 0.5 · clip((cycle − 2) / 0.5, 0, 1)`` (the gate's numbers were
-chosen on the validation split).
+chosen on the validation split). ``--cycle-correction`` (also a diagnostic): the forward part
+transforms corrected by the round trip's error, the way the decoder's self-correction uses the
+source decoded onto itself: ``t += α_t (t^s − t^s_back)``, ``q = nlerp(1, q^s ⊗ q^s_back*, α_r) ⊗ q``.
 """
 
 from __future__ import annotations
@@ -26,20 +28,40 @@ import numpy as np
 import torch
 
 
-def _score(model, sample, device):
+CORRECTIONS = ((0.25, 0.25), (0.5, 0.5), (1.0, 1.0), (1.0, 0.0))  # (rotation, translation) strengths
+
+
+def _score(model, sample, device, corrections=()):
+    """(target posed (Nt, 3), cycle error, [target posed with each cycle correction])."""
+    import torch.nn.functional as F
+
     from sfpt_warp.batch import collate_meshes
-    from sfpt_warp.cycle import cycle_errors
+    from sfpt_warp.cycle import cycle_errors, reverse_halves
+    from sfpt_warp.model import matrix_to_quaternion, quat_mul
     from sfpt_warp.transfer import _lbs_frames, predict_transforms, rest_halves
 
     sb = collate_meshes([(sample.src.rest, sample.src.faces)], device)
     tb = collate_meshes([(sample.tgt.rest, sample.tgt.faces)], device)
+    corrected = []
     with torch.no_grad():
         h = rest_halves(model, sb, tb)
         frames = [np.asarray(sample.src_posed, np.float64)]
         pred = predict_transforms(model, sb, frames, sample.src.faces, tb, halves=h)
         posed = _lbs_frames(tb.verts[0], pred.weights, pred.centres, pred.quats, pred.translations)[0]
         cyc = cycle_errors(model, sb, tb, sample.tgt.faces, h, pred, frames)[0]
-    return posed.double().cpu().numpy(), float(cyc)
+        if corrections:  # the decoder's self-correction, with the round trip's error instead
+            back = predict_transforms(model, tb, [posed.double().cpu().numpy()], sample.tgt.faces, sb,
+                                      halves=reverse_halves(h, sb, tb))
+            q_s = F.normalize(matrix_to_quaternion(pred.src_rot.to(pred.quats)), dim=-1)
+            err = quat_mul(q_s, back.quats * q_s.new_tensor([-1.0, -1.0, -1.0, 1.0]))
+            err = torch.where(err[..., 3:] < 0, -err, err)
+            ident = torch.zeros_like(err)
+            ident[..., 3] = 1
+            for a_rot, a_trans in corrections:
+                q = quat_mul(F.normalize(torch.lerp(ident, err, a_rot), dim=-1), pred.quats)
+                t = pred.translations + a_trans * (pred.src_trans.to(q) - back.translations)
+                corrected.append(_lbs_frames(tb.verts[0], pred.weights, pred.centres, q, t)[0].double().cpu().numpy())
+    return posed.double().cpu().numpy(), float(cyc), corrected
 
 
 def main(argv=None) -> int:
@@ -53,6 +75,8 @@ def main(argv=None) -> int:
     p.add_argument("--thresholds", type=float, nargs="*", default=[1.5, 2.0, 2.5, 3.0])
     p.add_argument("--bad", type=float, default=5.0, help="a transfer with PMD above this (%% height) is 'bad'")
     p.add_argument("--fusion", action="store_true", help="also score blends with the rotation-field baseline")
+    p.add_argument("--cycle-correction", action="store_true",
+                   help="also score the forward transforms corrected by the round trip's error (a diagnostic)")
     a = p.parse_args(argv)
 
     from sfpt_warp.evaluate.datasets import (ANIMAL_TEST_GROUPS, HUMANOID_TEST_GROUPS, anny_split_pairs,
@@ -81,14 +105,15 @@ def main(argv=None) -> int:
     print(f"## Cycle check on the {a.split} split ({a.weights or 'shipped weights'})\n")
     print("| set | cases | PMD mean | cycle error mean (median, max) | correlation |")
     print("|---|---:|---:|---:|---:|")
-    all_p, all_c, fused = [], [], {}
+    all_p, all_c, fused, corr = [], [], {}, {}
     if a.fusion:
         from sfpt_warp.evaluate.baselines import RotationFieldTransfer
         rotfield = RotationFieldTransfer()
     for name, data in sets.items():
-        ps, cs, fu = [], [], []
+        ps, cs, fu, co = [], [], [], []
         for s in data:
-            posed, c = _score(model, s, "cpu")
+            posed, c, fixed = _score(model, s, "cpu", CORRECTIONS if a.cycle_correction else ())
+            co.append([pmd(f, s.tgt_posed, s.tgt.rest) for f in fixed])
             ps.append(pmd(posed, s.tgt_posed, s.tgt.rest))
             cs.append(c)
             if a.fusion:
@@ -98,6 +123,8 @@ def main(argv=None) -> int:
                            pmd((1 - gate) * posed + gate * r, s.tgt_posed, s.tgt.rest)])
         if a.fusion:
             fused[name] = (np.mean(ps), *np.mean(fu, axis=0))
+        if a.cycle_correction:
+            corr[name] = (np.mean(ps), *np.mean(co, axis=0))
         ps, cs = np.array(ps), np.array(cs)
         all_p.append(ps)
         all_c.append(cs)
@@ -121,6 +148,11 @@ def main(argv=None) -> int:
         print("\n| set | sfpt | rotfield | blend α = 0.5 | blend gated by the cycle error |")
         print("|---|---:|---:|---:|---:|")
         for name, v in fused.items():
+            print(f"| {name} | " + " | ".join(f"{x:.2f}" for x in v) + " |")
+    if a.cycle_correction:
+        print("\n| set | sfpt | " + " | ".join(f"cycle correction ({r:g}, {t:g})" for r, t in CORRECTIONS) + " |")
+        print("|---|---:|" + "---:|" * len(CORRECTIONS))
+        for name, v in corr.items():
             print(f"| {name} | " + " | ".join(f"{x:.2f}" for x in v) + " |")
     print(f"\n({time.time() - t0:.0f} s)")
     return 0
