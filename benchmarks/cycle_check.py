@@ -36,22 +36,23 @@ def _score(model, sample, device, corrections=()):
     import torch.nn.functional as F
 
     from sfpt_warp.batch import collate_meshes
-    from sfpt_warp.cycle import cycle_errors, reverse_halves
+    from sfpt_warp.cycle import cycle_errors
     from sfpt_warp.model import matrix_to_quaternion, quat_mul
-    from sfpt_warp.transfer import _lbs_frames, predict_transforms, rest_halves
+    from sfpt_warp.transfer import _lbs_frames, mesh_half, pair_halves, predict_transforms
 
     sb = collate_meshes([(sample.src.rest, sample.src.faces)], device)
     tb = collate_meshes([(sample.tgt.rest, sample.tgt.faces)], device)
     corrected = []
     with torch.no_grad():
-        h = rest_halves(model, sb, tb)
+        hs, ht = mesh_half(model, sb), mesh_half(model, tb)
+        h, back_h = pair_halves(hs, ht), pair_halves(ht, hs)
         frames = [np.asarray(sample.src_posed, np.float64)]
         pred = predict_transforms(model, sb, frames, sample.src.faces, tb, halves=h)
         posed = _lbs_frames(tb.verts[0], pred.weights, pred.centres, pred.quats, pred.translations)[0]
-        cyc = cycle_errors(model, sb, tb, sample.tgt.faces, h, pred, frames)[0]
+        cyc = cycle_errors(model, sb, tb, sample.tgt.faces, back_h, pred, frames)[0]
         if corrections:  # the decoder's self-correction, with the round trip's error instead
             back = predict_transforms(model, tb, [posed.double().cpu().numpy()], sample.tgt.faces, sb,
-                                      halves=reverse_halves(h, sb, tb))
+                                      halves=back_h)
             q_s = F.normalize(matrix_to_quaternion(pred.src_rot.to(pred.quats)), dim=-1)
             err = quat_mul(q_s, back.quats * q_s.new_tensor([-1.0, -1.0, -1.0, 1.0]))
             err = torch.where(err[..., 3:] < 0, -err, err)

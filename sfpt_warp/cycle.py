@@ -11,9 +11,10 @@ height had a cycle error above :data:`UNRELIABLE_ABOVE`; on the test split 21 of
 cases were flagged, with 20 false alarms among the other 88 (docs/results.md). It is a warning
 light, not a measurement of the forward error.
 
-The backward pass reuses the forward pass's rest halves (the two characters' skinning weights
-and rest encodings, swapped), so it costs one encoder pass over the posed target, the source
-fit and the decoder per frame: no second skinning or rest encoding.
+The backward pass uses the two meshes' rest halves (skinning weights, rest encodings, part
+centres: ``sfpt_warp.transfer.MeshHalf``) in swapped roles, ``pair_halves(target, source)``, so it
+costs one encoder pass over the posed target, the source fit and the decoder per frame: no second
+skinning or rest encoding.
 
 Units: the error is the mean per-vertex distance on the source's network mesh, in % of the
 source's height (network space is height-normalised, +Y up); the same measure as the
@@ -26,32 +27,18 @@ import numpy as np
 import torch
 
 from sfpt_warp.batch import MeshBatch
-from sfpt_warp.model import OPS, column_normalise
 from sfpt_warp.transfer import Prediction, RestHalves, _lbs_frames, predict_transforms
 
-__all__ = ["UNRELIABLE_ABOVE", "cycle_distances", "cycle_errors", "reverse_halves"]
+__all__ = ["UNRELIABLE_ABOVE", "cycle_distances", "cycle_errors"]
 
 UNRELIABLE_ABOVE = 2.0
 """Cycle error (% of the source's height) above which a transfer is flagged as likely unreliable
 (chosen on the validation split: docs/results.md)."""
 
 
-def reverse_halves(h: RestHalves, src_rest: MeshBatch, tgt_rest: MeshBatch) -> RestHalves:
-    """The rest halves of the reversed pair (target → source) from the forward pair's ones.
-
-    Equal to ``rest_halves(model, tgt_rest, src_rest)`` (tested) without running the network:
-    the skinning weights and rest encodings swap places; the pooling weights are the target's
-    column-normalised weights and the centres the source's part centroids.
-    """
-    Wt = h.Wt.to(h.Ws.dtype)
-    centres = OPS.part_centroids(src_rest.verts, h.Ws.to(src_rest.verts.dtype), n_verts=src_rest.n_verts)
-    return RestHalves(Ws=Wt, Ws_pool=column_normalise(Wt, tgt_rest.mask), Wt=h.Ws.to(src_rest.verts.dtype),
-                      z_rest=h.z_tgt, z_tgt=h.z_rest, centres=centres)
-
-
 @torch.no_grad()
 def cycle_distances(model, src_rest: MeshBatch, tgt_rest: MeshBatch, tgt_faces: np.ndarray,
-                    halves: RestHalves, pred: Prediction, src_frames: list[np.ndarray],
+                    back_halves: RestHalves, pred: Prediction, src_frames: list[np.ndarray],
                     batch_size: int = 8) -> np.ndarray:
     """Per-frame, per-vertex round-trip distances of a forward prediction, % of the source's height.
 
@@ -59,7 +46,8 @@ def cycle_distances(model, src_rest: MeshBatch, tgt_rest: MeshBatch, tgt_faces: 
         model: the ``SFPT`` that made ``pred`` (eval mode).
         src_rest, tgt_rest: ``MeshBatch`` of one mesh each (network space) on the model's device.
         tgt_faces: (F_t, 3) the target's network faces.
-        halves: the forward pair's :class:`~sfpt_warp.transfer.RestHalves`.
+        back_halves: the rest halves of the reversed pair (target → source), e.g.
+            ``pair_halves(mesh_half(model, tgt_rest), mesh_half(model, src_rest))``.
         pred: the forward :class:`~sfpt_warp.transfer.Prediction` for T frames (refined or not).
         src_frames: the T posed source frames (M_s, 3), network space, that ``pred`` was made from.
         batch_size: frames per network batch.
@@ -73,7 +61,7 @@ def cycle_distances(model, src_rest: MeshBatch, tgt_rest: MeshBatch, tgt_faces: 
                           pred.quats.to(dt), pred.translations.to(dt))  # (T, M_t, 3)
     frames_t = [f for f in posed_t.to("cpu", torch.float64).numpy()]
     back = predict_transforms(model, tgt_rest, frames_t, tgt_faces, src_rest, batch_size,
-                              halves=reverse_halves(halves, src_rest, tgt_rest))
+                              halves=back_halves)
     posed_s = _lbs_frames(src_rest.verts[0, :n_s], back.weights.to(dt), back.centres.to(dt),
                           back.quats.to(dt), back.translations.to(dt)).to("cpu", torch.float64).numpy()
     given = np.stack([np.asarray(f, np.float64) for f in src_frames])

@@ -293,10 +293,7 @@ def transfer_sequence(pt: PoseTransfer, source_rest, frames: Sequence, target, s
     warn = src.warnings + tgt.warnings
 
     def make_frame(i: int) -> TransferResult:
-        res = pt.result(proj[i], src, tgt, pred, i, quats=q[i], translations=t[i], warnings_=warn)
-        if pred.cycle_errors is not None:
-            res.cycle_error, res.cycle_source = float(pred.cycle_errors[i]), pred.cycle_source[i]
-        return res
+        return pt.result(proj[i], src, tgt, pred, i, quats=q[i], translations=t[i], warnings_=warn)
 
     return SequenceResult(
         vertices=verts, faces=tgt.mesh.faces.copy(),

@@ -278,8 +278,8 @@ def _progress(total: int, desc: str):
 class RestHalves:
     """What SFPT computes from the two rest meshes alone (network space, on the model's device):
     the source's skinning weights ``Ws`` (1, Ms, K) and their column-normalised pooling weights
-    ``Ws_pool``, the target's ``Wt`` (1, Mt, K), the encodings ``z_rest`` / ``z_tgt`` (1, K, 128)
-    and the target's part centres (1, K, 3)."""
+    ``Ws_pool``, the target's ``Wt`` (1, Mt, K), the encodings ``z_rest`` / ``z_tgt`` (1, K, 128),
+    the target's part centres ``centres`` and the source's ``src_centres`` (1, K, 3)."""
 
     Ws: torch.Tensor
     Ws_pool: torch.Tensor
@@ -287,6 +287,7 @@ class RestHalves:
     z_rest: torch.Tensor
     z_tgt: torch.Tensor
     centres: torch.Tensor
+    src_centres: torch.Tensor
 
 
 @dataclass
@@ -315,7 +316,7 @@ def mesh_half(model, rest) -> MeshHalf:
 
 def pair_halves(src: MeshHalf, tgt: MeshHalf) -> RestHalves:
     """The :class:`RestHalves` of a (source, target) pair from the two meshes' halves."""
-    return RestHalves(src.W, src.W_pool, tgt.W.to(tgt.centres.dtype), src.z, tgt.z, tgt.centres)
+    return RestHalves(src.W, src.W_pool, tgt.W.to(tgt.centres.dtype), src.z, tgt.z, tgt.centres, src.centres)
 
 
 def rest_halves(model, src_rest, tgt_rest) -> RestHalves:
@@ -341,12 +342,11 @@ def predict_transforms(model, src_rest, src_frames: Sequence[np.ndarray], src_fa
         halves: this pair's :class:`RestHalves` (None = computed here).
     """
     from sfpt_warp.batch import collate_meshes
-    from sfpt_warp.model import OPS
 
     device = tgt_rest.device
     h = rest_halves(model, src_rest, tgt_rest) if halves is None else halves
     dt = tgt_rest.verts.dtype
-    src_c = OPS.part_centroids(src_rest.verts, h.Ws.to(src_rest.verts.dtype), n_verts=src_rest.n_verts)
+    src_c = h.src_centres
     quats, trans, s_rot, s_trans = [], [], [], []
     bar = _progress(len(src_frames), "network") if len(src_frames) > batch_size else None
     for a in range(0, len(src_frames), batch_size):
@@ -739,12 +739,13 @@ class PoseTransfer:
               pred: Prediction) -> np.ndarray:
         """Cycle check of ``pred`` (T frames): (T, M_s) round-trip distances on the source's
         network vertices, % of the source's height (``sfpt_warp.cycle.cycle_distances``; their
-        mean per frame is the cycle error)."""
+        mean per frame is the cycle error). The way back uses the two meshes' cached rest halves
+        in swapped roles: no second skinning or rest encoding."""
         from sfpt_warp.cycle import cycle_distances
 
         src_b, tgt_b = self._batch(src), self._batch(tgt)
-        halves = self._rest_halves(src, tgt, src_b, tgt_b)
-        return cycle_distances(self.model, src_b, tgt_b, tgt.net.faces, halves, pred, list(frames_net),
+        back = pair_halves(self._mesh_half(tgt, tgt_b), self._mesh_half(src, src_b))
+        return cycle_distances(self.model, src_b, tgt_b, tgt.net.faces, back, pred, list(frames_net),
                                self.batch_size)
 
     def refine(self, pred: Prediction, tgt: Prepared, steps: int = 300) -> Prediction:
@@ -811,7 +812,9 @@ class PoseTransfer:
             norm_scale=float(tgt.net.norm.scale), network_vertices=tgt.net.vertices.copy(),
             network_faces=tgt.net.faces.copy(), network_weights=W_net, network_posed=net_v[0],
             source_posed=src_proj, source_faces=src.mesh.faces, warnings=list(warnings_),
-            timings=tim, refine_info=pred.refine_info)
+            timings=tim, refine_info=pred.refine_info,
+            cycle_error=None if pred.cycle_errors is None else float(pred.cycle_errors[frame]),
+            cycle_source=None if pred.cycle_source is None else pred.cycle_source[frame])
 
     # -- the one call ----------------------------------------------------------------------
     def transfer(self, source_rest, source_posed, target, refine: bool = False,
@@ -837,11 +840,8 @@ class PoseTransfer:
         """
         src, tgt, proj, pred, timings = self.run(source_rest, [source_posed], target, refine, up, front,
                                                  refine_steps, check)
-        res = self.result(proj[0], src, tgt, pred, 0, warnings_=src.warnings + tgt.warnings,
-                          timings=timings)
-        if pred.cycle_errors is not None:
-            res.cycle_error, res.cycle_source = float(pred.cycle_errors[0]), pred.cycle_source[0]
-        return res
+        return self.result(proj[0], src, tgt, pred, 0, warnings_=src.warnings + tgt.warnings,
+                           timings=timings)
 
     def run(self, source_rest, frames: Sequence, target, refine: bool = False, up: str = "+y",
             front: str = "+z", refine_steps: int = 300, check: bool = False):

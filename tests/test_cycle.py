@@ -13,11 +13,11 @@ import numpy as np
 import pytest
 import torch
 
-from sfpt_warp.cycle import UNRELIABLE_ABOVE, cycle_errors, reverse_halves
+from sfpt_warp.cycle import UNRELIABLE_ABOVE
 from sfpt_warp.demo import ASSETS_DIR
 from sfpt_warp.mesh import load_mesh
 from sfpt_warp.model import quat_mul, quaternion_to_matrix
-from sfpt_warp.transfer import PoseTransfer, TransferWarning, _warn_cycle, rest_halves
+from sfpt_warp.transfer import PoseTransfer, TransferWarning, _warn_cycle, pair_halves
 
 pytestmark = pytest.mark.filterwarnings("ignore::sfpt_warp.transfer.TransferWarning")
 
@@ -40,16 +40,25 @@ def _case(pt, poses=(POSE,)):
     return src, tgt, net, pt.predict(src, net, tgt)
 
 
-def test_reverse_halves_equal_the_networks(pt_cpu, device):
-    """Swapping the forward pair's rest halves gives what the network computes for the reversed pair."""
+def test_back_halves_are_the_networks_for_the_reversed_pair(pt_cpu, device):
+    """The halves the check's way back uses (the cached per-mesh halves, roles swapped) are what
+    the network computes with the target as the source and the source as the target."""
+    from sfpt_warp.model import OPS, column_normalise
+
     pt = _pt(pt_cpu, device)
-    src, tgt = pt.prepare(REST, "source rest"), pt.prepare(TARGET)
+    src, tgt, net, pred = _case(pt)  # fills the cache the way a transfer does
     sb, tb = pt._batch(src), pt._batch(tgt)
-    fwd = rest_halves(pt.model, sb, tb)
-    want = rest_halves(pt.model, tb, sb)
-    got = reverse_halves(fwd, sb, tb)
-    for k in ("Ws", "Ws_pool", "Wt", "z_rest", "z_tgt", "centres"):
-        torch.testing.assert_close(getattr(got, k).double(), getattr(want, k).double(), atol=1e-5, rtol=1e-4,
+    got = pair_halves(pt._mesh_half(tgt, tb), pt._mesh_half(src, sb))
+    with torch.no_grad():
+        _, Wt, _ = pt.model.skinning(tb)
+        _, Ws, _ = pt.model.skinning(sb)
+        pool = column_normalise(Wt, tb.mask)
+        want = {"Ws": Wt, "Ws_pool": pool, "Wt": Ws, "z_rest": pt.model.encoder(tb, pool),
+                "z_tgt": pt.model.encoder(sb, column_normalise(Ws, sb.mask)),
+                "centres": OPS.part_centroids(sb.verts, Ws, n_verts=sb.n_verts),
+                "src_centres": OPS.part_centroids(tb.verts, Wt, n_verts=tb.n_verts)}
+    for k, v in want.items():
+        torch.testing.assert_close(getattr(got, k).double(), v.double(), atol=1e-5, rtol=1e-4,
                                    msg=lambda m, k=k: f"{k}: {m}")
 
 
