@@ -153,7 +153,7 @@ def fit_lbs_transforms(rest: torch.Tensor, posed: torch.Tensor, weights: torch.T
 
     r = lbs_residual(x, p, W, C, R, t, mask)
     energy, mse = _energy(r, n, R, t, R0, t0, mass, mu, rho2)
-    info = FitInfo(energy.clone(), energy.clone(), mse.clone(), mse.clone(), torch.zeros(B, dtype=torch.long))
+    info = FitInfo(energy.clone(), energy.clone(), mse.clone(), mse.clone(), torch.zeros(B, dtype=torch.long, device=x.device))
     if iters <= 0 or K == 0:
         return rotations, translations, info
 
