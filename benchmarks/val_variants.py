@@ -4,7 +4,7 @@ clips (ordinary and stylized), and the val character groups (quaternius/cyberpun
 Used to choose between inference / architecture variants before anything touches the test split.
 
     python benchmarks/val_variants.py --shared-dir ../shared [--weights W ...] [--anchor both]
-        [--correction 0,0 1,1 0.5,1] [--source-fit 0,0 3,0 3,1]
+        [--correction 0,0 1,1 0.5,1] [--source-fit 0,0 3,0 3,1] [--upright 0,0 40,80]
 """
 
 from __future__ import annotations
@@ -29,6 +29,9 @@ def main(argv=None) -> int:
     p.add_argument("--source-fit", nargs="*", default=None, metavar="STEPS,MU",
                    help="joint LBS fit of the source transforms to score (SFPT.source_fit_setting); "
                         "default: the weights' own")
+    p.add_argument("--upright", nargs="*", default=None, metavar="START,FULL",
+                   help="undo the source's global motion from START to FULL degrees (SFPT.upright_setting; "
+                        "0,0 = off); default: the weights' own")
     p.add_argument("--n-anny", type=int, default=48)
     p.add_argument("--n-char", type=int, default=24)
     p.add_argument("--rest-self", action="store_true", help="also score each val character at rest onto itself")
@@ -51,22 +54,25 @@ def main(argv=None) -> int:
     anchors = {"off": [False], "on": [True], "both": [False, True]}[a.anchor]
     corrections = [None] if a.correction is None else [tuple(float(v) for v in c.split(",")) for c in a.correction]
     fits = [None] if a.source_fit is None else [(int(c.split(",")[0]), float(c.split(",")[1])) for c in a.source_fit]
-    print("| weights | anchor | self-correction | source fit | " + " | ".join(sets) + " |")
-    print("|---|---|---|---|" + "---|" * len(sets))
+    uprights = [None] if a.upright is None else [tuple(float(v) for v in c.split(",")) for c in a.upright]
+    print("| weights | anchor | self-correction | source fit | upright | " + " | ".join(sets) + " |")
+    print("|---|---|---|---|---|" + "---|" * len(sets))
     for w in a.weights:
         m = SFPTMethod(weights=w, device="cpu")
-        for anchor, corr, fit in itertools.product(anchors, corrections, fits):
+        for anchor, corr, fit, up in itertools.product(anchors, corrections, fits, uprights):
             m.model.decoder.anchor = anchor
             if corr is not None:
                 m.model.decoder.correction = corr
             if fit is not None:
                 m.model.source_fit_setting = fit
+            if up is not None:
+                m.model.upright_setting = up
             t0 = time.time()
             row = []
             for name, data in sets.items():
                 preds = m.predict_batch(data)
                 row.append(np.mean([pmd(pr.verts, s.tgt_posed, s.tgt.rest) for s, pr in zip(data, preds)]))
-            print(f"| {w or 'shipped'} | {anchor} | {m.model.decoder.correction} | {m.model.source_fit_setting} | " + " | ".join(f"{v:.2f}" for v in row) + f" |  ({time.time() - t0:.0f} s)")
+            print(f"| {w or 'shipped'} | {anchor} | {m.model.decoder.correction} | {m.model.source_fit_setting} | {m.model.upright_setting} | " + " | ".join(f"{v:.2f}" for v in row) + f" |  ({time.time() - t0:.0f} s)")
     return 0
 
 

@@ -15,7 +15,7 @@ from __future__ import annotations
 import importlib
 import os
 import pkgutil
-from dataclasses import dataclass
+from dataclasses import dataclass, replace
 from typing import Callable
 
 import torch
@@ -582,6 +582,9 @@ class SFPT(nn.Module):
         # (Gauss-Newton steps, prior strength μ) of the joint LBS fit of T^s, saved with the weights
         self.register_buffer("source_fit", torch.zeros(2))
         self._source_fit = (0, 0.0)  # host copy
+        # (start, full) angles in degrees of undoing the source's global motion (sfpt_warp.upright)
+        self.register_buffer("upright", torch.zeros(2))
+        self._upright = (0.0, 0.0)
 
     @property
     def source_fit_setting(self) -> tuple[int, float]:
@@ -598,11 +601,28 @@ class SFPT(nn.Module):
         self._source_fit = (int(steps), float(mu))
         self.source_fit.copy_(torch.tensor([float(steps), float(mu)]))
 
+    @property
+    def upright_setting(self) -> tuple[float, float]:
+        """(start, full) in degrees: the source's global rigid motion is undone before the network
+        and redone on the target's parts where its angle exceeds ``start`` (fully from ``full``;
+        :mod:`sfpt_warp.upright`); (0, 0) = off. Stored in the weights as ``upright``."""
+        return self._upright
+
+    @upright_setting.setter
+    def upright_setting(self, value) -> None:
+        start, full = (float(v) for v in value)
+        if not (0.0 <= start <= full <= 180.0):
+            raise ValueError(f"upright: need 0 <= start <= full <= 180 (degrees), got {value}")
+        self._upright = (start, full)
+        self.upright.copy_(torch.tensor([start, full]))
+
     def _load_from_state_dict(self, state_dict, prefix, *args, **kwargs):
         super()._load_from_state_dict(state_dict, prefix, *args, **kwargs)
         if prefix + "source_fit" in state_dict:
             steps, mu = (float(v) for v in state_dict[prefix + "source_fit"])
             self._source_fit = (int(steps), float(f"{mu:.6g}"))  # the float32 buffer, as written
+        if prefix + "upright" in state_dict:
+            self._upright = tuple(float(f"{float(v):.6g}") for v in state_dict[prefix + "upright"])
 
     def source_transforms(self, rest: MeshBatch, posed: MeshBatch, weights: torch.Tensor,
                           centres: torch.Tensor | None = None):
@@ -626,6 +646,42 @@ class SFPT(nn.Module):
         q = matrix_to_quaternion(R)
         return R, t, q, torch.cat([t, q], dim=-1)
 
+    def pose_parts(self, src_rest: MeshBatch, src_posed: MeshBatch, Ws: torch.Tensor, Ws_pool: torch.Tensor,
+                   src_c: torch.Tensor, z_rest: torch.Tensor, z_tgt: torch.Tensor, tgt_rest: MeshBatch,
+                   tgt_c: torch.Tensor):
+        """The pose-dependent half of SFPT: the posed source's encoding, the source's part
+        transforms and the decoded target part transforms, given the rest halves (``Ws`` (B, Ns, K)
+        skinning weights and ``Ws_pool`` their pooling weights, ``src_c`` / ``tgt_c`` (B, K, 3) part
+        centres, ``z_rest`` / ``z_tgt`` (B, K, 128) rest encodings). Where :attr:`upright_setting`
+        asks for it, the source's global motion is undone first and redone on both sets of parts.
+
+        Returns (R (B, K, 3, 3), t (B, K, 3), q (B, K, 4) the source's; tgt_q (B, K, 4) unit xyzw,
+        tgt_t (B, K, 3) the target's, about ``tgt_c``), in ``tgt_rest``'s dtype for the target's.
+        """
+        dt = tgt_rest.verts.dtype
+        motion = None
+        if self._upright[1] > 0:
+            from sfpt_warp.upright import global_motion
+
+            motion = global_motion(src_rest.verts, src_posed.verts, src_rest.mask, *self._upright)
+            if motion.active:
+                src_posed = replace(src_posed, verts=motion.undo_points(src_posed.verts, src_posed.mask),
+                                    normals=motion.undo_normals(src_posed.normals))
+            else:
+                motion = None
+        z_posed = self.encoder(src_posed, Ws_pool)
+        R, t, q, T = self.source_transforms(src_rest, src_posed, Ws, centres=src_c)
+        tgt_t, tgt_q = self.decoder(z_posed - z_rest, z_tgt, T, z_src=z_rest)
+        tgt_t, tgt_q = tgt_t.to(dt), F.normalize(tgt_q.to(dt), dim=-1)
+        if motion is not None:
+            from sfpt_warp.upright import vertex_centroid
+
+            q, t = motion.redo_transforms(q, t, src_c.to(t.dtype), motion.c_rest)
+            R = quaternion_to_matrix(q)
+            pivot = vertex_centroid(tgt_rest.verts, tgt_rest.mask)
+            tgt_q, tgt_t = motion.redo_transforms(tgt_q, tgt_t, tgt_c, pivot)
+        return R, t, q, tgt_q, tgt_t
+
     def transfer(self, src_rest: MeshBatch, src_posed: MeshBatch, tgt_rest: MeshBatch,
                  src_skin=None, tgt_skin=None) -> SFPTOutput:
         """Pose ``tgt_rest`` like ``src_posed``.
@@ -638,16 +694,14 @@ class SFPT(nn.Module):
         (s_logits, Ws, Ws_t), (t_logits, Wt, Wt_t) = src_skin, tgt_skin
         # Pooling uses the rest-mesh weights, detached (the paper's training recipe).
         Ws_t, Wt_t = Ws_t.detach(), Wt_t.detach()
-        z_posed = self.encoder(src_posed, Ws_t)
         z_rest = self.encoder(src_rest, Ws_t)
         z_tgt = self.encoder(tgt_rest, Wt_t)
         # The geometric ops take one float dtype (that of the meshes), also under autocast.
         dt = tgt_rest.verts.dtype
-        src_c = OPS.part_centroids(src_rest.verts, Ws.to(dt), n_verts=src_rest.n_verts)
-        R, t, q, T = self.source_transforms(src_rest, src_posed, Ws, centres=src_c)
-        tgt_t, tgt_q = self.decoder(z_posed - z_rest, z_tgt, T, z_src=z_rest)
-        Ws, Wt, tgt_t, tgt_q = Ws.to(dt), Wt.to(dt), tgt_t.to(dt), F.normalize(tgt_q.to(dt), dim=-1)
+        Ws, Wt = Ws.to(dt), Wt.to(dt)
+        src_c = OPS.part_centroids(src_rest.verts, Ws, n_verts=src_rest.n_verts)
         tgt_c = OPS.part_centroids(tgt_rest.verts, Wt, n_verts=tgt_rest.n_verts)
+        R, t, q, tgt_q, tgt_t = self.pose_parts(src_rest, src_posed, Ws, Ws_t, src_c, z_rest, z_tgt, tgt_rest, tgt_c)
         pred = OPS.lbs(tgt_rest.verts, Wt, tgt_c, tgt_q, tgt_t, n_verts=tgt_rest.n_verts)
         return SFPTOutput(
             tgt_pred=pred, src_logits=s_logits, tgt_logits=t_logits, src_weights=Ws, tgt_weights=Wt,
@@ -680,7 +734,8 @@ class SFPT(nn.Module):
 # those weights' behaviour.
 OPTIONAL_STATE = {"decoder.anchored": lambda: torch.zeros((), dtype=torch.bool),
                   "decoder.self_correction": lambda: torch.zeros(2),
-                  "source_fit": lambda: torch.zeros(2)}
+                  "source_fit": lambda: torch.zeros(2),
+                  "upright": lambda: torch.zeros(2)}
 
 
 def with_optional_state(tensors: dict) -> dict:

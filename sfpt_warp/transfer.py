@@ -32,7 +32,6 @@ from typing import Any, Sequence
 
 import numpy as np
 import torch
-import torch.nn.functional as F
 
 from sfpt_warp.errors import InputError
 from sfpt_warp.mesh import (DEFAULT_MAX_FACES, Mesh, NetworkMesh, axis_rotation, check_mesh, check_pair,
@@ -345,7 +344,6 @@ def predict_transforms(model, src_rest, src_frames: Sequence[np.ndarray], src_fa
 
     device = tgt_rest.device
     h = rest_halves(model, src_rest, tgt_rest) if halves is None else halves
-    dt = tgt_rest.verts.dtype
     src_c = h.src_centres
     quats, trans, s_rot, s_trans = [], [], [], []
     bar = _progress(len(src_frames), "network") if len(src_frames) > batch_size else None
@@ -355,12 +353,12 @@ def predict_transforms(model, src_rest, src_frames: Sequence[np.ndarray], src_fa
         posed = collate_meshes([(f, src_faces) for f in chunk], device)
         rest_b = replace(src_rest, verts=src_rest.verts.expand(B, -1, -1).contiguous(),
                          n_verts=src_rest.n_verts.expand(B).contiguous())
-        z_posed = model.encoder(posed, h.Ws_pool.expand(B, -1, -1).contiguous())
-        R, t, _, T = model.source_transforms(rest_b, posed, h.Ws.expand(B, -1, -1).contiguous(),
-                                             centres=src_c.expand(B, -1, -1))
-        tt, tq = model.decoder(z_posed - h.z_rest, h.z_tgt.expand(B, -1, -1), T, z_src=h.z_rest.expand(B, -1, -1))
-        quats.append(F.normalize(tq.to(dt), dim=-1))
-        trans.append(tt.to(dt))
+        R, t, _, tq, tt = model.pose_parts(rest_b, posed, h.Ws.expand(B, -1, -1).contiguous(),
+                                           h.Ws_pool.expand(B, -1, -1).contiguous(), src_c.expand(B, -1, -1),
+                                           h.z_rest.expand(B, -1, -1), h.z_tgt.expand(B, -1, -1), tgt_rest,
+                                           h.centres.expand(B, -1, -1))
+        quats.append(tq)
+        trans.append(tt)
         s_rot.append(R)
         s_trans.append(t)
         if bar is not None:
