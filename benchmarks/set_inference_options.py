@@ -2,10 +2,11 @@
 every learned tensor and the metadata as they are.
 
     python benchmarks/set_inference_options.py sfpt_warp/weights/sfpt_default.safetensors \
-        --source-fit 10,0.1 [--correction 1,1] [--out OTHER.safetensors]
+        --source-fit 10,0.1 [--correction 1,1] [--upright 40,80] [--out OTHER.safetensors]
 
 ``--source-fit STEPS,MU``: the joint LBS fit of the source transforms (``SFPT.source_fit_setting``);
-``--correction A_ROT,A_TRANS``: the decoder's self-correction. Chosen on the validation split with
+``--correction A_ROT,A_TRANS``: the decoder's self-correction; ``--upright START,FULL``: undoing the
+source's global motion (``SFPT.upright_setting``, degrees; 0,0 = off). Chosen on the validation split with
 ``benchmarks/val_variants.py``. The file is written atomically (in place unless ``--out``).
 """
 
@@ -21,6 +22,7 @@ def main(argv=None) -> int:
     p.add_argument("weights")
     p.add_argument("--source-fit", default=None, metavar="STEPS,MU")
     p.add_argument("--correction", default=None, metavar="A_ROT,A_TRANS")
+    p.add_argument("--upright", default=None, metavar="START,FULL")
     p.add_argument("--out", default=None)
     a = p.parse_args(argv)
 
@@ -35,8 +37,11 @@ def main(argv=None) -> int:
         model.source_fit_setting = (int(steps), float(mu))
     if a.correction is not None:
         model.decoder.correction = tuple(float(v) for v in a.correction.split(","))
+    if a.upright is not None:
+        model.upright_setting = tuple(float(v) for v in a.upright.split(","))
     save_tensors(a.out or a.weights, model.state_dict(), metadata=meta)
-    print(f"{a.out or a.weights}: source fit {model.source_fit_setting}, self-correction {model.decoder.correction}")
+    print(f"{a.out or a.weights}: source fit {model.source_fit_setting}, self-correction {model.decoder.correction}, "
+          f"upright {model.upright_setting}")
     return 0
 
 
