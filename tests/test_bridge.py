@@ -169,20 +169,24 @@ def test_runs_on_current_cuda_stream():
 
 
 class _CountLaunches:
-    """Counts ``wp.launch`` calls (the kernel files call it by attribute) while active."""
+    """Counts ``wp.launch`` and ``wp.launch_tiled`` calls (the kernel files call them by attribute)
+    while active. ``wp.launch_tiled`` forwards to Warp's internal launch, not to the ``wp.launch``
+    attribute, so each kernel is counted once (the tiled LBS blend, CUDA's default, included)."""
 
     def __enter__(self):
-        self.count, self._orig = 0, wp.launch
+        self.count, self._orig = 0, (wp.launch, wp.launch_tiled)
 
-        def counting(*a, **kw):
-            self.count += 1
-            return self._orig(*a, **kw)
+        def counting(f):
+            def wrapped(*a, **kw):
+                self.count += 1
+                return f(*a, **kw)
+            return wrapped
 
-        wp.launch = counting
+        wp.launch, wp.launch_tiled = counting(self._orig[0]), counting(self._orig[1])
         return self
 
     def __exit__(self, *exc):
-        wp.launch = self._orig
+        wp.launch, wp.launch_tiled = self._orig
 
 
 def _op_calls(device):
