@@ -204,9 +204,10 @@ _WARMUP = 3  # eager steps before a CUDA graph is captured (lazy state: Adam's m
 
 def _use_graph(graph: bool | None, device: torch.device, steps: int) -> bool:
     """Whether the steps run as a CUDA graph: ``graph`` if given (True needs CUDA), else on CUDA
-    when there are steps left after the warm-up and ``SFPT_REFINE_GRAPH`` is not "0"."""
+    when there are steps left after the warm-up and ``SFPT_REFINE_GRAPH=1`` asks for it (opt-in:
+    on its first GPU run, session 7, the graph's iterates did not match the eager loop's)."""
     if graph is None:
-        return device.type == "cuda" and steps > _WARMUP + 1 and os.environ.get("SFPT_REFINE_GRAPH", "1") != "0"
+        return device.type == "cuda" and steps > _WARMUP + 1 and os.environ.get("SFPT_REFINE_GRAPH", "0") == "1"
     if graph and device.type != "cuda":
         raise InputError(f"refine_transforms: graph=True needs CUDA tensors, got {device}")
     return bool(graph)
@@ -302,9 +303,10 @@ def refine_transforms(
         tol, patience: early stop of a target once its best loss has not improved by more than
             ``tol`` (relative) for ``patience`` steps (``tol=0`` or ``patience=0``: never stop early).
         optimise_weights: also optimise a per-vertex logit offset of the weights.
-        graph: run the steps as one captured CUDA graph after 3 eager warm-up steps (same
-            arithmetic, a fraction of the launch cost); None (default) = on CUDA unless the
-            environment sets ``SFPT_REFINE_GRAPH=0``; True needs CUDA tensors.
+        graph: run the steps as one captured CUDA graph after 3 eager warm-up steps (meant as
+            the same arithmetic at a fraction of the launch cost, but not yet matching the eager
+            loop on a GPU: docs/refine.md); None (default) = only where the environment sets
+            ``SFPT_REFINE_GRAPH=1``, on CUDA; True needs CUDA tensors.
 
     Returns:
         quats (B, K, 4) xyzw unit, translations (B, K, 3) (detached, same dtype/device as the
