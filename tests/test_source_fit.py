@@ -207,12 +207,13 @@ def test_set_inference_options_writes_only_the_settings(tmp_path):
         sys.path.pop(0)
     out = tmp_path / "w.safetensors"
     assert set_inference_options.main([str(DEFAULT_WEIGHTS), "--source-fit", "3,0.5", "--correction", "0.5,1",
-                                       "--out", str(out)]) == 0
+                                       "--upright", "40,80", "--out", str(out)]) == 0
     m = load_model(out)
     assert m.source_fit_setting == (3, 0.5) and m.decoder.correction == (0.5, 1.0)
+    assert m.upright_setting == (40.0, 80.0)
     a, b = load_tensors(DEFAULT_WEIGHTS), load_tensors(out)
     changed = {k for k in b if k not in a or not torch.equal(a[k], b[k])}
-    assert changed <= {"source_fit", "decoder.self_correction"}
+    assert changed <= {"source_fit", "decoder.self_correction", "upright"}  # upright: new since the shipped file
     with safe_open(str(DEFAULT_WEIGHTS), "pt") as f0, safe_open(str(out), "pt") as f1:
         assert f0.metadata() == f1.metadata()
 
