@@ -35,24 +35,29 @@ def _lbs64(v, w, R, C, t):
     return np.einsum("nk,nka->na", w, per)
 
 
-@pytest.mark.parametrize("correction", [(0.0, 0.0), (0.5, 1.0)])
-def test_batched_frames_equal_model_transfer(chars, model, device, correction):
+@pytest.mark.parametrize("correction,upright", [((0.0, 0.0), (0.0, 0.0)), ((0.5, 1.0), (0.0, 0.0)),
+                                                ((1.0, 1.0), (40.0, 80.0))])
+def test_batched_frames_equal_model_transfer(chars, model, device, correction, upright):
     """predict_transforms (rest halves once, B = frames) gives SFPT.transfer's numbers per frame,
-    with and without the decoder's self-correction (both paths hand it the source's rest code)."""
+    with and without the decoder's self-correction (both paths hand it the source's rest code) and
+    with the source's global motion undone (frames turned by 0°, in the ramp and past it)."""
     sv, sp, sf, tv, tf = chars
     m = model.to(device)
-    m.decoder.correction = correction
+    m.decoder.correction, m.upright_setting = correction, upright
     src, tgt = collate_meshes([(sv, sf)], device), collate_meshes([(tv, tf)], device)
-    frames = [sp.astype(np.float32), (0.5 * (sv + sp)).astype(np.float32)]
+    c, th = sp.mean(0), np.radians(100.0)
+    turned = (sp - c) @ np.array([[1, 0, 0], [0, np.cos(th), -np.sin(th)], [0, np.sin(th), np.cos(th)]]).T + c
+    frames = [sp.astype(np.float32), (0.5 * (sv + sp)).astype(np.float32), turned.astype(np.float32)]
     pred = predict_transforms(m, src, frames, sf, tgt, batch_size=2)
     for i, f in enumerate(frames):
         with torch.no_grad():
             ref = m.transfer(src, collate_meshes([(f, sf)], device), tgt)
         torch.testing.assert_close(pred.quats[i], ref.tgt_quat[0], atol=2e-5, rtol=1e-4)
         torch.testing.assert_close(pred.translations[i], ref.tgt_trans[0], atol=2e-5, rtol=1e-4)
+        torch.testing.assert_close(pred.src_rot[i], ref.src_rot[0], atol=2e-5, rtol=1e-4)
         torch.testing.assert_close(pred.weights, ref.tgt_weights[0], atol=1e-6, rtol=1e-5)
         torch.testing.assert_close(pred.centres, ref.tgt_centres[0], atol=1e-6, rtol=1e-5)
-    model.decoder.correction = (0.0, 0.0)
+    model.decoder.correction, model.upright_setting = (0.0, 0.0), (0.0, 0.0)
     model.to("cpu")
 
 

@@ -1,5 +1,6 @@
 """Undoing the source's global motion (sfpt_warp.upright): the fit, the fraction, redoing it on the
-target's parts, and the network's transfer becoming equivariant to a whole-body rotation."""
+target's parts, and the network's transfer becoming equivariant to a whole-body rotation (the API
+path with it on = SFPT.transfer: tests/test_transfer_api.py)."""
 
 from __future__ import annotations
 
@@ -13,7 +14,7 @@ from _transfer_meshes import anny_characters, seeded_model, save_weights
 from sfpt_warp.batch import collate_meshes
 from sfpt_warp.model import SFPT, quaternion_to_matrix, with_optional_state
 from sfpt_warp.reference import lbs as lbs_reference
-from sfpt_warp.transfer import load_model, predict_transforms
+from sfpt_warp.transfer import load_model
 from sfpt_warp.upright import global_motion, undo_fraction, vertex_centroid
 
 
@@ -144,27 +145,6 @@ def test_transfer_is_equivariant_to_a_whole_body_rotation_when_fully_undone(char
     assert err < 2e-4, err
     off = run(lying, (0.0, 0.0))
     assert np.abs(off - expect).max() > 10 * err + 1e-3  # the plain network is not equivariant
-    m.upright_setting = (0.0, 0.0)
-    m.to("cpu")
-
-
-def test_batched_frames_equal_model_transfer_with_upright(chars, upright_model, device):
-    """predict_transforms (the API's path) = SFPT.transfer per frame with the motion undone, for a
-    frame below the start angle, one in the ramp and one above the full angle."""
-    sv, sp, sf, tv, tf = chars
-    m = upright_model.to(device)
-    m.upright_setting = (40.0, 80.0)
-    src, tgt = collate_meshes([(sv, sf)], device), collate_meshes([(tv, tf)], device)
-    c = sp.mean(0)
-    frames = [_move(sp.astype(np.float64), _rot([1, 0, 0], deg), c, np.zeros(3)).astype(np.float32)
-              for deg in (0, 60, 100)]
-    pred = predict_transforms(m, src, frames, sf, tgt, batch_size=3)
-    for i, f in enumerate(frames):
-        with torch.no_grad():
-            ref = m.transfer(src, collate_meshes([(f, sf)], device), tgt)
-        torch.testing.assert_close(pred.quats[i], ref.tgt_quat[0], atol=2e-5, rtol=1e-4)
-        torch.testing.assert_close(pred.translations[i], ref.tgt_trans[0], atol=2e-5, rtol=1e-4)
-        torch.testing.assert_close(pred.src_rot[i], ref.src_rot[0], atol=2e-5, rtol=1e-4)
     m.upright_setting = (0.0, 0.0)
     m.to("cpu")
 
