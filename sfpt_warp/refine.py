@@ -199,7 +199,7 @@ def _sync(device: torch.device) -> None:
         torch.cuda.synchronize(device)
 
 
-_WARMUP = 3  # eager steps before a CUDA graph is captured (lazy state: Adam's moments, gradients, kernels)
+_WARMUP = 3  # eager steps before a CUDA graph is captured (lazy state: gradients, kernel modules)
 
 
 def _use_graph(graph: bool | None, device: torch.device, steps: int) -> bool:
@@ -264,6 +264,37 @@ class _GraphedStep:
 
 # ----------------------------------------------------------------------------------------------
 # The optimiser
+
+
+class _Adam:
+    """Adam (Kingma & Ba; torch.optim.Adam's update, no weight decay) whose every scalar lives in a
+    tensor of the parameters' dtype on their device, so that a step is the same arithmetic eagerly
+    and replayed from a CUDA graph. (torch's ``capturable`` Adam, needed inside a graph, keeps its
+    step count in float32 on the device, the eager one on the host, so the two paths' bias
+    corrections differ by float32 rounding: a likely cause of the mismatch in docs/refine.md.)"""
+
+    def __init__(self, params: list[torch.Tensor], lr: float, betas=(0.9, 0.999), eps: float = 1e-8):
+        self.params, self.lr, (self.b1, self.b2), self.eps = params, float(lr), betas, float(eps)
+        self.m = [torch.zeros_like(p) for p in params]
+        self.v = [torch.zeros_like(p) for p in params]
+        self.t = torch.zeros((), dtype=params[0].dtype, device=params[0].device)
+
+    def zero_grad(self) -> None:
+        for p in self.params:
+            p.grad = None
+
+    @torch.no_grad()
+    def step(self) -> None:
+        """p ← p − lr / (1 − β1ᵗ) · m / (√v / √(1 − β2ᵗ) + ε), m and v the moving moments."""
+        self.t.add_(1.0)
+        c1 = 1.0 - torch.pow(self.b1, self.t)
+        c2 = 1.0 - torch.pow(self.b2, self.t)
+        for p, m, v in zip(self.params, self.m, self.v):
+            g = p.grad
+            m.mul_(self.b1).add_(g, alpha=1.0 - self.b1)
+            v.mul_(self.b2).addcmul_(g, g, value=1.0 - self.b2)
+            p.sub_(self.lr * m / c1 / (v.sqrt() / c2.sqrt() + self.eps))
+
 
 
 def refine_transforms(
@@ -338,7 +369,7 @@ def refine_transforms(
     o = torch.zeros(B, N, K, device=device, dtype=dtype, requires_grad=True) if optimise_weights else None
     params = [d, u] + ([o] if o is not None else [])
     use_graph = _use_graph(graph, device, steps)
-    opt = torch.optim.Adam(params, lr=lr, capturable=use_graph)
+    opt = _Adam(params, lr)
 
     def evaluate(with_grad: bool):
         with torch.set_grad_enabled(with_grad):
@@ -362,7 +393,7 @@ def refine_transforms(
 
     def step() -> None:
         """One Adam step of the still-active targets; reads nothing back from the device."""
-        opt.zero_grad(set_to_none=True)
+        opt.zero_grad()
         # the loss at the current iterate; its gradient moves it (the step's result is scored next)
         _, _, _, terms = evaluate(True)
         per = _total(terms, w_prior, w_edge, w_pseudo)

@@ -253,3 +253,24 @@ def test_anny_pair_noisy_ground_truth_pmd_drops(shared_dir):
     row = run_case(proxy_case(pair, 10.0, 1.0, 0, "cpu"), "cpu", {})
     assert row["after"] < 0.97 * row["before"], row
     assert row["steps"] <= 300
+
+
+def test_adam_matches_torch_adam(device):
+    """The refinement's own Adam (tensor scalars, the same arithmetic eager and in a CUDA graph)
+    takes torch.optim.Adam's steps (float64, 50 steps on a badly scaled quadratic)."""
+    from sfpt_warp.refine import _Adam
+
+    g = torch.Generator().manual_seed(0)
+    scale = torch.rand(2, 5, 3, generator=g, dtype=F64).to(device) * 10 + 0.1
+    target = torch.randn(2, 5, 3, generator=g, dtype=F64).to(device)
+    a = torch.zeros(2, 5, 3, dtype=F64, device=device, requires_grad=True)
+    b = torch.zeros(2, 5, 3, dtype=F64, device=device, requires_grad=True)
+    ours, ref = _Adam([a], lr=0.05), torch.optim.Adam([b], lr=0.05)
+    for _ in range(50):
+        for p, opt in ((a, ours), (b, ref)):
+            opt.zero_grad()
+            (scale * (p - target).square()).sum().backward()
+            opt.step()
+    torch.testing.assert_close(a, b, atol=1e-12, rtol=1e-12)
+    before, after = (scale * target.square()).sum(), (scale * (a.detach() - target).square()).sum()
+    assert float(after) < 0.5 * float(before)  # and it minimises
