@@ -296,7 +296,6 @@ class _Adam:
             p.sub_(self.lr * m / c1 / (v.sqrt() / c2.sqrt() + self.eps))
 
 
-
 def refine_transforms(
     rest: torch.Tensor,
     weights: torch.Tensor,
