@@ -183,7 +183,7 @@ def test_padded_batch_equals_one_at_a_time(device):
 
 
 def test_cuda_graph_matches_eager(device):
-    """On CUDA the steps run as one captured graph (the default there): same iterates, same stops,
+    """On CUDA the steps can run as one captured graph (graph=True; opt-in): same iterates, same stops,
     same history as the eager loop, with and without early stopping; graph=True needs CUDA."""
     batch, counts, _, _ = _padded_pair(device)
     if device == "cpu":
