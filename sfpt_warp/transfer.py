@@ -723,9 +723,10 @@ class PoseTransfer:
         return pair_halves(self._mesh_half(src, src_b), self._mesh_half(tgt, tgt_b))
 
     def predict(self, src: Prepared, frames_net: Sequence[np.ndarray], tgt: Prepared,
-                refine: bool = False, refine_steps: int = 300) -> Prediction:
-        """Network (and optional refinement) for T network-space frames of the source."""
-        src_b, tgt_b = self._batch(src), self._batch(tgt)
+                refine: bool = False, refine_steps: int = 300, batches=None) -> Prediction:
+        """Network (and optional refinement) for T network-space frames of the source.
+        ``batches``: the two meshes' ``MeshBatch``es (source rest, target) if already collated."""
+        src_b, tgt_b = batches or (self._batch(src), self._batch(tgt))
         halves = self._rest_halves(src, tgt, src_b, tgt_b)
         pred = predict_transforms(self.model, src_b, list(frames_net), src.net.faces, tgt_b,
                                   self.batch_size, halves=halves)
@@ -734,14 +735,14 @@ class PoseTransfer:
         return pred
 
     def check(self, src: Prepared, frames_net: Sequence[np.ndarray], tgt: Prepared,
-              pred: Prediction) -> np.ndarray:
+              pred: Prediction, batches=None) -> np.ndarray:
         """Cycle check of ``pred`` (T frames): (T, M_s) round-trip distances on the source's
         network vertices, % of the source's height (``sfpt_warp.cycle.cycle_distances``; their
         mean per frame is the cycle error). The way back uses the two meshes' cached rest halves
-        in swapped roles: no second skinning or rest encoding."""
+        in swapped roles: no second skinning or rest encoding. ``batches``: as in :meth:`predict`."""
         from sfpt_warp.cycle import cycle_distances
 
-        src_b, tgt_b = self._batch(src), self._batch(tgt)
+        src_b, tgt_b = batches or (self._batch(src), self._batch(tgt))
         back = pair_halves(self._mesh_half(tgt, tgt_b), self._mesh_half(src, src_b))
         return cycle_distances(self.model, src_b, tgt_b, tgt.net.faces, back, pred, list(frames_net),
                                self.batch_size)
@@ -855,7 +856,8 @@ class PoseTransfer:
         tgt = self.prepare(target, "target", up, front)
         proj, net = self.source_frames(src, list(frames), up, front)
         t1 = time.perf_counter()
-        pred = self.predict(src, net, tgt)
+        batches = self._batch(src), self._batch(tgt)  # collated once for the network and the check
+        pred = self.predict(src, net, tgt, batches=batches)
         t2 = time.perf_counter()
         timings = {"prepare_s": t1 - t0, "network_s": t2 - t1}
         if refine:
@@ -863,7 +865,7 @@ class PoseTransfer:
             timings["refine_s"] = time.perf_counter() - t2
         if check:
             t3 = time.perf_counter()
-            dist = self.check(src, net, tgt, pred)
+            dist = self.check(src, net, tgt, pred, batches)
             errs = dist.mean(-1)
             pred = replace(pred, cycle_errors=errs,
                            cycle_source=np.asarray(src.net.values_to_file(dist[..., None]))[..., 0])
