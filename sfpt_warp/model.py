@@ -663,7 +663,7 @@ class SFPT(nn.Module):
         if self._upright[1] > 0:
             from sfpt_warp.upright import global_motion
 
-            motion = global_motion(src_rest.verts, src_posed.verts, src_rest.mask, *self._upright)
+            motion = global_motion(src_rest.verts, src_posed.verts, src_rest.n_verts, *self._upright)
             if motion.active:
                 src_posed = replace(src_posed, verts=motion.undo_points(src_posed.verts, src_posed.mask),
                                     normals=motion.undo_normals(src_posed.normals))
@@ -678,7 +678,7 @@ class SFPT(nn.Module):
 
             q, t = motion.redo_transforms(q, t, src_c.to(t.dtype), motion.c_rest)
             R = quaternion_to_matrix(q)
-            pivot = vertex_centroid(tgt_rest.verts, tgt_rest.mask)
+            pivot = vertex_centroid(tgt_rest.verts, tgt_rest.n_verts)
             tgt_q, tgt_t = motion.redo_transforms(tgt_q, tgt_t, tgt_c, pivot)
         return R, t, q, tgt_q, tgt_t
 

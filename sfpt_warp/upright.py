@@ -13,7 +13,7 @@ of the fitted angle θ (rotation ``exp(f · log R)``, displacement ``f · d``), 
 rotations (the network handles them better as they are: docs/results.md) are left alone and an
 animation passing through ``start`` changes smoothly. ``start = full = 0`` switches it off.
 
-Shapes: rest, posed (B, N, 3) network space with (B, N) masks; rotations act on column vectors,
+Shapes: rest, posed (B, N, 3) network space, padded, with (B,) vertex counts; rotations act on column vectors,
 quaternions are xyzw, part transforms act about part centres ``v' = R_k (v − C_k) + C_k + t_k``.
 """
 
@@ -24,7 +24,7 @@ from dataclasses import dataclass
 
 import torch
 
-from sfpt_warp.model import matrix_to_quaternion, quat_mul, quaternion_to_matrix
+from sfpt_warp.model import OPS, matrix_to_quaternion, quat_mul, quaternion_to_matrix
 
 __all__ = ["GlobalMotion", "global_motion", "undo_fraction", "vertex_centroid"]
 
@@ -39,10 +39,11 @@ def undo_fraction(angle: torch.Tensor, start_deg: float, full_deg: float) -> tor
     return x * x * (3.0 - 2.0 * x)
 
 
-def vertex_centroid(v: torch.Tensor, mask: torch.Tensor) -> torch.Tensor:
-    """(B, N, 3), (B, N) mask → (B, 3) mean of the valid vertices."""
-    m = mask.to(v.dtype)[..., None]
-    return (v * m).sum(1) / m.sum(1).clamp_min(1.0)
+def vertex_centroid(v: torch.Tensor, n_verts: torch.Tensor | None = None) -> torch.Tensor:
+    """(B, N, 3) padded vertices, (B,) valid counts (None: all) → (B, 3) mean of the valid ones
+    (the centre of one part that holds every vertex with weight 1)."""
+    one_part = torch.ones(v.shape[1], 1, dtype=v.dtype, device=v.device)
+    return OPS.part_centroids(v, one_part, n_verts=n_verts)[:, 0]
 
 
 @dataclass
@@ -89,21 +90,19 @@ class GlobalMotion:
 
 
 @torch.no_grad()
-def global_motion(rest: torch.Tensor, posed: torch.Tensor, mask: torch.Tensor, start_deg: float,
+def global_motion(rest: torch.Tensor, posed: torch.Tensor, n_verts: torch.Tensor | None, start_deg: float,
                   full_deg: float) -> GlobalMotion:
-    """Fit the whole-mesh rigid motion rest → posed (equal vertex weights, proper rotation) and
-    the fraction of it to undo (:func:`undo_fraction`). Float64 inside, returned in ``rest``'s dtype.
+    """Fit the whole-mesh rigid motion rest → posed (weighted Procrustes with one part holding
+    every vertex at weight 1: proper rotation, about the vertex centroid) and the fraction of it to
+    undo (:func:`undo_fraction`). Float64 inside, returned in ``rest``'s dtype.
 
-    Args: rest, posed (B, N, 3); mask (B, N) valid rows; start_deg, full_deg: the angles (degrees)
-    where undoing starts and where it is complete."""
+    Args: rest, posed (B, N, 3) padded; n_verts (B,) valid rows (None: all);
+    start_deg, full_deg: the angles (degrees) where undoing starts and where it is complete."""
     dt = rest.dtype
-    x, y, m = rest.double(), posed.double(), mask.double()
-    cx, cy = vertex_centroid(x, m), vertex_centroid(y, m)
-    H = torch.einsum("bni,bnj->bij", (x - cx[:, None]) * m[..., None], (y - cy[:, None]) * m[..., None])
-    U, _, Vh = torch.linalg.svd(H)
-    d = torch.linalg.det(Vh.transpose(-1, -2) @ U.transpose(-1, -2)).sign()
-    D = torch.diag_embed(torch.stack([torch.ones_like(d), torch.ones_like(d), torch.where(d == 0, 1.0, d)], -1))
-    R = Vh.transpose(-1, -2) @ D @ U.transpose(-1, -2)  # y − cy ≈ R (x − cx)
+    one_part = torch.ones(rest.shape[1], 1, dtype=torch.float64, device=rest.device)
+    R, d, c = OPS.weighted_procrustes(rest.double(), posed.double(), one_part, n_verts=n_verts,
+                                      return_centres=True)  # y − c − d ≈ R (x − c), per mesh
+    R, d, cx = R[:, 0], d[:, 0], c[:, 0]
     q = matrix_to_quaternion(R)  # w ≥ 0: the angle is in [0, π]
     half = torch.atan2(q[..., :3].norm(dim=-1), q[..., 3])
     angle = 2.0 * half
@@ -111,4 +110,4 @@ def global_motion(rest: torch.Tensor, posed: torch.Tensor, mask: torch.Tensor, s
     axis = q[..., :3] / q[..., :3].norm(dim=-1, keepdim=True).clamp_min(1e-300)
     qf = torch.cat([axis * torch.sin(f * half)[..., None], torch.cos(f * half)[..., None]], -1)
     return GlobalMotion(rot=quaternion_to_matrix(qf).to(dt), quat=qf.to(dt), c_rest=cx.to(dt),
-                        shift=(f[:, None] * (cy - cx)).to(dt), angle=angle.to(dt), fraction=f.to(dt))
+                        shift=(f[:, None] * d).to(dt), angle=angle.to(dt), fraction=f.to(dt))

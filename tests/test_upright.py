@@ -49,7 +49,7 @@ def test_fit_recovers_a_rigid_motion_and_undo_inverts_it(chars, deg, shape):
     posed = _move(sv, R, c, d)
     x, y = torch.tensor(sv)[None], torch.tensor(posed)[None]
     mask = torch.ones(1, len(sv))
-    m = global_motion(x, y, mask, 0.0, 0.0)  # a hard step at 0°: every motion is undone in full
+    m = global_motion(x, y, None, 0.0, 0.0)  # a hard step at 0°: every motion is undone in full
     assert abs(math.degrees(float(m.angle[0])) - deg) < 1e-6
     assert float(m.fraction[0]) == 1.0
     if 0 < deg < 180:  # at 180° the rotation, not its axis sign, is what is determined
@@ -69,7 +69,7 @@ def test_padding_is_ignored_and_stays_zero(chars):
     x[0, :n], y[0, :n] = torch.tensor(sv), torch.tensor(posed)
     y[0, n:] = 5.0  # garbage in the padding
     mask = (torch.arange(n + 7) < n)[None].double()
-    m = global_motion(x, y, mask, 0.0, 0.0)
+    m = global_motion(x, y, torch.tensor([n]), 0.0, 0.0)
     assert abs(math.degrees(float(m.angle[0])) - 90) < 1e-6
     out = m.undo_points(y, mask)[0]
     np.testing.assert_allclose(out[:n].numpy(), sv, atol=1e-9)
@@ -85,7 +85,7 @@ def test_fraction_is_smooth_and_partial_motion_is_a_fraction_of_the_angle(chars)
     sv = chars[0].astype(np.float64)
     c = sv.mean(0)
     posed = _move(sv, _rot([0, 0, 1], 60), c, np.array([0.2, 0.0, 0.0]))
-    m = global_motion(torch.tensor(sv)[None], torch.tensor(posed)[None], torch.ones(1, len(sv)), 40, 80)
+    m = global_motion(torch.tensor(sv)[None], torch.tensor(posed)[None], None, 40, 80)
     assert float(m.fraction[0]) == pytest.approx(0.5)
     np.testing.assert_allclose(m.rot[0].numpy(), _rot([0, 0, 1], 30), atol=1e-9)
     np.testing.assert_allclose(m.shift[0].numpy(), [0.1, 0, 0], atol=1e-9)
@@ -103,8 +103,9 @@ def test_redone_parts_move_the_lbs_result_rigidly():
     x, y = torch.randn(B, N, 3, generator=g, dtype=torch.float64), None
     R = torch.tensor(np.stack([_rot([1, 2, 3], 70), _rot([0, 1, 0], 180)]))
     y = torch.einsum("bij,bnj->bni", R, x) + torch.tensor([[0.0, 0.1, 0.0], [0.3, 0.0, -0.2]])[:, None]
-    m = global_motion(x, y, torch.ones(B, N, dtype=torch.float64), 0.0, 0.0)
-    pivot = vertex_centroid(v, torch.ones(B, N, dtype=torch.float64))
+    m = global_motion(x, y, None, 0.0, 0.0)
+    pivot = vertex_centroid(v)
+    torch.testing.assert_close(pivot, v.mean(1), atol=1e-12, rtol=0)
     q2, t2 = m.redo_transforms(q, t, C, pivot)
     before = lbs_reference(v, W, C, q, t)
     after = lbs_reference(v, W, C, q2, t2)
