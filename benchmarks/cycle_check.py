@@ -37,7 +37,7 @@ def _score(model, sample, device, corrections=()):
 
     from sfpt_warp.batch import collate_meshes
     from sfpt_warp.cycle import cycle_errors
-    from sfpt_warp.model import matrix_to_quaternion, quat_mul
+    from sfpt_warp.model import correct_by_error, matrix_to_quaternion
     from sfpt_warp.transfer import _lbs_frames, mesh_half, pair_halves, predict_transforms
 
     sb = collate_meshes([(sample.src.rest, sample.src.faces)], device)
@@ -54,13 +54,9 @@ def _score(model, sample, device, corrections=()):
             back = predict_transforms(model, tb, [posed.double().cpu().numpy()], sample.tgt.faces, sb,
                                       halves=back_h)
             q_s = F.normalize(matrix_to_quaternion(pred.src_rot.to(pred.quats)), dim=-1)
-            err = quat_mul(q_s, back.quats * q_s.new_tensor([-1.0, -1.0, -1.0, 1.0]))
-            err = torch.where(err[..., 3:] < 0, -err, err)
-            ident = torch.zeros_like(err)
-            ident[..., 3] = 1
             for a_rot, a_trans in corrections:
-                q = quat_mul(F.normalize(torch.lerp(ident, err, a_rot), dim=-1), pred.quats)
-                t = pred.translations + a_trans * (pred.src_trans.to(q) - back.translations)
+                t, q = correct_by_error(pred.translations, pred.quats, pred.src_trans.to(pred.quats), q_s,
+                                        back.translations, back.quats, a_rot, a_trans)
                 corrected.append(_lbs_frames(tb.verts[0], pred.weights, pred.centres, q, t)[0].double().cpu().numpy())
     return posed.double().cpu().numpy(), float(cyc), corrected
 

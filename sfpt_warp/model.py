@@ -32,6 +32,7 @@ __all__ = [
     "matrix_to_quaternion",
     "quaternion_to_matrix",
     "quat_mul",
+    "correct_by_error",
     "MaskedBatchNorm",
     "MLP",
     "EdgeConv",
@@ -153,6 +154,22 @@ def quat_mul(a: torch.Tensor, b: torch.Tensor) -> torch.Tensor:
         aw * bz + ax * by - ay * bx + az * bw,
         aw * bw - ax * bx - ay * by - az * bz,
     ], -1)  # fmt: skip
+
+
+def correct_by_error(t: torch.Tensor, q: torch.Tensor, t_true: torch.Tensor, q_true: torch.Tensor,
+                     t_est: torch.Tensor, q_est: torch.Tensor, a_rot: float, a_trans: float):
+    """A transform corrected by the error of an estimate whose right answer is known (the
+    decoder's self-correction): ``t + α_t (t_true − t_est)`` and ``nlerp(1, q_true ⊗ q_est*, α_r) ⊗ q``
+    (nlerp = normalised linear blend with the identity, in the w ≥ 0 hemisphere: exact at α = 0
+    and 1). Translations (..., 3), unit quaternions (..., 4) xyzw; returns (t', q')."""
+    t = t + a_trans * (t_true - t_est)
+    if a_rot:
+        err = quat_mul(q_true, q_est * q_est.new_tensor([-1.0, -1.0, -1.0, 1.0]))
+        err = torch.where(err[..., 3:] < 0, -err, err)
+        ident = torch.zeros_like(err)
+        ident[..., 3] = 1
+        q = quat_mul(F.normalize(torch.lerp(ident, err, a_rot), dim=-1, eps=1e-8), q)
+    return t, q
 
 
 def quaternion_to_matrix(q: torch.Tensor) -> torch.Tensor:
@@ -507,14 +524,7 @@ class TransformationDecoder(nn.Module):
             raise ValueError("TransformationDecoder: the self-correction needs z_src (the source's rest code)")
         t_s, q_s = self._decode(dz_src, z_src, t_src)
         true_t, true_q = t_src[..., :3], F.normalize(t_src[..., 3:], dim=-1, eps=1e-8)
-        t = t + a_trans * (true_t - t_s)
-        if a_rot:
-            err = quat_mul(true_q, q_s * q_s.new_tensor([-1.0, -1.0, -1.0, 1.0]))
-            err = torch.where(err[..., 3:] < 0, -err, err)
-            ident = torch.zeros_like(err)
-            ident[..., 3] = 1
-            q = quat_mul(F.normalize(torch.lerp(ident, err, a_rot), dim=-1, eps=1e-8), q)
-        return t, q
+        return correct_by_error(t, q, true_t, true_q, t_s, q_s, a_rot, a_trans)
 
     def _decode(self, dz_src, z_tgt, t_src):
         """The decoder's (anchored, where set) output before any self-correction."""
