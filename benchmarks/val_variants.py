@@ -1,5 +1,7 @@
 """Score network variants on the *validation* split (never the test split): anny val bodies x val
-clips (ordinary and stylized), and the val character groups (quaternius/cyberpunk, mesh2motion/fox).
+clips (ordinary and stylized), and the val character groups (quaternius/cyberpunk, mesh2motion/fox):
+mean PMD (% of height) per set, and the semantic consistency of the predicted parts on the anny
+sets (Pred→GT / GT→Pred over the distinct val bodies, as the evaluation harness scores it).
 
 Used to choose between inference / architecture variants before anything touches the test split.
 
@@ -39,7 +41,7 @@ def main(argv=None) -> int:
 
     from eval_test import rest_self_pairs  # benchmarks/eval_test.py, beside this script
     from sfpt_warp.evaluate.datasets import anny_split_pairs, character_pairs
-    from sfpt_warp.evaluate.metrics import pmd
+    from sfpt_warp.evaluate.metrics import labels_from_weights, pmd, semantic_consistency
     from sfpt_warp.evaluate.network import SFPTMethod
 
     sets = {
@@ -55,8 +57,10 @@ def main(argv=None) -> int:
     corrections = [None] if a.correction is None else [tuple(float(v) for v in c.split(",")) for c in a.correction]
     fits = [None] if a.source_fit is None else [(int(c.split(",")[0]), float(c.split(",")[1])) for c in a.source_fit]
     uprights = [None] if a.upright is None else [tuple(float(v) for v in c.split(",")) for c in a.upright]
-    print("| weights | anchor | self-correction | source fit | upright | " + " | ".join(sets) + " |")
-    print("|---|---|---|---|---|" + "---|" * len(sets))
+    labelled_sets = [n for n in sets if n.startswith("anny")]
+    print("| weights | anchor | self-correction | source fit | upright | " + " | ".join(sets)
+          + "".join(f" | {n} P→G / G→P" for n in labelled_sets) + " |")
+    print("|---|---|---|---|---|" + "---|" * (len(sets) + len(labelled_sets)))
     for w in a.weights:
         m = SFPTMethod(weights=w, device="cpu")
         for anchor, corr, fit, up in itertools.product(anchors, corrections, fits, uprights):
@@ -68,11 +72,18 @@ def main(argv=None) -> int:
             if up is not None:
                 m.model.upright_setting = up
             t0 = time.time()
-            row = []
+            row, sem = [], []
             for name, data in sets.items():
                 preds = m.predict_batch(data)
-                row.append(np.mean([pmd(pr.verts, s.tgt_posed, s.tgt.rest) for s, pr in zip(data, preds)]))
-            print(f"| {w or 'shipped'} | {anchor} | {m.model.decoder.correction} | {m.model.source_fit_setting} | {m.model.upright_setting} | " + " | ".join(f"{v:.2f}" for v in row) + f" |  ({time.time() - t0:.0f} s)")
+                row.append(f"{np.mean([pmd(pr.verts, s.tgt_posed, s.tgt.rest) for s, pr in zip(data, preds)]):.2f}")
+                if name in labelled_sets:  # each distinct body once (its first prediction), as the harness does
+                    first = {}
+                    for s, pr in zip(data, preds):
+                        first.setdefault(s.tgt.name, (labels_from_weights(pr.weights), np.asarray(s.tgt.labels)))
+                    c = semantic_consistency([p for p, _ in first.values()], [g for _, g in first.values()])
+                    sem.append(f"{c['pred_to_gt']:.3f} / {c['gt_to_pred']:.3f}")
+            print(f"| {w or 'shipped'} | {anchor} | {m.model.decoder.correction} | {m.model.source_fit_setting} | {m.model.upright_setting} | "
+                  + " | ".join(row + sem) + f" |  ({time.time() - t0:.0f} s)")
     return 0
 
 
