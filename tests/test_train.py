@@ -235,3 +235,38 @@ def test_decoder_anchor_is_trained_and_saved(tmp_path):
     train(_cfg(tmp_path / "a", steps=2, init_weights="bundled", decoder_anchor=True))
     saved = load_tensors(Path(tmp_path / "a" / "run") / "last.safetensors")
     assert bool(saved["model.decoder.anchored"])
+
+
+def test_splice_weights_takes_the_named_parts_from_the_donor(tmp_path):
+    """benchmarks/splice_weights.py: the named parts' tensors from one file, everything else (other
+    parts, inference settings, metadata) from the base; unknown part names refused."""
+    import sys
+
+    from safetensors import safe_open
+
+    from sfpt_warp.checkpoint import save_tensors
+    from sfpt_warp.model import SFPT
+    from sfpt_warp.weights import DEFAULT_WEIGHTS
+
+    sys.path.insert(0, str(Path(__file__).resolve().parents[1] / "benchmarks"))
+    try:
+        import splice_weights
+    finally:
+        sys.path.pop(0)
+    torch.manual_seed(0)
+    donor = tmp_path / "donor.safetensors"
+    save_tensors(donor, SFPT().state_dict())  # fresh random network: every learned tensor differs
+    out = tmp_path / "out.safetensors"
+    assert splice_weights.main(["--base", str(DEFAULT_WEIGHTS), "--parts-from", str(donor),
+                                "--parts", "skinning", "--out", str(out)]) == 0
+    a, d, o = load_tensors(DEFAULT_WEIGHTS), load_tensors(donor), load_tensors(out)
+    for k, v in o.items():
+        ref = d[k] if k.startswith("skinning.") else a.get(k)
+        if ref is None:  # optional state the shipped file predates: SFPT's default
+            continue
+        assert torch.equal(v, ref), k
+    assert any(not torch.equal(a[k], d[k]) for k in a if k.startswith("skinning.") and a[k].is_floating_point())
+    with safe_open(str(DEFAULT_WEIGHTS), "pt") as f0, safe_open(str(out), "pt") as f1:
+        assert f1.metadata()["spliced"].startswith("skinning from") and f0.metadata().items() <= f1.metadata().items()
+    with pytest.raises(ValueError, match="unknown part"):
+        splice_weights.splice(a, d, ["skin"])
