@@ -79,7 +79,8 @@ def main(argv=None) -> int:
                 if name in labelled_sets:  # each distinct body once (its first prediction), as the harness does
                     first = {}
                     for s, pr in zip(data, preds):
-                        first.setdefault(s.tgt.name, (labels_from_weights(pr.weights), np.asarray(s.tgt.labels)))
+                        if s.tgt.name not in first:
+                            first[s.tgt.name] = (labels_from_weights(pr.weights), np.asarray(s.tgt.labels))
                     c = semantic_consistency([p for p, _ in first.values()], [g for _, g in first.values()])
                     sem.append(f"{c['pred_to_gt']:.3f} / {c['gt_to_pred']:.3f}")
             print(f"| {w or 'shipped'} | {anchor} | {m.model.decoder.correction} | {m.model.source_fit_setting} | {m.model.upright_setting} | "
