@@ -18,7 +18,7 @@ import argparse
 
 from safetensors import safe_open
 
-PARTS = ("skinning", "encoder", "decoder")
+from sfpt_warp.train import FREEZABLE as PARTS  # SFPT's top-level parts, as training freezes them
 
 
 def splice(base: dict, donor: dict, parts) -> dict:
