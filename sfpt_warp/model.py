@@ -554,6 +554,7 @@ class SFPTOutput:
         src_rot, src_trans: (B, K, 3, 3) / (B, K, 3) source part transforms by weighted Procrustes
             (proper rotations) between source rest and posed; ``src_quat`` (B, K, 4) the same, xyzw.
         tgt_quat, tgt_trans: (B, K, 4) xyzw / (B, K, 3) decoded target part transforms.
+        src_code, tgt_code: (B, K, 128) rest encodings ``Z`` of the source and the target.
         cycle_src_pred: (B, Ns, 3) the source re-predicted from ``V̂^t`` (target → source), when the
             cycle pass ran; else None.
     """
@@ -570,6 +571,8 @@ class SFPTOutput:
     src_quat: torch.Tensor
     tgt_quat: torch.Tensor
     tgt_trans: torch.Tensor
+    src_code: torch.Tensor | None = None
+    tgt_code: torch.Tensor | None = None
     cycle_src_pred: torch.Tensor | None = None
 
 
@@ -693,19 +696,21 @@ class SFPT(nn.Module):
         return R, t, q, tgt_q, tgt_t
 
     def transfer(self, src_rest: MeshBatch, src_posed: MeshBatch, tgt_rest: MeshBatch,
-                 src_skin=None, tgt_skin=None) -> SFPTOutput:
+                 src_skin=None, tgt_skin=None, codes=None) -> SFPTOutput:
         """Pose ``tgt_rest`` like ``src_posed``.
 
-        ``src_skin`` / ``tgt_skin`` = (logits, W, W̃) already predicted on that rest mesh (reused by
-        the cycle pass); predicted here when None.
+        ``src_skin`` / ``tgt_skin`` = (logits, W, W̃) already predicted on that rest mesh, and
+        ``codes`` = (Z_src, Z_tgt) (B, K, 128) their rest encodings (all reused by the cycle
+        pass); computed here when None.
         """
         src_skin = self.skinning(src_rest) if src_skin is None else src_skin
         tgt_skin = self.skinning(tgt_rest) if tgt_skin is None else tgt_skin
         (s_logits, Ws, Ws_t), (t_logits, Wt, Wt_t) = src_skin, tgt_skin
         # Pooling uses the rest-mesh weights, detached (the paper's training recipe).
         Ws_t, Wt_t = Ws_t.detach(), Wt_t.detach()
-        z_rest = self.encoder(src_rest, Ws_t)
-        z_tgt = self.encoder(tgt_rest, Wt_t)
+        if codes is None:
+            codes = self.encoder(src_rest, Ws_t), self.encoder(tgt_rest, Wt_t)
+        z_rest, z_tgt = codes
         # The geometric ops take one float dtype (that of the meshes), also under autocast.
         dt = tgt_rest.verts.dtype
         Ws, Wt = Ws.to(dt), Wt.to(dt)
@@ -716,7 +721,7 @@ class SFPT(nn.Module):
         return SFPTOutput(
             tgt_pred=pred, src_logits=s_logits, tgt_logits=t_logits, src_weights=Ws, tgt_weights=Wt,
             src_centres=src_c, tgt_centres=tgt_c, src_rot=R, src_trans=t, src_quat=q,
-            tgt_quat=tgt_q, tgt_trans=tgt_t,
+            tgt_quat=tgt_q, tgt_trans=tgt_t, src_code=z_rest, tgt_code=z_tgt,
         )
 
     def forward(self, batch: PairBatch, cycle: bool | None = None) -> SFPTOutput:
@@ -730,11 +735,12 @@ class SFPT(nn.Module):
         out = self.transfer(batch.src_rest, batch.src_posed, batch.tgt_rest)
         if cycle is None:
             cycle = self.training and not bool(batch.paired.all())
-        if cycle:
+        if cycle:  # the rest meshes' encodings are those of the forward pass (same meshes, same weights)
             back = self.transfer(
                 batch.tgt_rest, batch.tgt_rest.with_verts(out.tgt_pred), batch.src_rest,
                 src_skin=(out.tgt_logits, out.tgt_weights, column_normalise(out.tgt_weights, batch.tgt_rest.mask)),
                 tgt_skin=(out.src_logits, out.src_weights, column_normalise(out.src_weights, batch.src_rest.mask)),
+                codes=(out.tgt_code, out.src_code),
             )
             out.cycle_src_pred = back.tgt_pred
         return out

@@ -15,7 +15,7 @@ from sfpt_warp.data.sample import Character, PairSample
 from sfpt_warp.errors import InputError
 from sfpt_warp.losses import LossConfig, total_loss
 from sfpt_warp.model import (
-    OP_NAMES, SFPT, EdgeConv, MaskedBatchNorm, count_parameters, matrix_to_quaternion, ops_in_use,
+    OP_NAMES, SFPT, EdgeConv, MaskedBatchNorm, column_normalise, count_parameters, matrix_to_quaternion, ops_in_use,
     quaternion_to_matrix, set_ops_backend,
 )
 
@@ -174,6 +174,28 @@ def test_batch_equals_one_by_one_in_eval_mode():
             torch.testing.assert_close(out.tgt_pred[b, :n], one.tgt_pred[0], atol=1e-5, rtol=1e-4)
             torch.testing.assert_close(out.tgt_weights[b, :n], one.tgt_weights[0], atol=1e-6, rtol=1e-4)
             torch.testing.assert_close(out.tgt_quat[b], one.tgt_quat[0], atol=1e-5, rtol=1e-4)
+
+
+def test_cycle_pass_reusing_the_rest_encodings_equals_encoding_again():
+    """The cycle pass takes the rest meshes' encodings from the forward pass: in train mode (batch
+    statistics) its result and its gradients equal those of a back transfer that encodes them again."""
+    batch = _double(collate_pairs(_samples()))
+    torch.manual_seed(0)
+    net = SFPT().double().train()
+    out = net(batch, cycle=True)
+    t, s = batch.tgt_rest, batch.src_rest
+    again = net.transfer(t, t.with_verts(out.tgt_pred), s,
+                         src_skin=(out.tgt_logits, out.tgt_weights, column_normalise(out.tgt_weights, t.mask)),
+                         tgt_skin=(out.src_logits, out.src_weights, column_normalise(out.src_weights, s.mask)))
+    torch.testing.assert_close(out.cycle_src_pred, again.tgt_pred, atol=1e-12, rtol=1e-10)
+    params = [p for p in net.parameters() if p.requires_grad]
+    g_reuse = torch.autograd.grad(out.cycle_src_pred.square().sum(), params, retain_graph=True, allow_unused=True)
+    g_again = torch.autograd.grad(again.tgt_pred.square().sum(), params, allow_unused=True)
+    for (name, _), a, b in zip(net.named_parameters(), g_reuse, g_again):
+        if a is None or b is None:
+            assert a is None and b is None, name
+        else:
+            torch.testing.assert_close(a, b, atol=1e-10, rtol=1e-8, msg=name)
 
 
 def test_extra_padding_changes_nothing_in_train_mode():
