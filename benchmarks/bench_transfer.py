@@ -41,6 +41,9 @@ def main(argv=None) -> int:
     ap.add_argument("--refine-steps", type=int, default=300, help="with --refine: also time this many steps, no early stop")
     ap.add_argument("--profile", type=int, default=0, metavar="ROWS",
                     help="also profile one warm new-target transfer (torch.profiler) and print the top ROWS ops")
+    ap.add_argument("--pyprofile", type=int, default=0, metavar="ROWS",
+                    help="also profile one warm new-target transfer in Python (cProfile: where the host time goes) "
+                         "and print the top ROWS functions by cumulative time")
     a = ap.parse_args(argv)
     warnings.filterwarnings("ignore", message=".*decimated to")  # expected: the target is above 5k faces
     src_rest = trimesh.load(ASSETS_DIR / "source_rest.ply", process=False)
@@ -107,7 +110,31 @@ def main(argv=None) -> int:
             print(f"| refinement alone, {a.refine_steps} steps, no early stop{how} (median of {a.reps}) | {ms:.0f} |")
     if a.profile:
         profile_transfer(pt, src_rest, src_pose, tgt, a.device, a.profile)
+    if a.pyprofile:
+        pyprofile_transfer(pt, src_rest, src_pose, tgt, a.device, a.pyprofile)
     return 0
+
+
+def pyprofile_transfer(pt, src_rest, src_pose, tgt, device: str, rows: int) -> None:
+    """Print cProfile's top ``rows`` functions (cumulative, then own time) of one warm new-target transfer:
+    on a GPU, the host side (Python, launches, synchronisations) that torch.profiler's op table
+    does not add up."""
+    import cProfile
+    import io
+    import pstats
+
+    pt.clear_cache()
+    prof = cProfile.Profile()
+    prof.enable()
+    pt.transfer(src_rest, src_pose, tgt)
+    _sync(device)
+    prof.disable()
+    buf = io.StringIO()
+    stats = pstats.Stats(prof, stream=buf)
+    stats.sort_stats("cumulative").print_stats(rows)
+    stats.sort_stats("tottime").print_stats(rows)
+    print("\n## Python profile of one warm new-target transfer (by cumulative, then by own time)\n")
+    print(buf.getvalue())
 
 
 def profile_transfer(pt, src_rest, src_pose, tgt, device: str, rows: int) -> None:

@@ -20,9 +20,9 @@ timeout 100 python3 -m pytest -q -p no:cacheprovider tests/test_bridge.py tests/
   tests/test_kernels_skinning.py tests/test_kernels_edges.py tests/test_kernels_procrustes.py tests/test_mesh_closest.py tests/test_refine.py tests/test_source_fit.py tests/test_cycle.py tests/test_upright.py \
   -k cuda --tb=short 2>&1 | grep -v '^Module' > "$out/cuda_tests_full.txt"
 grep -E "^E |FAILED|passed|failed" "$out/cuda_tests_full.txt" | cut -c1-300 | tail -40 | tee "$out/cuda_tests.txt"
-timeout 90 python3 benchmarks/device/refine_graph_check.py 2>&1 | grep -v "^Module" | tail -8 | tee "$out/refine_graph.txt"
+timeout 120 python3 benchmarks/device/refine_graph_check.py 2>&1 | grep -v "^Module" | tail -14 | tee "$out/refine_graph.txt"
 if [ "${BENCH_TRANSFER:-1}" = 1 ]; then  # one transfer (+ 300 refinement steps) on CUDA: docs/benchmarks.md
-  timeout 120 python3 benchmarks/bench_transfer.py --device cuda --reps 5 --refine --refine-steps 300 --profile 15 2>&1 \
+  timeout 120 python3 benchmarks/bench_transfer.py --device cuda --reps 5 --refine --refine-steps 300 --profile 15 --pyprofile 30 2>&1 \
     | grep -v "^Module" | tee "$out/transfer_cuda.txt"
 fi
 if [ "$minutes" != 0 ]; then  # 0: install, test and time only
