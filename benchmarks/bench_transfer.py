@@ -43,7 +43,7 @@ def main(argv=None) -> int:
                     help="also profile one warm new-target transfer (torch.profiler) and print the top ROWS ops")
     ap.add_argument("--pyprofile", type=int, default=0, metavar="ROWS",
                     help="also profile one warm new-target transfer in Python (cProfile: where the host time goes) "
-                         "and print the top ROWS functions by cumulative time")
+                         "and print the top ROWS functions by cumulative time, then by own time")
     a = ap.parse_args(argv)
     warnings.filterwarnings("ignore", message=".*decimated to")  # expected: the target is above 5k faces
     src_rest = trimesh.load(ASSETS_DIR / "source_rest.ply", process=False)

@@ -3,7 +3,8 @@
     python benchmarks/device/refine_graph_check.py
 
 Runs tests/test_refine.py's padded pair eagerly and as a CUDA graph, twice each, for the three
-settings of ``test_cuda_graph_matches_eager``, and prints the largest differences of the results,
+settings of ``test_cuda_graph_matches_eager`` and the first of them with the default prior weight,
+and prints the largest differences of the results,
 the steps and the per-step loss history (graph vs eager, and each path against itself: run-to-run
 noise of the CUDA reductions), so that a mismatch shows how large it is and where it starts.
 """
