@@ -571,8 +571,8 @@ class SFPTOutput:
     src_quat: torch.Tensor
     tgt_quat: torch.Tensor
     tgt_trans: torch.Tensor
-    src_code: torch.Tensor | None = None
-    tgt_code: torch.Tensor | None = None
+    src_code: torch.Tensor
+    tgt_code: torch.Tensor
     cycle_src_pred: torch.Tensor | None = None
 
 
