@@ -195,7 +195,9 @@ def test_cuda_graph_matches_eager(device, request):
         return
     # Known to fail (H200, sessions 7 and 9): with w_prior 0.1 the graph leaves the eager path at its
     # first replayed step (|dq| 4e-3 after 60 steps); with optimise_weights it matches to 1e-13.
-    # Undiagnosed, hence graph=False by default (docs/refine.md); an XPASS here means it was fixed.
+    # On the CPU a 1e-15 nudge of the start does the same (|dq| 4.3e-3, from step 3): these L1 terms
+    # amplify rounding, so a 1-ulp difference of the graph's arithmetic would explain it; unconfirmed
+    # on a GPU, hence graph=False by default (docs/refine.md). An XPASS means the paths now agree.
     request.applymarker(pytest.mark.xfail(reason="CUDA graph != eager refinement (docs/refine.md)", strict=False))
     for kw in (dict(steps=60, tol=0.0, w_prior=0.1), dict(steps=60, tol=1e-4, patience=5, w_prior=0.1),
                dict(steps=40, tol=0.0, optimise_weights=True)):

@@ -2,11 +2,11 @@
 
     python benchmarks/device/refine_graph_check.py
 
-Runs tests/test_refine.py's padded pair eagerly and as a CUDA graph, twice each, for the three
-settings of ``test_cuda_graph_matches_eager`` and the first of them with the default prior weight,
-and prints the largest differences of the results,
-the steps and the per-step loss history (graph vs eager, and each path against itself: run-to-run
-noise of the CUDA reductions), so that a mismatch shows how large it is and where it starts.
+Runs tests/test_refine.py's padded pair eagerly and as a CUDA graph, twice each, and eagerly from
+a start nudged by 1e-15, for the three settings of ``test_cuda_graph_matches_eager``, and prints
+the largest differences of the results, the steps and the per-step loss history (graph vs eager,
+each path against itself: run-to-run noise of the CUDA reductions, and the nudge: how far a
+rounding-sized change alone carries), so that a mismatch shows how large it is and where it starts.
 """
 
 from __future__ import annotations
@@ -24,13 +24,17 @@ from test_refine import _padded_pair  # noqa: E402
 
 def main() -> int:
     batch, counts, _, _ = _padded_pair("cuda")
-    # the test's three settings, then the first with the default prior weight (same code path: a
-    # mismatch there too is a bug, a match points at rounding amplified by the L1 prior's kink)
+    # "eager, start + 1e-15": the translations' start nudged by 1e-15, the size of a rounding
+    # difference: on the CPU that alone moves the result by ~4e-3 from step 3 on (docs/refine.md)
+    nudged = list(batch)
+    nudged[4] = batch[4] + 1e-15
     for kw in (dict(steps=60, tol=0.0, w_prior=0.1), dict(steps=60, tol=1e-4, patience=5, w_prior=0.1),
-               dict(steps=40, tol=0.0, optimise_weights=True), dict(steps=60, tol=0.0)):
-        runs = {name: refine_transforms(*batch, **counts, **kw, graph=g)
-                for name, g in (("eager", False), ("eager again", False), ("graph", True), ("graph again", True))}
-        for a, b in (("graph", "eager"), ("eager again", "eager"), ("graph again", "graph")):
+               dict(steps=40, tol=0.0, optimise_weights=True)):
+        runs = {name: refine_transforms(*args, **counts, **kw, graph=g)
+                for name, args, g in (("eager", batch, False), ("eager again", batch, False), ("graph", batch, True),
+                                      ("graph again", batch, True), ("eager, start + 1e-15", nudged, False))}
+        for a, b in (("graph", "eager"), ("eager again", "eager"), ("graph again", "graph"),
+                     ("eager, start + 1e-15", "eager")):
             (qa, ta, ia), (qb, tb, ib) = runs[a], runs[b]
             h = min(len(ia.history), len(ib.history))
             dh = np.abs(np.subtract(ia.history[:h], ib.history[:h]))
