@@ -41,7 +41,8 @@ def main(argv=None) -> int:
 
     from eval_test import rest_self_pairs  # benchmarks/eval_test.py, beside this script
     from sfpt_warp.evaluate.datasets import anny_split_pairs, character_pairs
-    from sfpt_warp.evaluate.metrics import labels_from_weights, pmd, semantic_consistency
+    from sfpt_warp.evaluate.harness import labelled_consistency, note_labels
+    from sfpt_warp.evaluate.metrics import pmd
     from sfpt_warp.evaluate.network import SFPTMethod
 
     sets = {
@@ -79,9 +80,8 @@ def main(argv=None) -> int:
                 if name in labelled_sets:  # each distinct body once (its first prediction), as the harness does
                     first = {}
                     for s, pr in zip(data, preds):
-                        if s.tgt.name not in first:
-                            first[s.tgt.name] = (labels_from_weights(pr.weights), np.asarray(s.tgt.labels))
-                    c = semantic_consistency([p for p, _ in first.values()], [g for _, g in first.values()])
+                        note_labels(first, s, pr.weights)
+                    c = labelled_consistency(first)
                     sem.append(f"{c['pred_to_gt']:.3f} / {c['gt_to_pred']:.3f}")
             print(f"| {w or 'shipped'} | {anchor} | {m.model.decoder.correction} | {m.model.source_fit_setting} | {m.model.upright_setting} | "
                   + " | ".join(row + sem) + f" |  ({time.time() - t0:.0f} s)")

@@ -35,6 +35,21 @@ from sfpt_warp.mesh.topology import unique_edges
 CASE_METRICS = ("pmd", "pmd_centred", "pmd2", "pmd2_centred", "edge", "edge_gt", "seconds")
 
 
+def note_labels(labelled: dict[str, tuple[np.ndarray, np.ndarray]], sample: PairSample,
+                weights: np.ndarray | None) -> None:
+    """Keep ``sample``'s target's first predicted labels (argmax of ``weights``) beside its
+    ground-truth labels in ``labelled`` (target name → (pred, gt)): semantic consistency counts
+    each distinct character once. Nothing is kept without weights or labels."""
+    if weights is not None and sample.tgt.labels is not None and sample.tgt.name not in labelled:
+        labelled[sample.tgt.name] = (M.labels_from_weights(weights), np.asarray(sample.tgt.labels))
+
+
+def labelled_consistency(labelled: dict[str, tuple[np.ndarray, np.ndarray]]) -> dict:
+    """:func:`~sfpt_warp.evaluate.metrics.semantic_consistency` over what :func:`note_labels` kept
+    (the characters must share one ground-truth label space)."""
+    return M.semantic_consistency([p for p, _ in labelled.values()], [g for _, g in labelled.values()])
+
+
 @dataclass
 class Example:
     """One case kept for the report's picture: the sample and each method's predicted vertices."""
@@ -188,8 +203,7 @@ def _evaluate_dataset(res: Results, dname: str, data: Iterable[PairSample], meth
                 row = {"dataset": dname, "method": m.name, "case": _case_id(s, index + j),
                        "src": s.src.name, "tgt": s.tgt.name, **score_case(s, p), "seconds": sec}
                 rows[m.name].append(row)
-                if p.weights is not None and s.tgt.labels is not None and s.tgt.name not in labelled[m.name]:
-                    labelled[m.name][s.tgt.name] = (M.labels_from_weights(p.weights), np.asarray(s.tgt.labels))
+                note_labels(labelled[m.name], s, p.weights)
                 if "sequence" in s.meta and "frame" in s.meta:
                     key = (m.name, str(s.meta["sequence"]), s.tgt.name)
                     seqs.setdefault(key, []).append((s.meta["frame"], p.verts, np.asarray(s.tgt_posed, np.float64),
@@ -241,7 +255,7 @@ def _summarise(dname: str, mname: str, rows: list[dict], skipped: int,
         out[f"{k}_mean"], out[f"{k}_median"], out[f"{k}_std"] = s["mean"], s["median"], s["std"]
     if labelled:
         # Characters must share one ground-truth label space; targets in a dataset are assumed to.
-        sem = M.semantic_consistency([p for p, _ in labelled.values()], [g for _, g in labelled.values()])
+        sem = labelled_consistency(labelled)
         out["sem_pred_to_gt"], out["sem_gt_to_pred"] = sem["pred_to_gt"], sem["gt_to_pred"]
         out["sem_characters"] = sem["n_characters"]
     else:
