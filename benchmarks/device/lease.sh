@@ -4,7 +4,7 @@
 # files its compact cache replaces) and .gpuz (motion bank + anny cache + train characters, gzipped):
 # installs everything in the machine's temp dir (kept on a warm machine: benchmarks/device/paths.sh),
 # runs the CUDA tests and (BENCH_TRANSFER=1, default) the transfer benchmark, then trains MINUTES (with CONFIG, default train.sh's).
-# Usage: bash benchmarks/device/lease.sh MINUTES [CONFIG]   (MINUTES=0: no training)
+# Usage: [CUDA_TESTS=0] [BENCH_TRANSFER=0] bash benchmarks/device/lease.sh MINUTES [CONFIG]   (MINUTES=0: no training)
 # Later calls on the same machine need no carried files: `bash benchmarks/device/train.sh MINUTES`.
 set -uo pipefail
 minutes=${1:-7}
@@ -16,11 +16,13 @@ export SFPT_TEST_DEVICES=cuda
 out=${OUT:-device_out}
 mkdir -p "$out"
 nvidia-smi --query-gpu=name,memory.total,driver_version --format=csv,noheader
+if [ "${CUDA_TESTS:-1}" = 1 ]; then  # CUDA_TESTS=0: skip the CUDA tests and the graph check (a short lease)
 timeout 100 python3 -m pytest -q -p no:cacheprovider tests/test_bridge.py tests/test_kernels_centroids.py \
   tests/test_kernels_skinning.py tests/test_kernels_edges.py tests/test_kernels_procrustes.py tests/test_mesh_closest.py tests/test_refine.py tests/test_source_fit.py tests/test_cycle.py tests/test_upright.py \
   -k cuda --tb=short 2>&1 | grep -v '^Module' > "$out/cuda_tests_full.txt"
 grep -E "^E |FAILED|passed|failed" "$out/cuda_tests_full.txt" | cut -c1-300 | tail -40 | tee "$out/cuda_tests.txt"
 timeout 120 python3 benchmarks/device/refine_graph_check.py 2>&1 | grep -v "^Module" | tail -14 | tee "$out/refine_graph.txt"
+fi
 if [ "${BENCH_TRANSFER:-1}" = 1 ]; then  # one transfer (+ 300 refinement steps) on CUDA: docs/benchmarks.md
   timeout 120 python3 benchmarks/bench_transfer.py --device cuda --reps 5 --refine --refine-steps 300 --profile 15 --pyprofile 30 2>&1 \
     | grep -v "^Module" | tee "$out/transfer_cuda.txt"
