@@ -244,6 +244,8 @@ class MaskedBatchNorm(nn.Module):
         flat = _full_precision(x).reshape(-1, shape[-1])  # statistics in float32 under autocast
         if mask is not None and rows is None:
             rows = mask.reshape(-1).nonzero().squeeze(1)
+        if rows is not None and rows.shape[0] == flat.shape[0]:
+            rows = None  # every row valid (an unpadded batch): no gather and scatter back
         n_rows = flat.shape[0] if rows is None else rows.shape[0]
         if not (self.training and (_sync_batchnorm() or n_rows < 2)):
             sel = flat if rows is None else flat.index_select(0, rows)

@@ -119,6 +119,26 @@ def test_masked_batchnorm_train_equals_batchnorm_on_valid_rows():
     torch.testing.assert_close(ours(x_garbage, mask)[mask], ref(x[mask]))
 
 
+def test_masked_batchnorm_all_rows_valid_skips_the_gather_with_the_same_numbers():
+    """An unpadded batch (every row valid: ``rows`` covers all of them) takes the path without the
+    gather / scatter back; outputs, gradients and running statistics equal torch's BatchNorm1d."""
+    g = torch.Generator().manual_seed(3)
+    x = torch.randn(2, 5, 4, generator=g, dtype=torch.float64)
+    mask = torch.ones(2, 5, dtype=torch.bool)
+    rows = torch.arange(10)
+    ours, ref = MaskedBatchNorm(4).double(), torch.nn.BatchNorm1d(4).double()
+    xa, xb = x.clone().requires_grad_(True), x.clone().requires_grad_(True)
+    ya, yb = ours(xa, mask, rows), ref(xb.reshape(-1, 4)).reshape(x.shape)
+    w = torch.randn(x.shape, generator=g, dtype=torch.float64)
+    (ya * w).sum().backward()
+    (yb * w).sum().backward()
+    torch.testing.assert_close(ya, yb)
+    torch.testing.assert_close(xa.grad, xb.grad)
+    torch.testing.assert_close(ours.running_var, ref.running_var)
+    ours.eval(), ref.eval()
+    torch.testing.assert_close(ours(x, mask, rows), ref(x.reshape(-1, 4)).reshape(x.shape))
+
+
 def test_edgeconv_matches_naive_max_over_neighbours():
     mb = collate_meshes([(CYL.rest, CYL.faces), (ICO.rest, ICO.faces)])
     conv = EdgeConv(6, 8)
