@@ -1,12 +1,11 @@
 """Does a network's decoder expect the encoder's features normalised per batch (as in training
-mode) or with the running statistics (as at inference)?
+mode) or with the running statistics (as at inference)? (The decoder has no BatchNorm of its own.)
 
     python benchmarks/bn_mismatch.py --weights W.safetensors [W2 ...] [--n 48] [--seed 8]
 
-Scores anny val pairs (the trainer's validation source, batches of 8) three ways: everything in
-eval mode (inference); the encoder's BatchNorms on batch statistics; the encoder's and the
-decoder's BatchNorms on batch statistics (the skinning predictor stays in eval mode, running
-statistics left untouched). A decoder trained with the encoder in training mode scores better
+Scores anny val pairs (the trainer's validation source, batches of 8) two ways: everything in
+eval mode (inference), and the encoder's BatchNorms on batch statistics (the skinning predictor
+stays in eval mode, running statistics left untouched). A decoder trained with the encoder in training mode scores better
 with batch statistics than at inference: the train / inference mismatch that ``norm_eval`` (or
 freezing the encoder) avoids. Mean PMD, % of height. Needs the data environment of the trainer.
 """
@@ -18,31 +17,17 @@ import argparse
 import numpy as np
 import torch
 
-from sfpt_warp.batch import collate_pairs
 from sfpt_warp.model import MaskedBatchNorm
-from sfpt_warp.train import build_sources
+from sfpt_warp.train import build_sources, sample_pmds
 from sfpt_warp.transfer import load_model
 
 
-def _pmd(model, samples, batch_size=8) -> float:
-    errs = []
-    with torch.no_grad():
-        for i in range(0, len(samples), batch_size):
-            b = collate_pairs(samples[i:i + batch_size], "cpu")
-            out = model(b, cycle=False)
-            d = (out.tgt_pred - b.tgt_posed).norm(dim=-1)
-            m = b.tgt_rest.mask.float()
-            errs.extend(((d * m).sum(1) / m.sum(1) * 100).tolist())
-    return float(np.mean(errs))
-
-
-def _batch_stats(parts) -> None:
-    """Batch statistics in the BatchNorms of ``parts``, running statistics left as they are."""
-    for part in parts:
-        for mod in part.modules():
-            if isinstance(mod, MaskedBatchNorm):
-                mod.train()
-                mod.momentum = 0.0  # running = (1 - 0) * running + 0 * batch: unchanged
+def _batch_stats(part) -> None:
+    """Batch statistics in the BatchNorms of ``part``, running statistics left as they are."""
+    for mod in part.modules():
+        if isinstance(mod, MaskedBatchNorm):
+            mod.train()
+            mod.momentum = 0.0  # running = (1 - 0) * running + 0 * batch: unchanged
 
 
 def main(argv=None) -> int:
@@ -54,14 +39,13 @@ def main(argv=None) -> int:
     src = build_sources({"anny": {"kind": "anny", "stylize": 0.0, "stylized_fraction": 0.0}}, "val", a.seed, torch.device("cpu"))["anny"]
     samples = src.sample(a.n, np.random.default_rng([a.seed, 999]))
     print(f"{len(samples)} anny val pairs (seed {a.seed})\n")
-    print("| weights | inference (eval) | encoder on batch statistics | encoder + decoder on batch statistics |")
-    print("|---|---:|---:|---:|")
+    print("| weights | inference (eval) | encoder on batch statistics |")
+    print("|---|---:|---:|")
     for w in a.weights:
-        row = []
-        for parts in ((), ("encoder",), ("encoder", "decoder")):
-            model = load_model(w).eval()
-            _batch_stats([getattr(model, n) for n in parts])
-            row.append(_pmd(model, samples))
+        model = load_model(w).eval()
+        row = [np.mean(sample_pmds(model, samples, "cpu"))]
+        _batch_stats(model.encoder)
+        row.append(np.mean(sample_pmds(model, samples, "cpu")))
         print(f"| {w} | " + " | ".join(f"{v:.2f}" for v in row) + " |", flush=True)
     return 0
 

@@ -218,18 +218,24 @@ def model_weights(model: torch.nn.Module) -> dict[str, torch.Tensor]:
 
 
 @torch.no_grad()
-def validate(model: SFPT, samples: list, device, batch_size: int = 8) -> dict:
-    """Mean PMD (% of height, uncentred) of the paired ``samples``, model in eval mode."""
-    modes = [(m, m.training) for m in model.modules()]  # restored one by one (frozen parts stay in eval)
-    model.eval()
+@torch.no_grad()
+def sample_pmds(model: SFPT, samples: list, device, batch_size: int = 8) -> list[float]:
+    """PMD (% of height, uncentred) of each paired sample, the model in whatever modes it is in."""
     errs = []
     for i in range(0, len(samples), batch_size):
-        chunk = samples[i:i + batch_size]
-        b = collate_pairs(chunk, device)
+        b = collate_pairs(samples[i:i + batch_size], device)
         out = model(b, cycle=False)
         d = (out.tgt_pred - b.tgt_posed).norm(dim=-1)  # (B, N)
         m = b.tgt_rest.mask.float()
         errs.extend(((d * m).sum(1) / m.sum(1) * 100).tolist())
+    return errs
+
+
+def validate(model: SFPT, samples: list, device, batch_size: int = 8) -> dict:
+    """Mean PMD (% of height, uncentred) of the paired ``samples``, model in eval mode."""
+    modes = [(m, m.training) for m in model.modules()]  # restored one by one (frozen parts stay in eval)
+    model.eval()
+    errs = sample_pmds(model, samples, device, batch_size)
     for m, mode in modes:
         m.train(mode)
     return {"pmd": float(np.mean(errs)) if errs else float("nan"), "n": len(errs)}
