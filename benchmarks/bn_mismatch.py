@@ -18,7 +18,7 @@ import numpy as np
 import torch
 
 from sfpt_warp.model import MaskedBatchNorm
-from sfpt_warp.train import build_sources, sample_pmds
+from sfpt_warp.train import build_val_sets, sample_pmds
 from sfpt_warp.transfer import load_model
 
 
@@ -36,8 +36,8 @@ def main(argv=None) -> int:
     p.add_argument("--n", type=int, default=48)
     p.add_argument("--seed", type=int, default=8)
     a = p.parse_args(argv)
-    src = build_sources({"anny": {"kind": "anny", "stylize": 0.0, "stylized_fraction": 0.0}}, "val", a.seed, torch.device("cpu"))["anny"]
-    samples = src.sample(a.n, np.random.default_rng([a.seed, 999]))
+    spec = {"anny": {"kind": "anny", "stylize": 0.0, "stylized_fraction": 0.0}}
+    samples = build_val_sets(spec, a.seed, a.n, torch.device("cpu"))["anny"]
     print(f"{len(samples)} anny val pairs (seed {a.seed})\n")
     print("| weights | inference (eval) | encoder on batch statistics |")
     print("|---|---:|---:|")

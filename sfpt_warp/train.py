@@ -174,6 +174,16 @@ def build_sources(specs: dict, split: str, seed: int, device: torch.device) -> d
     return {name: make_source(dict(spec), split=split, seed=seed, device=str(device)) for name, spec in specs.items()}
 
 
+def build_val_sets(specs: dict, seed: int, n: int, device: torch.device) -> dict:
+    """The trainer's validation samples: ``n`` fixed samples (rng seeded with ``[seed, 999]``) per
+    val source spec of the val split."""
+    sets = {}
+    for name, spec in specs.items():
+        src = build_sources({name: spec}, "val", seed, device)[name]
+        sets[name] = src.sample(n, np.random.default_rng([seed, 999]))
+    return sets
+
+
 # ----------------------------------------------------------------------------- checkpoints
 
 
@@ -409,10 +419,7 @@ def train(cfg: TrainConfig, sources: dict | None = None, val_sets: dict | None =
     if sources is None and cfg.num_workers == 0:
         sources = build_sources(cfg.sources, "train", cfg.seed, device)
     if val_sets is None:
-        val_sets = {}
-        for name, spec in cfg.val_sources.items():
-            src = build_sources({name: spec}, "val", cfg.seed, device)[name]
-            val_sets[name] = src.sample(cfg.val_samples, np.random.default_rng([cfg.seed, 999]))
+        val_sets = build_val_sets(cfg.val_sources, cfg.seed, cfg.val_samples, device)
     if rank == 0:
         run.mkdir(parents=True, exist_ok=True)
         save_json(run / "config.json", dataclasses.asdict(cfg))
