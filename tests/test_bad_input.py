@@ -107,6 +107,7 @@ def test_empty_mesh(env, tmp_path, capsys):
     expect_cli_error(env, tmp_path, capsys, empty, "no vertices", target=empty)
 
 
+@pytest.mark.filterwarnings("error::RuntimeWarning")  # the clear error only, no numpy warning before it
 def test_nan_inf_coordinates(env, tmp_path, capsys):
     v = env["v"].copy()
     v[7] = [np.nan, 0.0, 0.0]

@@ -736,7 +736,9 @@ def load_mesh(path: str | os.PathLike, up: str = "+y", front: str = "+z",
                          "export the character's mesh into it", path)
     if pieces is None:
         pieces = [MeshPiece(path.stem, 0, len(v), 0, len(f))]
-    return Mesh(v @ rot.T, f, str(path), up, front, pieces)
+    with np.errstate(invalid="ignore"):  # NaN / Inf coordinates go through; check_mesh names them
+        v = v @ rot.T
+    return Mesh(v, f, str(path), up, front, pieces)
 
 
 def save_mesh(path: str | os.PathLike, vertices: np.ndarray, faces: np.ndarray,
