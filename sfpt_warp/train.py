@@ -228,7 +228,6 @@ def model_weights(model: torch.nn.Module) -> dict[str, torch.Tensor]:
 
 
 @torch.no_grad()
-@torch.no_grad()
 def sample_pmds(model: SFPT, samples: list, device, batch_size: int = 8) -> list[float]:
     """PMD (% of height, uncentred) of each paired sample, the model in whatever modes it is in."""
     errs = []
