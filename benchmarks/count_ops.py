@@ -1,11 +1,15 @@
-"""Count the torch ops one warm new-target transfer dispatches, per part of the network.
+"""Count the torch ops and the matrix-product FLOPs of one warm new-target transfer, per part.
 
-    python benchmarks/count_ops.py [--device cpu|cuda]
+    python benchmarks/count_ops.py [--device cpu|cuda] [--max-faces 5000]
 
-On a GPU every op is at least one kernel launch (~5–10 µs of host time each), so the counts bound
-the launch-limited time of a transfer (docs/benchmarks.md). Counted with a ``TorchDispatchMode``
-(aten ops, views included) around one ``PoseTransfer.transfer`` of the 5k-vertex benchmark target
-(the bundled heavy body subdivided once) with empty caches, split by which module was running.
+On a GPU every op is at least one kernel launch (~5–10 µs of host time each), so the op counts bound
+the launch-limited time of a transfer; on a CPU the matrix products dominate, so their FLOPs over
+the machine's measured GEMM rate bound the arithmetic-limited time (docs/benchmarks.md). Counted
+with a ``TorchDispatchMode`` (aten ops, views included; FLOPs of mm / addmm / bmm / baddbmm by
+torch's own ``flop_counter`` formulas) around one ``PoseTransfer.transfer`` of the 5k-vertex
+benchmark target (the bundled heavy body subdivided once) with empty caches, split by which module
+was running. The GEMM rate is the median of 9 ``(17,500 × 256) · (256 × 256)`` ``F.linear`` calls,
+the largest product of a transfer, on the same device and threads.
 """
 
 from __future__ import annotations
@@ -13,24 +17,53 @@ from __future__ import annotations
 import argparse
 import collections
 import functools
+import statistics
+import time
 import warnings
 
 import torch
 import trimesh
 from torch.utils._python_dispatch import TorchDispatchMode
+from torch.utils.flop_counter import flop_registry
 
 from sfpt_warp.demo import ASSETS_DIR
 from sfpt_warp.transfer import PoseTransfer
 
 
 class _Count(TorchDispatchMode):
-    def __init__(self, counts: collections.Counter, phase: list):
+    """Counts aten ops and matrix-product FLOPs per ``phase[0]``."""
+
+    def __init__(self, counts: collections.Counter, flops: collections.Counter, phase: list):
         super().__init__()
-        self.counts, self.phase = counts, phase
+        self.counts, self.flops, self.phase = counts, flops, phase
 
     def __torch_dispatch__(self, func, types, args=(), kwargs=None):
+        kwargs = kwargs or {}
         self.counts[self.phase[0]] += 1
-        return func(*args, **(kwargs or {}))
+        out = func(*args, **kwargs)
+        formula = flop_registry.get(func._overloadpacket)
+        if formula is not None and func._overloadpacket in _MATMULS:
+            self.flops[self.phase[0]] += formula(*args, out_val=out, **kwargs)
+        return out
+
+
+_MATMULS = {torch.ops.aten.mm, torch.ops.aten.addmm, torch.ops.aten.bmm, torch.ops.aten.baddbmm}
+
+
+def gemm_rate(device: str) -> float:
+    """FLOP/s of the transfer's largest product shape, (17,500 × 256) · (256 × 256) + bias."""
+    x = torch.randn(17500, 256, device=device)
+    w, b = torch.randn(256, 256, device=device), torch.randn(256, device=device)
+    times = []
+    for _ in range(12):
+        if device.startswith("cuda"):
+            torch.cuda.synchronize()
+        t0 = time.perf_counter()
+        torch.nn.functional.linear(x, w, b)
+        if device.startswith("cuda"):
+            torch.cuda.synchronize()
+        times.append(time.perf_counter() - t0)
+    return 2 * 17500 * 256 * 256 / statistics.median(times[3:])
 
 
 def _label(obj, name: str, label: str, phase: list) -> None:
@@ -51,13 +84,15 @@ def _label(obj, name: str, label: str, phase: list) -> None:
 def main(argv=None) -> int:
     ap = argparse.ArgumentParser(description=__doc__, formatter_class=argparse.RawDescriptionHelpFormatter)
     ap.add_argument("--device", default="cpu")
+    ap.add_argument("--max-faces", type=int, default=5000,
+                    help="the network's face budget (PoseTransfer's max_faces; the target is decimated to it)")
     a = ap.parse_args(argv)
     warnings.filterwarnings("ignore", message=".*decimated to")
     s0 = trimesh.load(ASSETS_DIR / "source_rest.ply", process=False)
     s1 = trimesh.load(ASSETS_DIR / "source_arms_up.ply", process=False)
     tgt = trimesh.load(ASSETS_DIR / "target_heavy.ply", process=False).subdivide()
-    pt = PoseTransfer.from_pretrained(device=a.device)
-    counts, phase = collections.Counter(), ["other (preparation glue, LBS, map back)"]
+    pt = PoseTransfer.from_pretrained(device=a.device, max_faces=a.max_faces)
+    counts, flops, phase = collections.Counter(), collections.Counter(), ["other (preparation glue, LBS, map back)"]
     m = pt.model
     _label(m.skinning, "forward", "skinning predictor", phase)
     _label(m.encoder, "forward", "mesh encoder", phase)
@@ -65,14 +100,18 @@ def main(argv=None) -> int:
     _label(m, "source_transforms", "source transforms (Procrustes + joint fit)", phase)
     pt.transfer(s0, s1, tgt)  # warm-up: kernels loaded
     pt.clear_cache()
-    with _Count(counts, phase):
+    with _Count(counts, flops, phase):
         pt.transfer(s0, s1, tgt)
-    total = sum(counts.values())
-    print(f"## Torch ops of one warm new-target transfer ({len(tgt.vertices)} vertices, {a.device})\n")
-    print("| part | aten ops | share |\n|---|---:|---:|")
+    total, total_flops = sum(counts.values()), sum(flops.values())
+    rate = gemm_rate(a.device)
+    print(f"## Torch ops and matrix-product FLOPs of one warm new-target transfer ({len(tgt.vertices)} vertices, "
+          f"network mesh <= {a.max_faces} faces, {a.device}, {torch.get_num_threads()} threads)\n")
+    print("| part | aten ops | share | GFLOP (matrix products) | share |\n|---|---:|---:|---:|---:|")
     for k, v in counts.most_common():
-        print(f"| {k} | {v} | {100 * v / total:.0f} % |")
-    print(f"| **total** | **{total}** | |")
+        print(f"| {k} | {v} | {100 * v / total:.0f} % | {flops[k] / 1e9:.2f} | {100 * flops[k] / max(total_flops, 1):.0f} % |")
+    print(f"| **total** | **{total}** | | **{total_flops / 1e9:.2f}** | |")
+    print(f"\nGEMM rate here: {rate / 1e9:.0f} GFLOP/s, so the matrix products alone take at least "
+          f"**{1e3 * total_flops / rate:.0f} ms** of a transfer on this device.")
     return 0
 
 
