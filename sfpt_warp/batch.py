@@ -27,6 +27,7 @@ __all__ = [
     "MeshBatch",
     "PairBatch",
     "collate_meshes",
+    "collate_frames",
     "collate_characters",
     "collate_pairs",
     "vertex_normals_torch",
@@ -230,6 +231,51 @@ def collate_meshes(meshes: Sequence[tuple[np.ndarray, np.ndarray]], device="cpu"
         es.append(unique_edges(f, len(v)))
         ns.append(vertex_normals(v, f))
     return _assemble(vs, fs, es, ns, device)
+
+
+def collate_frames(rest: MeshBatch, frames: Sequence[np.ndarray], faces: np.ndarray,
+                   name: str = "posed frame") -> MeshBatch:
+    """B posed frames of one mesh as a MeshBatch that reuses that mesh's topology.
+
+    Equal, tensor for tensor, to ``collate_meshes([(f, faces) for f in frames])``, but the edges
+    and the EdgeConv graph are not derived again: they are ``rest``'s, repeated with the row offset
+    ``b · N`` of each copy (on ``rest``'s device, no host work). Only the positions and their
+    normals (``vertex_normals``, numpy, as in training) are new.
+    Args:
+        rest: the mesh at rest, a MeshBatch of one mesh (so unpadded), on the target device.
+        frames: B arrays (N, 3) of positions in ``rest``'s vertex order.
+        faces: (F, 3) the same mesh's faces (host copy of ``rest.faces[0]``), for the normals.
+        name: what to call the frames in error messages.
+    Raises:
+        InputError: ``rest`` holds more than one mesh, no frames, a frame of another shape, NaN / Inf.
+    """
+    if rest.batch_size != 1:
+        raise InputError(f"collate_frames: the rest batch must hold one mesh, got {rest.batch_size}")
+    if len(frames) == 0:
+        raise InputError(f"collate_frames: no {name}s")
+    N = rest.max_verts
+    pts = []
+    for b, f in enumerate(frames):
+        f = np.asarray(f)
+        what = name if len(frames) == 1 else f"{name} {b}"
+        if f.shape != (N, 3):
+            raise InputError(f"{what}: expected ({N}, 3) vertices like the rest mesh, got {f.shape}")
+        if not np.all(np.isfinite(f)):
+            raise InputError(f"{what}: vertices contain NaN or infinite coordinates; fix or re-export the mesh")
+        pts.append(f.astype(np.float32))
+    faces = np.asarray(faces, dtype=np.int64)
+    B, dev = len(pts), rest.device
+    off = torch.arange(B, device=dev, dtype=torch.int64).unsqueeze(1) * N
+    rep = lambda x: x.expand(B, *x.shape[1:]).contiguous()  # noqa: E731
+    return MeshBatch(
+        verts=torch.as_tensor(np.stack(pts), device=dev),
+        normals=torch.as_tensor(np.stack([vertex_normals(p, faces) for p in pts]), device=dev),
+        faces=rep(rest.faces), edges=rep(rest.edges), n_verts=rep(rest.n_verts),
+        n_faces=rep(rest.n_faces), n_edges=rep(rest.n_edges), mask=rep(rest.mask),
+        nbr_dst=(rest.nbr_dst.unsqueeze(0) + off).reshape(-1),
+        nbr_src=(rest.nbr_src.unsqueeze(0) + off).reshape(-1),
+        valid_rows=(rest.valid_rows.unsqueeze(0) + off).reshape(-1),
+    )
 
 
 def _assemble(vs, fs, es, ns, device) -> MeshBatch:

@@ -340,9 +340,8 @@ def predict_transforms(model, src_rest, src_frames: Sequence[np.ndarray], src_fa
         batch_size: frames per network batch.
         halves: this pair's :class:`RestHalves` (None = computed here).
     """
-    from sfpt_warp.batch import collate_meshes
+    from sfpt_warp.batch import collate_frames
 
-    device = tgt_rest.device
     h = rest_halves(model, src_rest, tgt_rest) if halves is None else halves
     src_c = h.src_centres
     quats, trans, s_rot, s_trans = [], [], [], []
@@ -350,7 +349,7 @@ def predict_transforms(model, src_rest, src_frames: Sequence[np.ndarray], src_fa
     for a in range(0, len(src_frames), batch_size):
         chunk = src_frames[a:a + batch_size]
         B = len(chunk)
-        posed = collate_meshes([(f, src_faces) for f in chunk], device)
+        posed = collate_frames(src_rest, chunk, src_faces, "posed source")  # the rest's graph, no new edges
         rest_b = replace(src_rest, verts=src_rest.verts.expand(B, -1, -1).contiguous(),
                          n_verts=src_rest.n_verts.expand(B).contiguous())
         R, t, _, tq, tt = model.pose_parts(rest_b, posed, h.Ws.expand(B, -1, -1).contiguous(),
@@ -627,11 +626,13 @@ class PoseTransfer:
         self.cache_size = int(cache)
         self._prepared: OrderedDict[str, Prepared] = OrderedDict()
         self._halves: OrderedDict[str, MeshHalf] = OrderedDict()
+        self._batches: OrderedDict[tuple, Any] = OrderedDict()
 
     def clear_cache(self) -> None:
-        """Forget the prepared meshes and rest halves kept for repeated transfers."""
+        """Forget the prepared meshes, their collated batches and rest halves kept for repeated transfers."""
         self._prepared.clear()
         self._halves.clear()
+        self._batches.clear()
 
     @staticmethod
     def _recall(store: OrderedDict, key):
@@ -704,10 +705,16 @@ class PoseTransfer:
         return proj, net
 
     def _batch(self, prep: Prepared):
+        """The network mesh of ``prep`` as a one-mesh ``MeshBatch`` on the device; from the cache
+        when this preparation was collated before (edges, graph and normals are host work)."""
         from sfpt_warp.batch import collate_meshes
 
-        return collate_meshes([(prep.net.vertices, prep.net.faces)], self.device,
-                              names=[prep.name])
+        key = (prep.key, str(self.device)) if prep.key else None
+        batch = self._recall(self._batches, key)
+        if batch is None:
+            batch = collate_meshes([(prep.net.vertices, prep.net.faces)], self.device, names=[prep.name])
+            self._remember(self._batches, key, batch)
+        return batch
 
     def _mesh_half(self, prep: Prepared, batch) -> MeshHalf:
         """One mesh's rest half, from the cache when this mesh was seen before in this role."""

@@ -7,7 +7,8 @@ import pytest
 import torch
 import trimesh
 
-from sfpt_warp.batch import collate_characters, collate_meshes, collate_pairs, vertex_normals_torch
+from sfpt_warp.batch import (collate_characters, collate_frames, collate_meshes, collate_pairs,
+                             vertex_normals_torch)
 from sfpt_warp.data.sample import Character, PairSample
 from sfpt_warp.errors import InputError
 from sfpt_warp.mesh.topology import unique_edges, vertex_normals
@@ -55,6 +56,34 @@ def test_graph_is_both_directions_plus_self_loops():
             expected |= {(b * N + i, b * N + j), (b * N + j, b * N + i)}
         expected |= {(b * N + i, b * N + i) for i in range(len(v))}
     assert pairs == expected
+
+
+def test_collate_frames_equals_collating_each_frame(device):
+    """B posed frames on the rest mesh's graph = collate_meshes of the B frames, tensor for tensor."""
+    v, f = MESHES[0]
+    rng = np.random.default_rng(0)
+    frames = [v + 0.05 * rng.standard_normal(v.shape).astype(np.float32) for _ in range(3)]
+    rest = collate_meshes([(v, f)], device)
+    got, ref = collate_frames(rest, frames, f), collate_meshes([(p, f) for p in frames], device)
+    for k in ref.__dataclass_fields__:
+        a, b = getattr(got, k), getattr(ref, k)
+        assert a.dtype == b.dtype and a.device == b.device, k
+        assert torch.equal(a, b), k
+
+
+def test_collate_frames_rejects_bad_frames():
+    v, f = MESHES[1]
+    rest = collate_meshes([(v, f)])
+    with pytest.raises(InputError, match=r"posed source: expected \(18, 3\)"):
+        collate_frames(rest, [v[:-1]], f, "posed source")
+    bad = v.copy()
+    bad[3, 1] = np.nan
+    with pytest.raises(InputError, match="posed source 1: vertices contain NaN"):
+        collate_frames(rest, [v, bad], f, "posed source")
+    with pytest.raises(InputError, match="one mesh"):
+        collate_frames(collate_meshes(MESHES), [v], f)
+    with pytest.raises(InputError, match="no posed frames"):
+        collate_frames(rest, [], f)
 
 
 def test_torch_normals_match_numpy_and_have_gradients():

@@ -253,6 +253,8 @@ def test_repeated_transfer_reuses_preparation_and_rest_halves(chars, model):
     pose2 = 0.5 * (sv + sp)
     first = pt.transfer((sv, sf), (sp, sf), (tv, tf))
     assert len(pt._prepared) == 2 and len(pt._halves) == 2  # one rest half per mesh
+    assert len(pt._batches) == 2  # and one collated batch per mesh
+    batches = dict(pt._batches)
     calls = []
     real = type(model.skinning).forward
     try:  # count the skinning predictor's runs: a hit runs none
@@ -261,9 +263,10 @@ def test_repeated_transfer_reuses_preparation_and_rest_halves(chars, model):
     finally:
         type(model.skinning).forward = real
     assert calls == [] and len(pt._halves) == 2
+    assert all(pt._batches[k] is b for k, b in batches.items())  # the same batches, not collated again
     fresh = PoseTransfer(model, "cpu", cache=0)
     ref = fresh.transfer((sv, sf), (pose2, sf), (tv, tf))
-    assert not fresh._prepared and not fresh._halves
+    assert not fresh._prepared and not fresh._halves and not fresh._batches
     np.testing.assert_array_equal(again.vertices, ref.vertices)
     np.testing.assert_array_equal(again.weights, ref.weights)
     assert not np.array_equal(again.vertices, first.vertices)
@@ -285,6 +288,6 @@ def test_repeated_transfer_reuses_preparation_and_rest_halves(chars, model):
         pt.prepare((big, tf))
     assert n1 >= 1 and len(rec) == 2 * n1 and str(rec[0].message) == str(rec[n1].message)
     pt.clear_cache()
-    assert not pt._prepared and not pt._halves
+    assert not pt._prepared and not pt._halves and not pt._batches
     with pytest.raises(InputError, match="cache"):
         PoseTransfer(model, "cpu", cache=-1)
