@@ -36,7 +36,7 @@ import torch
 from sfpt_warp.errors import InputError
 from sfpt_warp.mesh import (DEFAULT_MAX_FACES, Mesh, NetworkMesh, axis_rotation, check_mesh, check_pair,
                             from_project_frame, load_mesh, prepare_for_network, save_mesh,
-                            to_project_frame, unique_edges)
+                            to_project_frame)
 
 __all__ = [
     "DEFAULT_WEIGHTS",
@@ -765,8 +765,7 @@ class PoseTransfer:
         T = pred.quats.shape[0]
         dev, dt = pred.quats.device, pred.quats.dtype
         rest = torch.as_tensor(tgt.net.vertices, dtype=dt, device=dev).expand(T, -1, -1)
-        edges = torch.as_tensor(unique_edges(tgt.net.faces, len(tgt.net.vertices)),
-                                dtype=torch.int64, device=dev)
+        edges = self._batch(tgt).edges[0].to(dev)  # (E, 2): a one-mesh batch has no edge padding
         q, t, info = refine_transforms(
             rest.contiguous(), pred.weights, pred.centres.expand(T, -1, -1).contiguous(),
             pred.quats, pred.translations, edges, source=(pred.src_rot.to(dt), pred.src_trans.to(dt)),
