@@ -34,7 +34,7 @@ import numpy as np
 import torch
 
 from sfpt_warp.errors import InputError
-from sfpt_warp.mesh import (DEFAULT_MAX_FACES, Mesh, NetworkMesh, axis_rotation, check_mesh, check_pair,
+from sfpt_warp.mesh import (DEFAULT_MAX_FACES, Mesh, NetworkMesh, axis_rotation, check_pair,
                             from_project_frame, load_mesh, prepare_for_network, save_mesh,
                             to_project_frame)
 
@@ -675,8 +675,8 @@ class PoseTransfer:
             for m in hit.warnings:  # a cached preparation warns as the first one did
                 warnings.warn(m, TransferWarning, stacklevel=3)
             return hit
-        msgs = check_mesh(mesh.vertices, mesh.faces, path=mesh.path, name=role)
-        net = prepare_for_network(mesh, max_faces=self.max_faces)
+        net = prepare_for_network(mesh, max_faces=self.max_faces, name=role)  # runs check_mesh
+        msgs = list(net.warnings)
         msgs += orientation_warnings(mesh.vertices, role)
         if net.decimated:
             msgs.append(f"the {role} has {mesh.n_faces} faces, more than the network's "

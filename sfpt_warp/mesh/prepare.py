@@ -105,8 +105,8 @@ class NetworkMesh:
 
 
 def prepare_for_network(mesh: Mesh | tuple[np.ndarray, np.ndarray],
-                        max_faces: int = DEFAULT_MAX_FACES, weld_tol: float = 1e-6
-                        ) -> NetworkMesh:
+                        max_faces: int = DEFAULT_MAX_FACES, weld_tol: float = 1e-6,
+                        name: str = "target") -> NetworkMesh:
     """Weld -> normalise -> decimate a mesh for the network, keeping exact maps back.
 
     Args:
@@ -114,17 +114,19 @@ def prepare_for_network(mesh: Mesh | tuple[np.ndarray, np.ndarray],
             ``to_file``) or a (vertices (N, 3), faces (F, 3)) pair in the project frame.
         max_faces: the network's face budget (default 5000).
         weld_tol: weld tolerance relative to the bbox diagonal.
+        name: the mesh's role in check_mesh's messages ("target", "source rest", ...).
     Returns:
-        NetworkMesh (see its attributes). Raises InputError for unusable meshes (check_mesh).
+        NetworkMesh (see its attributes; ``warnings`` = check_mesh's). Raises InputError for
+        unusable meshes (check_mesh).
     """
     if isinstance(mesh, Mesh):
         v, f, path, up, front = mesh.vertices, mesh.faces, mesh.path, mesh.up, mesh.front
     else:
         v, f = mesh
         path, up, front = None, "+y", "+z"
+    warnings = tuple(check_mesh(v, f, path=path, name=name))  # before any conversion: raw input
     v = np.asarray(v, dtype=np.float64)
     f = np.asarray(f, dtype=np.int64)
-    warnings = tuple(check_mesh(v, f, path=path))
     norm = normalization(v, path=path)
     wv, wf, wmap = weld(v, f, tol=weld_tol)
     first = np.full(len(wv), len(v), dtype=np.int64)
