@@ -167,6 +167,46 @@ def test_decimate_budget_and_fallback():
         decimate(sv, sf, max_faces=0)
 
 
+def test_decimate_huge_mesh_in_stages(monkeypatch):
+    """Far above the budget: ÷3 passes first, then the final pass; every pass starts from the
+    previous one's output (not the full mesh again), and the budget is reached."""
+    import fast_simplification
+
+    real, calls = fast_simplification.simplify, []
+
+    def counted(v, f, target_count):
+        calls.append((len(f), target_count))
+        return real(v, f, target_count=target_count)
+
+    monkeypatch.setattr(fast_simplification, "simplify", counted)
+    v, f = _sphere(5)  # 20,480 faces: > 32 × a 100-face budget
+    lv, lf = decimate(v, f, max_faces=100)
+    assert 50 <= len(lf) <= 100 and len(np.unique(lf)) == len(lv)
+    assert calls[0] == (20480, 20480 // 3) and len(calls) >= 3
+    assert all(n_next < n for (n, _), (n_next, _) in zip(calls, calls[1:]))  # each pass on the last output
+    assert calls[-1][1] <= 100 and all(t >= 3200 for _, t in calls[:-1] if _ > 3200)
+    _, _, d = closest_triangles(v, lv, lf)
+    assert d.max() < 0.15  # still the sphere (height 2)
+
+
+def test_decimate_continues_a_stalled_pass(monkeypatch):
+    """A pass that stops far above its target (as fast_simplification does on some huge meshes)
+    is continued from its output until the budget is met, instead of being re-run from the start."""
+    import fast_simplification
+
+    real, starts = fast_simplification.simplify, []
+
+    def stalling(v, f, target_count):  # never more than ÷2 in one pass
+        starts.append(len(f))
+        return real(v, f, target_count=max(target_count, len(f) // 2))
+
+    monkeypatch.setattr(fast_simplification, "simplify", stalling)
+    v, f = _sphere(4)  # 5,120 faces, under 32 × 500: no pre-staging
+    lv, lf = decimate(v, f, max_faces=500)
+    assert len(lf) <= 500
+    assert starts[:3] == [5120, 2560, 1280] and len(starts) <= 8
+
+
 def _offset_cloud(v, f, rng, n=600):
     """Points on and off the surface: vertices, interior points pushed along the normal and
     in random directions (some far off)."""

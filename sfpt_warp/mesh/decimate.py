@@ -38,6 +38,13 @@ def decimate(vertices: np.ndarray, faces: np.ndarray, max_faces: int = DEFAULT_M
     caller sees ``len(faces) > max_faces``). Degenerate faces are dropped from the output and
     unreferenced vertices removed.
 
+    One quadric pass can stop far above its target on a huge mesh (a 628k-face body: ~80k faces
+    whatever the target, after 13 s). So meshes above ``STAGE_ABOVE × max_faces`` faces are first
+    reduced in passes of ÷3, and a pass that still ends above ``2 × max_faces`` (or a retry that
+    gets no closer) is continued from its own output; a pass that lands just above the budget is
+    retried from the same start with a tightened target, as before (on the project's 58 data
+    characters, at 5,000 and 2,000 faces, the result is the same as before staging existed).
+
     Args:
         vertices: (N, 3) float positions; weld first (split seams would tear the surface).
         faces: (F, 3) int triangles.
@@ -51,21 +58,45 @@ def decimate(vertices: np.ndarray, faces: np.ndarray, max_faces: int = DEFAULT_M
         raise InputError(f"max_faces must be >= 1, got {max_faces}")
     if len(f) <= max_faces:
         return v.copy(), f.copy()
-    import fast_simplification
-
-    target = max_faces
-    for _ in range(6):  # the simplifier can land slightly above the target: tighten and retry
-        try:
-            lv, lf = fast_simplification.simplify(v, f.astype(np.int32), target_count=target)
-        except Exception:  # noqa: BLE001 - any failure: keep full resolution
+    sv, sf = v, f  # where the next pass starts
+    while len(sf) > STAGE_ABOVE * max_faces:  # huge: ÷3 a pass down to STAGE_ABOVE × the budget
+        out = _simplify(sv, sf, max(len(sf) // 3, STAGE_ABOVE * max_faces))
+        if out is None:
             return v.copy(), f.copy()
-        lv, lf = _compact(np.asarray(lv, np.float64), np.asarray(lf, np.int64))
+        if len(out[1]) >= len(sf):
+            break  # no progress: let the passes below try
+        sv, sf = out
+    target, last = max_faces, None
+    for _ in range(8):
+        out = _simplify(sv, sf, target)
+        if out is None:
+            return v.copy(), f.copy()
+        lv, lf = out
         if len(lf) <= max_faces:
             break
-        target = max(1, int(target * max_faces / len(lf)) - 1)
+        if len(lf) > 2 * max_faces or (last is not None and len(lf) >= last):
+            if len(lf) >= len(sf):
+                break  # no progress at all
+            sv, sf, target, last = lv, lf, max_faces, None  # stalled: go on from this output
+        else:  # just above the budget: tighten and retry from the same start
+            target, last = max(1, int(target * max_faces / len(lf)) - 1), len(lf)
     if len(lf) == 0 or not np.isfinite(lv).all():
         return v.copy(), f.copy()
     return lv, lf
+
+
+STAGE_ABOVE = 32  # meshes above this many times the face budget are pre-reduced in ÷3 passes
+
+
+def _simplify(v: np.ndarray, f: np.ndarray, target: int) -> tuple[np.ndarray, np.ndarray] | None:
+    """One quadric pass of fast_simplification to ``target`` faces, compacted; None if it fails."""
+    import fast_simplification
+
+    try:
+        lv, lf = fast_simplification.simplify(v, f.astype(np.int32), target_count=target)
+    except Exception:  # noqa: BLE001 - any failure: the caller keeps full resolution
+        return None
+    return _compact(np.asarray(lv, np.float64), np.asarray(lf, np.int64))
 
 
 def _compact(v: np.ndarray, f: np.ndarray) -> tuple[np.ndarray, np.ndarray]:
