@@ -59,12 +59,14 @@ def decimate(vertices: np.ndarray, faces: np.ndarray, max_faces: int = DEFAULT_M
     if len(f) <= max_faces:
         return v.copy(), f.copy()
     sv, sf = v, f  # where the next pass starts
-    while len(sf) > STAGE_ABOVE * max_faces:  # huge: ÷3 a pass down to STAGE_ABOVE × the budget
+    for _ in range(12):  # huge: ÷3 a pass down to STAGE_ABOVE × the budget (3^12 ≈ 5·10^5 × it)
+        if len(sf) <= STAGE_ABOVE * max_faces:
+            break
         out = _simplify(sv, sf, max(len(sf) // 3, STAGE_ABOVE * max_faces))
         if out is None:
             return v.copy(), f.copy()
-        if len(out[1]) >= len(sf):
-            break  # no progress: let the passes below try
+        if len(out[1]) > 0.9 * len(sf):
+            break  # (almost) no progress: let the passes below try
         sv, sf = out
     target, last = max_faces, None
     for _ in range(8):
