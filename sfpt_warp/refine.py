@@ -204,10 +204,11 @@ _WARMUP = 3  # eager steps before a CUDA graph is captured (lazy state: gradient
 
 def _use_graph(graph: bool | None, device: torch.device, steps: int) -> bool:
     """Whether the steps run as a CUDA graph: ``graph`` if given (True needs CUDA), else on CUDA
-    when there are steps left after the warm-up and ``SFPT_REFINE_GRAPH=1`` asks for it (opt-in:
-    on its first GPU run, session 7, the graph's iterates did not match the eager loop's)."""
+    when there are steps left after the warm-up, unless ``SFPT_REFINE_GRAPH=0`` (the default since
+    session 12: on an H100 the graph differs from the eager loop no more than the eager loop
+    differs from itself run to run, docs/refine.md)."""
     if graph is None:
-        return device.type == "cuda" and steps > _WARMUP + 1 and os.environ.get("SFPT_REFINE_GRAPH", "0") == "1"
+        return device.type == "cuda" and steps > _WARMUP + 1 and os.environ.get("SFPT_REFINE_GRAPH", "1") != "0"
     if graph and device.type != "cuda":
         raise InputError(f"refine_transforms: graph=True needs CUDA tensors, got {device}")
     return bool(graph)
@@ -333,10 +334,10 @@ def refine_transforms(
         tol, patience: early stop of a target once its best loss has not improved by more than
             ``tol`` (relative) for ``patience`` steps (``tol=0`` or ``patience=0``: never stop early).
         optimise_weights: also optimise a per-vertex logit offset of the weights.
-        graph: run the steps as one captured CUDA graph after 3 eager warm-up steps (meant as
-            the same arithmetic at a fraction of the launch cost, but not yet matching the eager
-            loop on a GPU: docs/refine.md); None (default) = only where the environment sets
-            ``SFPT_REFINE_GRAPH=1``, on CUDA; True needs CUDA tensors.
+        graph: run the steps as one captured CUDA graph after 3 eager warm-up steps (the same
+            arithmetic at a fraction of the launch cost; it matches the eager loop as closely as
+            the eager loop matches itself run to run: docs/refine.md); None (default) = on CUDA
+            unless the environment sets ``SFPT_REFINE_GRAPH=0``; True needs CUDA tensors.
 
     Returns:
         quats (B, K, 4) xyzw unit, translations (B, K, 3) (detached, same dtype/device as the

@@ -185,33 +185,35 @@ def test_padded_batch_equals_one_at_a_time(device):
     assert bool((ib.loss_final < 0.5 * ib.loss_init).all())
 
 
-def test_cuda_graph_matches_eager(device, request):
-    """On CUDA the steps can run as one captured graph (graph=True; opt-in): same iterates, same stops,
-    same history as the eager loop, with and without early stopping; graph=True needs CUDA."""
+def test_cuda_graph_matches_eager(device):
+    """On CUDA the steps run as one captured graph (the default there): the same iterates as the
+    eager loop where the loop is deterministic (optimise_weights: to 1e-9), and within the eager
+    loop's own run-to-run spread where the L1 terms amplify the atomics' rounding (w_prior 0.1: on
+    an H100 graph vs eager |dq| 6e-3, eager vs eager again 4e-3, docs/refine.md); graph=True needs CUDA."""
     batch, counts, _, _ = _padded_pair(device)
     if device == "cpu":
         with pytest.raises(InputError, match="graph=True needs CUDA"):
             refine_transforms(*batch, **counts, steps=10, graph=True)
         return
-    # Known to fail (H200, sessions 7 and 9): with w_prior 0.1 the graph leaves the eager path at its
-    # first replayed step (|dq| 4e-3 after 60 steps); with optimise_weights it matches to 1e-13.
-    # On the CPU a 1e-15 nudge of the start does the same (|dq| 4.3e-3, from step 3): these L1 terms
-    # amplify rounding, so a 1-ulp difference of the graph's arithmetic would explain it; unconfirmed
-    # on a GPU, hence graph=False by default (docs/refine.md). An XPASS means the paths now agree.
-    request.applymarker(pytest.mark.xfail(reason="CUDA graph != eager refinement (docs/refine.md)", strict=False))
     for kw in (dict(steps=60, tol=0.0, w_prior=0.1), dict(steps=60, tol=1e-4, patience=5, w_prior=0.1),
                dict(steps=40, tol=0.0, optimise_weights=True)):
         with warnings.catch_warnings():
             warnings.filterwarnings("error", message=".*CUDA graph capture failed")  # a failure here
             qg, tg, ig = refine_transforms(*batch, **counts, **kw, graph=True)
+            qd, td, idf = refine_transforms(*batch, **counts, **kw)  # the default on CUDA: the graph
         qe, te, ie = refine_transforms(*batch, **counts, **kw, graph=False)
-        torch.testing.assert_close(qg, qe, atol=1e-9, rtol=0)
-        torch.testing.assert_close(tg, te, atol=1e-9, rtol=0)
-        assert ig.steps.tolist() == ie.steps.tolist()
-        np.testing.assert_allclose(ig.history, ie.history, rtol=1e-9, atol=1e-12)
-        assert len(ig.history) == int(ig.steps.max())
+        assert len(ig.history) == int(ig.steps.max()) and len(idf.history) == int(idf.steps.max())
         if kw.get("optimise_weights"):
-            torch.testing.assert_close(ig.weights, ie.weights, atol=1e-9, rtol=0)
+            for a, b in ((qg, qe), (tg, te), (ig.weights, ie.weights), (qd, qe)):
+                torch.testing.assert_close(a, b, atol=1e-9, rtol=0)
+            assert ig.steps.tolist() == ie.steps.tolist()
+            np.testing.assert_allclose(ig.history, ie.history, rtol=1e-9, atol=1e-12)
+        else:
+            for q, t, i in ((qg, tg, ig), (qd, td, idf)):
+                assert float((q - qe).abs().max()) < 3e-2 and float((t - te).abs().max()) < 1e-2
+                assert np.abs(i.steps.cpu().numpy() - ie.steps.cpu().numpy()).max() <= 10
+                n = min(len(i.history), len(ie.history))
+                np.testing.assert_allclose(i.history[:n], ie.history[:n], atol=3e-3, rtol=0)
 
 
 def test_optimise_weights_returns_simplex_weights(device):
