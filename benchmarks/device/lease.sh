@@ -23,9 +23,11 @@ timeout 100 python3 -m pytest -q -p no:cacheprovider tests/test_bridge.py tests/
 grep -E "^E |FAILED|passed|failed" "$out/cuda_tests_full.txt" | cut -c1-300 | tail -40 | tee "$out/cuda_tests.txt"
 timeout 120 python3 benchmarks/device/refine_graph_check.py 2>&1 | grep -v "^Module" | tail -14 | tee "$out/refine_graph.txt"
 fi
-if [ "${BENCH_TRANSFER:-1}" = 1 ]; then  # one transfer (+ 300 refinement steps) on CUDA: docs/benchmarks.md
-  timeout 120 python3 benchmarks/bench_transfer.py --device cuda --reps 5 --refine --refine-steps 300 --profile 15 --pyprofile 30 2>&1 \
+if [ "${BENCH_TRANSFER:-1}" = 1 ]; then  # one transfer on CUDA, then with refinement (+ 300 steps): docs/benchmarks.md
+  timeout 100 python3 benchmarks/bench_transfer.py --device cuda --reps 5 --profile 15 --pyprofile 30 2>&1 \
     | grep -v "^Module" | tee "$out/transfer_cuda.txt"
+  timeout 100 python3 benchmarks/bench_transfer.py --device cuda --reps 3 --refine --refine-steps 300 2>&1 \
+    | grep -v "^Module" | tee "$out/transfer_cuda_refine.txt"
 fi
 if [ "$minutes" != 0 ]; then  # 0: install, test and time only
   GPU_DATA=$gpu_data bash benchmarks/device/train.sh "$minutes" ${2:-}
