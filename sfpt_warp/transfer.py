@@ -626,7 +626,7 @@ class PoseTransfer:
         self.cache_size = int(cache)
         self._prepared: OrderedDict[str, Prepared] = OrderedDict()
         self._halves: OrderedDict[str, MeshHalf] = OrderedDict()
-        self._batches: OrderedDict[tuple, Any] = OrderedDict()
+        self._batches: OrderedDict[str, Any] = OrderedDict()
 
     def clear_cache(self) -> None:
         """Forget the prepared meshes, their collated batches and rest halves kept for repeated transfers."""
@@ -709,7 +709,7 @@ class PoseTransfer:
         when this preparation was collated before (edges, graph and normals are host work)."""
         from sfpt_warp.batch import collate_meshes
 
-        key = (prep.key, str(self.device)) if prep.key else None
+        key = prep.key or None  # keyed like the rest halves (which also live on self.device)
         batch = self._recall(self._batches, key)
         if batch is None:
             batch = collate_meshes([(prep.net.vertices, prep.net.faces)], self.device, names=[prep.name])
