@@ -41,9 +41,8 @@ class _Count(TorchDispatchMode):
         kwargs = kwargs or {}
         self.counts[self.phase[0]] += 1
         out = func(*args, **kwargs)
-        formula = flop_registry.get(func._overloadpacket)
-        if formula is not None and func._overloadpacket in _MATMULS:
-            self.flops[self.phase[0]] += formula(*args, out_val=out, **kwargs)
+        if func._overloadpacket in _MATMULS:
+            self.flops[self.phase[0]] += flop_registry[func._overloadpacket](*args, out_val=out, **kwargs)
         return out
 
 
