@@ -270,3 +270,13 @@ def test_splice_weights_takes_the_named_parts_from_the_donor(tmp_path):
         assert f1.metadata()["spliced"].startswith("skinning from") and f0.metadata().items() <= f1.metadata().items()
     with pytest.raises(ValueError, match="unknown part"):
         splice_weights.splice(a, d, ["skin"])
+    half = splice_weights.splice(a, d, ["decoder"], alpha=0.5)  # interpolation: the midpoint
+    for k, v in half.items():
+        if k.startswith("decoder.") and v.is_floating_point():
+            torch.testing.assert_close(v, (a[k] + d[k]) / 2, rtol=0, atol=1e-6)
+        elif k.startswith("decoder."):
+            assert torch.equal(v, d[k]), k
+        else:
+            assert torch.equal(v, a[k]), k
+    with pytest.raises(ValueError, match="alpha must lie"):
+        splice_weights.splice(a, d, ["decoder"], alpha=1.5)
