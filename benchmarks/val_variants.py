@@ -37,6 +37,7 @@ def main(argv=None) -> int:
     p.add_argument("--n-anny", type=int, default=48)
     p.add_argument("--n-char", type=int, default=24)
     p.add_argument("--rest-self", action="store_true", help="also score each val character at rest onto itself")
+    p.add_argument("--digits", type=int, default=2, help="decimals of the PMD columns (4 to break ties)")
     a = p.parse_args(argv)
 
     from eval_test import rest_self_pairs  # benchmarks/eval_test.py, beside this script
@@ -76,7 +77,7 @@ def main(argv=None) -> int:
             row, sem = [], []
             for name, data in sets.items():
                 preds = m.predict_batch(data)
-                row.append(f"{np.mean([pmd(pr.verts, s.tgt_posed, s.tgt.rest) for s, pr in zip(data, preds)]):.2f}")
+                row.append(f"{np.mean([pmd(pr.verts, s.tgt_posed, s.tgt.rest) for s, pr in zip(data, preds)]):.{a.digits}f}")
                 if name in labelled_sets:  # each distinct body once (its first prediction), as the harness does
                     first = {}
                     for s, pr in zip(data, preds):
