@@ -4,7 +4,7 @@
 # files its compact cache replaces) and .gpuz (motion bank + anny cache + train characters, gzipped):
 # installs everything in the machine's temp dir (kept on a warm machine: benchmarks/device/paths.sh),
 # runs the CUDA tests and (BENCH_TRANSFER=1, default) the transfer benchmark, then trains MINUTES (with CONFIG, default train.sh's).
-# Usage: [CUDA_TESTS=0] [BENCH_TRANSFER=0] bash benchmarks/device/lease.sh MINUTES [CONFIG]   (MINUTES=0: no training)
+# Usage: [CUDA_TESTS=0] [BENCH_TRANSFER=0] [BENCH_REFINE=0] bash benchmarks/device/lease.sh MINUTES [CONFIG]   (MINUTES=0: no training)
 # Later calls on the same machine need no carried files: `bash benchmarks/device/train.sh MINUTES`.
 set -uo pipefail
 minutes=${1:-7}
@@ -26,8 +26,10 @@ fi
 if [ "${BENCH_TRANSFER:-1}" = 1 ]; then  # one transfer on CUDA, then with refinement (+ 300 steps): docs/benchmarks.md
   timeout 100 python3 benchmarks/bench_transfer.py --device cuda --reps 5 --profile 15 --pyprofile 30 2>&1 \
     | grep -v "^Module" | tee "$out/transfer_cuda.txt"
+  if [ "${BENCH_REFINE:-1}" = 1 ]; then  # BENCH_REFINE=0: not the run with refinement
   timeout 100 python3 benchmarks/bench_transfer.py --device cuda --reps 3 --refine --refine-steps 300 2>&1 \
     | grep -v "^Module" | tee "$out/transfer_cuda_refine.txt"
+  fi
 fi
 if [ "$minutes" != 0 ]; then  # 0: install, test and time only
   GPU_DATA=$gpu_data bash benchmarks/device/train.sh "$minutes" ${2:-}
