@@ -303,9 +303,9 @@ def plot_curves(run: Path) -> Path | None:
     if train:
         x = [r["samples"] for r in train]
         for key in sorted(train[-1]["loss"]):
-            y = [r["loss"].get(key, np.nan) for r in train]
-            if np.nanmax(np.abs(y)) > 0:
-                axes[0].plot(x, np.abs(y), label=key)
+            y = np.abs(np.array([r["loss"].get(key, np.nan) for r in train], dtype=float))
+            if np.nanmax(y) > 0:  # a term that is 0 at a step (e.g. no rest-only sample in it): a gap
+                axes[0].plot(x, np.where(y > 0, y, np.nan), label=key, marker=".", markersize=3)
         axes[0].set_yscale("log")
         axes[0].set_xlabel("samples")
         axes[0].set_title("training loss terms (unweighted)")
