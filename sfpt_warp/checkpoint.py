@@ -38,6 +38,14 @@ def load_tensors(path: str | os.PathLike, device: str | torch.device = "cpu") ->
         raise InputError(f"not a readable .safetensors file ({type(e).__name__}: {e})", path=p) from None
 
 
+def network_tensors(tensors: dict[str, torch.Tensor]) -> dict[str, torch.Tensor]:
+    """The network's state dict from a weights file's tensors: a bare state dict as it is, a
+    training checkpoint (``model.``-prefixed network tensors beside ``optim.`` ones) without them."""
+    if tensors and all(k.startswith("model.") for k in tensors if not k.startswith("optim.")):
+        return {k[len("model."):]: v for k, v in tensors.items() if k.startswith("model.")}
+    return tensors
+
+
 def load_fitting(model: torch.nn.Module, tensors: dict[str, torch.Tensor], path: str | os.PathLike,
                  what: str = "weights") -> None:
     """``model.load_state_dict(tensors)`` after checking that they fit: the same keys and shapes.

@@ -33,7 +33,8 @@ from tqdm.auto import tqdm
 
 from . import NUM_PARTS
 from .batch import collate_pairs
-from .checkpoint import load_fitting, load_optimizer, load_tensors, optimizer_tensors, save_json, save_tensors
+from .checkpoint import (load_fitting, load_optimizer, load_tensors, network_tensors, optimizer_tensors, save_json,
+                         save_tensors)
 from .errors import InputError
 from .losses import LossConfig, total_loss
 from .model import SFPT, MaskedBatchNorm, with_optional_state
@@ -211,12 +212,14 @@ def load_checkpoint(run: Path, model: torch.nn.Module, opt: torch.optim.Optimize
 
 
 def init_from_weights(model: torch.nn.Module, weights: str) -> None:
-    """Load network weights (a ``.safetensors`` state dict, or "bundled" for the shipped ones) into
-    ``model`` before a fresh run (fine-tuning). Raises InputError if they do not fit."""
+    """Load network weights (a ``.safetensors`` state dict or training checkpoint such as a run's
+    ``last.safetensors``, or "bundled" for the shipped ones) into ``model`` before a fresh run
+    (fine-tuning). Raises InputError if they do not fit."""
     from .weights import DEFAULT_WEIGHTS
 
     path = DEFAULT_WEIGHTS if weights == "bundled" else Path(weights)
-    load_fitting(model, with_optional_state(load_tensors(path, device="cpu")), path, what="init_weights")
+    tensors = with_optional_state(network_tensors(load_tensors(path, device="cpu")))
+    load_fitting(model, tensors, path, what="init_weights")
 
 
 def model_weights(model: torch.nn.Module) -> dict[str, torch.Tensor]:

@@ -556,17 +556,14 @@ def load_model(weights, device="cpu"):
     Raises:
         InputError: missing / unreadable file, or tensors that do not fit the network.
     """
-    from sfpt_warp.checkpoint import load_fitting, load_tensors
+    from sfpt_warp.checkpoint import load_fitting, load_tensors, network_tensors
     from sfpt_warp.model import SFPT, with_optional_state
 
     path = Path(weights)
     if path.suffix.lower() != ".safetensors":
         raise InputError("model weights must be a .safetensors file (pickled checkpoints are "
                          "never loaded)", path)
-    tensors = load_tensors(path, device="cpu")
-    if tensors and all(k.startswith("model.") for k in tensors if not k.startswith("optim.")):
-        tensors = {k[len("model."):]: v for k, v in tensors.items() if k.startswith("model.")}
-    tensors = with_optional_state(tensors)
+    tensors = with_optional_state(network_tensors(load_tensors(path, device="cpu")))
     head = tensors.get("skinning.head.weight")
     if head is None:
         raise InputError("not SFPT weights (no skinning.head.weight tensor)", path)

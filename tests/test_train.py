@@ -169,6 +169,10 @@ def test_init_weights_start_a_fresh_run_from_given_weights(tmp_path):
     got = load_tensors(Path(tmp_path / "run") / "best.safetensors")
     want = with_optional_state(load_tensors(DEFAULT_WEIGHTS))  # + entries newer than those weights
     assert set(got) == set(want) and all(torch.equal(got[k], want[k]) for k in want)
+    # a run's training checkpoint (model. + optim. tensors) works as init_weights too
+    train(_cfg(tmp_path / "d", steps=0, init_weights=str(tmp_path / "run" / "last.safetensors"), val_sources={}))
+    again = load_tensors(Path(tmp_path / "d" / "run") / "best.safetensors")
+    assert set(again) == set(want) and all(torch.equal(again[k], want[k]) for k in want)
     from sfpt_warp.checkpoint import save_tensors
 
     bad = tmp_path / "bad.safetensors"
