@@ -13,6 +13,7 @@ sfpt_install .gpuwhl_min
 tar xzf .annyslim/anny-slim.tar.gz -C "$site"
 mkdir -p "$gpu_data" && tar xzf .gpuz/gpu.tar.gz -C "$gpu_data"
 export SFPT_TEST_DEVICES=cuda
+sfpt_data_env  # the anny cache etc. for the tests that build bodies (the slim anny has no mesh data)
 out=${OUT:-device_out}
 mkdir -p "$out"
 nvidia-smi --query-gpu=name,memory.total,driver_version --format=csv,noheader
