@@ -175,9 +175,11 @@ def test_padded_batch_equals_one_at_a_time(device):
     qb, tb, ib = refine_transforms(*batch, **counts, **kw)
     qa, ta, ia = refine_transforms(*first, **kw)
     qs, ts, is_ = refine_transforms(*second, **kw)
-    # CUDA: the edge term's backward adds each vertex's edges with atomics, in no fixed order; the
-    # rounding differences (~1e-16) grow through 60 Adam steps (4e-9 on an H200, session 9)
-    atol = 1e-9 if device == "cpu" else 1e-7
+    # CUDA: the edge term's backward adds each vertex's edges with atomics, in no fixed order, and
+    # the L1 terms carry such 1e-16 differences on (docs/refine.md): the same batch run twice differs
+    # by up to 2.8e-4 / 7.4e-5 (|dq| / |dt|) with this setting, eagerly (H100, session 12) or as the
+    # CUDA graph that is the default there (H200, session 13); on the CPU the loop is exact
+    atol = 1e-9 if device == "cpu" else 3e-3
     torch.testing.assert_close(qb, torch.cat([qa, qs]), atol=atol, rtol=0)
     torch.testing.assert_close(tb, torch.cat([ta, ts]), atol=atol, rtol=0)
     assert ib.steps.tolist() == [int(ia.steps[0]), int(is_.steps[0])]
