@@ -206,7 +206,7 @@ def load_checkpoint(run: Path, model: torch.nn.Module, opt: torch.optim.Optimize
     tensors = load_tensors(weights, device=device)
     if int(tensors.get("__step__", torch.tensor(state["step"]))) != state["step"]:  # pragma: no cover
         raise InputError("checkpoint tensors and state disagree", path=run)
-    model.load_state_dict(with_optional_state({k[len("model."):]: v for k, v in tensors.items() if k.startswith("model.")}))
+    model.load_state_dict(with_optional_state(network_tensors(tensors)))
     load_optimizer(opt, tensors, state.pop("optimizer"))
     return state
 
