@@ -177,8 +177,8 @@ def test_padded_batch_equals_one_at_a_time(device):
     qs, ts, is_ = refine_transforms(*second, **kw)
     # CUDA: the edge term's backward adds each vertex's edges with atomics, in no fixed order, and
     # the L1 terms carry such 1e-16 differences on (docs/refine.md): the same batch run twice differs
-    # by up to 2.8e-4 / 7.4e-5 (|dq| / |dt|) with this setting, eagerly (H100, session 12) or as the
-    # CUDA graph that is the default there (H200, session 13); on the CPU the loop is exact
+    # by up to |dq| 2.8e-4, |dt| 7.4e-5 with this setting eagerly (H100, session 12), and by |dq| 2.8e-4
+    # as the CUDA graph that is the default there (H200, session 13); on the CPU the loop is exact
     atol = 1e-9 if device == "cpu" else 3e-3
     torch.testing.assert_close(qb, torch.cat([qa, qs]), atol=atol, rtol=0)
     torch.testing.assert_close(tb, torch.cat([ta, ts]), atol=atol, rtol=0)
