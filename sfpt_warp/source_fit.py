@@ -15,10 +15,11 @@ Gauss-Newton steps on rotation increments ``R_k ← exp([ω_k]×) R_k`` and tran
 The prior (μ > 0) keeps a part whose vertices are explained by its neighbours from being moved to
 compensate them (on the validation characters an unregularised fit transferred worse: docs/model.md).
 
-The normal equations are assembled from weight moments computed once per mesh,
-``M0_kl = Σ_i w_ik w_il``, ``M1_kl = Σ_i w_ik w_il v̄_i``, ``M2_kl = Σ_i w_ik w_il v̄_i v̄_iᵀ``, and the
-gradient from ``Σ_i w_ik v̄_i r_iᵀ``, so a step costs a few (N × K)·(K × 9) products (the LBS
-residual, the gradient) plus a (6K × 6K) solve.
+The normal equations are assembled from the homogeneous weight moments computed once per mesh,
+``M_kl = Σ_i w_ik w_il h_i h_iᵀ`` (h_i = [v̄_i; 1]: ``M0 = Σ w w``, ``M1 = Σ w w v̄``, ``M2 = Σ w w v̄ v̄ᵀ``
+in one (4 × 4) block), and the gradient from ``Σ_i w_ik h_i r_iᵀ``, so a step costs a few
+(N × K)·(K × 12) products (the LBS residual, the gradient), a handful of small einsums and a
+(6K × 6K) solve: ~100 torch operations a step, which matters on a GPU, where each costs host time.
 
 Shapes: rest, posed (B, N, 3) in height-1 units (the network's space), weights (B, N, K) rows on
 the simplex, centres (B, K, 3), rotations (B, K, 3, 3) (column-vector convention), translations
@@ -28,6 +29,8 @@ float64, returned in the input dtype, no autograd (a fit, not a layer).
 
 from __future__ import annotations
 
+import functools
+import math
 from dataclasses import dataclass
 
 import torch
@@ -47,47 +50,57 @@ class FitInfo:
     accepted: torch.Tensor
 
 
+@functools.lru_cache(maxsize=16)
+def _minus_levi_civita(dtype: torch.dtype, device: torch.device) -> torch.Tensor:
+    """(3, 3, 3) −ε_abc (ε_012 = 1), made once per dtype and device: ``_skew`` and ``_vee`` are
+    single products with it (exact: every term is 0 or ±1 times an entry)."""
+    e = torch.zeros(3, 3, 3, dtype=dtype)
+    e[0, 2, 1] = e[2, 1, 0] = e[1, 0, 2] = 1.0
+    e[0, 1, 2] = e[1, 2, 0] = e[2, 0, 1] = -1.0
+    return e.to(device)
+
+
 def _skew(v: torch.Tensor) -> torch.Tensor:
-    """(..., 3) → (..., 3, 3) with ``_skew(a) @ b = a × b``."""
-    x, y, z = v.unbind(-1)
-    o = torch.zeros_like(x)
-    return torch.stack([o, -z, y, z, o, -x, -y, x, o], dim=-1).reshape(*v.shape, 3)
+    """(..., 3) → (..., 3, 3) with ``_skew(a) @ b = a × b`` (entries −ε_ijm a_m)."""
+    return torch.einsum("ijm,...m->...ij", _minus_levi_civita(v.dtype, v.device), v)
 
 
 def _vee(M: torch.Tensor) -> torch.Tensor:
     """(..., 3, 3) → (..., 3): (M_32 − M_23, M_13 − M_31, M_21 − M_12), twice the axial vector of
-    M's skew part (``_vee(_skew(a)) = 2a``)."""
-    return torch.stack([M[..., 2, 1] - M[..., 1, 2], M[..., 0, 2] - M[..., 2, 0], M[..., 1, 0] - M[..., 0, 1]], -1)
+    M's skew part (``_vee(_skew(a)) = 2a``; entries −ε_abc M_bc)."""
+    return torch.einsum("abc,...bc->...a", _minus_levi_civita(M.dtype, M.device), M)
 
 
 def _exp(w: torch.Tensor) -> torch.Tensor:
-    """Rodrigues: (..., 3) rotation vectors → (..., 3, 3) rotations (exact at 0, any angle)."""
-    th2 = (w * w).sum(-1, keepdim=True)[..., None]
-    th = th2.sqrt()
-    small = th2 < 1e-12
-    a = torch.where(small, 1.0 - th2 / 6.0, torch.sin(th) / th.clamp_min(1e-30))
-    b = torch.where(small, 0.5 - th2 / 24.0, (1.0 - torch.cos(th)) / th2.clamp_min(1e-30))
+    """Rodrigues: (..., 3) rotation vectors → (..., 3, 3) rotations (exact at 0, any angle):
+    ``I + sinc(θ) S + ½ sinc²(θ/2) S²`` (S = [w]×, sinc(x) = sin x / x; ½ sinc²(θ/2) = (1 − cos θ)/θ²)."""
+    th = torch.linalg.vector_norm(w, dim=-1, keepdim=True)[..., None]
+    a = torch.sinc(th / math.pi)
+    b = 0.5 * torch.sinc(th / (2.0 * math.pi)).square()
     S = _skew(w)
     return torch.eye(3, dtype=w.dtype, device=w.device) + a * S + b * (S @ S)
 
 
-def _blend(W: torch.Tensor, R: torch.Tensor, C: torch.Tensor, t: torch.Tensor):
-    """Per-vertex blended affine map of LBS: A_i = Σ_k w_ik R_k (B, N, 3, 3), b_i = Σ_k w_ik (C_k + t_k − R_k C_k)."""
-    B, N, K = W.shape
-    A = (W @ R.reshape(B, K, 9)).reshape(B, N, 3, 3)
-    b = W @ (C + t - (R @ C[..., None])[..., 0])
-    return A, b
+def _affine(R: torch.Tensor, C: torch.Tensor, t: torch.Tensor) -> torch.Tensor:
+    """Per-part affine map of LBS as (B, K, 3, 4) ``[R_k | C_k + t_k − R_k C_k]`` (acts on [v̄; 1])."""
+    return torch.cat([R, (C + t - (R @ C[..., None])[..., 0])[..., None]], -1)
 
 
 def lbs_residual(rest, posed, weights, centres, rotations, translations, mask):
     """(B, N, 3) ``LBS(R, t) − posed`` on valid rows, 0 on padding (``mask`` (B, N) float)."""
-    A, b = _blend(weights, rotations, centres, translations)
-    return ((A @ rest[..., None])[..., 0] + b - posed) * mask[..., None]
+    h = torch.cat([rest, torch.ones_like(rest[..., :1])], -1)
+    return _residual_h(h * mask[..., None], posed * mask[..., None], weights, _affine(rotations, centres, translations))
+
+
+def _residual_h(h: torch.Tensor, posed: torch.Tensor, W: torch.Tensor, T: torch.Tensor) -> torch.Tensor:
+    """``Σ_k w_ik T_k h_i − p_i`` (B, N, 3) from homogeneous rest points h (B, N, 4) (zero rows on
+    padding, with ``posed`` zero there too: the residual is then 0 there) and T (B, K, 3, 4)."""
+    return torch.einsum("bnk,bkij,bnj->bni", W, T, h) - posed
 
 
 def _energy(r, n, R, t, R0, t0, mass, mu, rho2):
     """Objective and data term per mesh (B,); the rotation prior is ρ² (3 − tr R R0ᵀ) ≈ ρ² θ²."""
-    data = (r * r).sum((1, 2)) / n
+    data = r.square().sum((1, 2)) / n
     if mu == 0:
         return data, data
     cos_term = 3.0 - (R * R0).sum((-1, -2))  # 3 − tr(R R0ᵀ) = 2 (1 − cos θ)
@@ -109,6 +122,14 @@ def _moments(W: torch.Tensor, x: torch.Tensor):
     M2[..., iu[0], iu[1]] = M[..., 4:]
     M2[..., iu[1], iu[0]] = M[..., 4:]
     return M[..., 0], M[..., 1:4], M2
+
+
+def _homogeneous_moments(W: torch.Tensor, x: torch.Tensor) -> torch.Tensor:
+    """(B, K, K, 4, 4) ``Σ_i w_ik w_il h_i h_iᵀ`` with h_i = [v̄_i; 1] (from :func:`_moments`)."""
+    M0, M1, M2 = _moments(W, x)
+    top = torch.cat([M2, M1[..., :, None]], -1)  # (B, K, K, 3, 4)
+    bottom = torch.cat([M1, M0[..., None]], -1)[..., None, :]  # (B, K, K, 1, 4)
+    return torch.cat([top, bottom], -2)
 
 
 @torch.no_grad()
@@ -144,66 +165,70 @@ def fit_lbs_transforms(rest: torch.Tensor, posed: torch.Tensor, weights: torch.T
     R0, t0 = R.clone(), t.clone()
     if n_verts is None:
         mask = torch.ones(B, N, dtype=dt, device=x.device)
+        h, pm = torch.cat([x, mask[..., None]], -1), p
     else:
         mask = (torch.arange(N, device=x.device)[None] < n_verts.to(x.device)[:, None]).to(dt)
-    W = W * mask[..., None]
+        W = W * mask[..., None]
+        h, pm = torch.cat([x, mask[..., None]], -1) * mask[..., None], p * mask[..., None]
+    # h (B, N, 4): homogeneous rest points [v̄_i; 1], zero on padding, as pm (posed): every
+    # residual below is then 0 on padded rows without a mask
     n = mask.sum(1).clamp_min(1.0)  # (B,)
     mass = W.sum(1) / n[:, None]  # (B, K)
     rho2 = float(rho) ** 2
 
-    r = lbs_residual(x, p, W, C, R, t, mask)
+    r = _residual_h(h, pm, W, _affine(R, C, t))
     energy, mse = _energy(r, n, R, t, R0, t0, mass, mu, rho2)
     info = FitInfo(energy.clone(), energy.clone(), mse.clone(), mse.clone(), torch.zeros(B, dtype=torch.long, device=x.device))
     if iters <= 0 or K == 0:
         return rotations, translations, info
 
-    # Weight moments (once): the normal equations of every step are built from these.
-    M0, M1, M2 = _moments(W, x)
-    Ck, Cl = C[:, :, None, :], C[:, None, :, :]  # (B, K, 1, 3), (B, 1, K, 3)
-    # P_kl = Σ_i w_ik w_il (v̄_i − C_k)(v̄_i − C_l)ᵀ;  Q1_kl = Σ w w (v̄ − C_k);  Q2_kl = Σ w w (v̄ − C_l)
-    P = (M2 - M1[..., :, None] * Cl[..., None, :] - Ck[..., :, None] * M1[..., None, :]
-         + M0[..., None, None] * Ck[..., :, None] * Cl[..., None, :])
-    Q1 = M1 - M0[..., None] * Ck
-    Q2 = M1 - M0[..., None] * Cl
-    eye3 = torch.eye(3, dtype=dt, device=x.device)
-    H_tt = (M0[..., None, None] * eye3) / n[:, None, None, None, None]
+    # The linearised residual is r_i + Σ_k w_ik J_ik [ω_k; τ_k] with J_ik = [−[a_ik]× | I],
+    # a_ik = R_k (v̄_i − C_k) = A_k h_i, A_k = [R_k | −R_k C_k] (3 × 4). J is linear in h:
+    # J_ik = Σ_a h_ia B_ka, B_ka = [−[A_k e_a]× | δ_a3 I] (3 × 6), so the normal equations are
+    #   H_kl = Σ_ab M_klab B_kaᵀ B_lb / n,  g_k = Σ_a B_kaᵀ G_ka / n,
+    # with the homogeneous weight moments M_kl = Σ_i w_ik w_il h_i h_iᵀ (once per mesh) and
+    # G_ka = Σ_i w_ik h_ia r_i (one (K × N) @ (N × 12) product per step).
+    Mn = _homogeneous_moments(W, x) / n[:, None, None, None, None]  # (B, K, K, 4, 4)
+    levi = -_minus_levi_civita(dt, x.device)  # ε
+    trans_part = torch.zeros(4, 3, 3, dtype=dt, device=x.device)
+    trans_part[3] = torch.eye(3, dtype=dt, device=x.device)  # δ_a3 I
+    trans_part = trans_part.expand(B, K, 4, 3, 3)
+    Wt = W.transpose(1, 2)  # (B, K, N)
+    n3 = n.view(B, 1, 1)
     if mu:
         prior_d = mu * torch.cat([rho2 * mass[..., None].expand(B, K, 3), mass[..., None].expand(B, K, 3)], -1)
+        H_prior = torch.diag_embed(prior_d.reshape(B, 6 * K))
+        R0t = R0.transpose(-1, -2)
     lam = torch.full((B,), float(damping), dtype=dt, device=x.device)
     done = torch.zeros(B, dtype=torch.bool, device=x.device)
     for _ in range(int(iters)):
-        # Gauss-Newton system per mesh, (6K × 6K), unknowns per part [ω_k (3), τ_k (3)], all / n.
-        # Linearised residual: r_i + Σ_k w_ik (ω_k × a_ik + τ_k), a_ik = R_k (v̄_i − C_k).
-        S = torch.einsum("bkij,bkljm,blnm->bklin", R, P, R) / n[:, None, None, None, None]  # Σ w w a_k a_lᵀ
-        mk = torch.einsum("bkij,bklj->bkli", R, Q1) / n[:, None, None, None]  # Σ w w a_k
-        ml = torch.einsum("blij,bklj->bkli", R, Q2) / n[:, None, None, None]  # Σ w w a_l
-        trS = S.diagonal(dim1=-2, dim2=-1).sum(-1)
-        H_rr = trS[..., None, None] * eye3 - S.transpose(-1, -2)
-        H = torch.cat([torch.cat([H_rr, _skew(mk)], -1), torch.cat([-_skew(ml), H_tt], -1)], -2)
-        H = H.permute(0, 1, 3, 2, 4).reshape(B, 6 * K, 6 * K)
-        # g_k = Σ_i w_ik [a_ik × r_i ; r_i]. With G_k = Σ_i w_ik v̄_i r_iᵀ: Σ_i w_ik (R_k v̄_i) × r_i
-        # = (ε_abc (R_k G_k)_bc)_a = −vee(R_k G_k); the centre's part is (R_k C_k) × Σ_i w_ik r_i.
-        g_t = W.transpose(1, 2) @ r  # (B, K, 3)
-        G = (W.transpose(1, 2) @ (x[..., :, None] * r[..., None, :]).reshape(B, N, 9)).reshape(B, K, 3, 3)
-        g_r = -_vee(R @ G) - torch.linalg.cross((R @ C[..., None])[..., 0], g_t, dim=-1)
-        g = torch.cat([g_r, g_t], -1) / n[:, None, None]  # (B, K, 6)
+        RC = (R @ C[..., None])[..., 0]  # (B, K, 3)
+        A = torch.cat([R, -RC[..., None]], -1)  # (B, K, 3, 4)
+        # −[A e_a]×_ij = ε_ijm A_ma (the rotation columns of B_ka), then the translation columns
+        Bm = torch.cat([torch.einsum("ijm,bkma->bkaij", levi, A), trans_part], -1)  # (B, K, 4, 3, 6)
+        H = torch.einsum("bklac,bkaij,blcim->bkjlm", Mn, Bm, Bm).reshape(B, 6 * K, 6 * K)
+        G = (Wt @ (h[..., :, None] * r[..., None, :]).reshape(B, N, 12)).reshape(B, K, 4, 3)
+        g = torch.einsum("bkaij,bkai->bkj", Bm, G) / n3  # (B, K, 6)
         if mu:
             # half-gradient of μ m ρ² (3 − tr R R0ᵀ) w.r.t. a left increment ω: ½ μ m ρ² vee(R R0ᵀ)
             # (= μ m ρ² φ for a small angle φ; the GN Hessian of the term is μ m ρ² I)
-            g = g + prior_d * torch.cat([0.5 * _vee(R @ R0.transpose(-1, -2)), t - t0], -1)
-            H = H + torch.diag_embed(prior_d.reshape(B, 6 * K))
+            g = g + prior_d * torch.cat([0.5 * _vee(R @ R0t), t - t0], -1)
+            H = H + H_prior
         diag = H.diagonal(dim1=-2, dim2=-1)
         floor = 1e-12 * diag.mean(-1, keepdim=True).clamp_min(1e-30)  # empty parts: no motion
-        A = H + torch.diag_embed(lam[:, None] * diag + floor)
-        delta = -torch.linalg.solve(A, g.reshape(B, 6 * K, 1))[..., 0].reshape(B, K, 6)
-        R_new = _exp(delta[..., :3]) @ R
-        t_new = t + delta[..., 3:]
-        r_new = lbs_residual(x, p, W, C, R_new, t_new, mask)
+        # solve_ex: no host read of the factorisation's status (a singular system gives a non-finite
+        # step, whose energy is not lower: rejected below)
+        sol = torch.linalg.solve_ex(H + torch.diag_embed(lam[:, None] * diag + floor), g.reshape(B, 6 * K, 1))[0]
+        delta = sol.reshape(B, K, 6)
+        R_new = _exp(-delta[..., :3]) @ R
+        t_new = t - delta[..., 3:]
+        r_new = _residual_h(h, pm, W, _affine(R_new, C, t_new))
         e_new, mse_new = _energy(r_new, n, R_new, t_new, R0, t0, mass, mu, rho2)
         ok = e_new < energy  # (B,)
-        R = torch.where(ok[:, None, None, None], R_new, R)
-        t = torch.where(ok[:, None, None], t_new, t)
-        r = torch.where(ok[:, None, None], r_new, r)
+        ok3 = ok.view(B, 1, 1)
+        R = torch.where(ok3[..., None], R_new, R)
+        t = torch.where(ok3, t_new, t)
+        r = torch.where(ok3, r_new, r)
         gain = torch.where(ok, (energy - e_new) / energy.clamp_min(1e-300), torch.zeros_like(energy))
         energy = torch.where(ok, e_new, energy)
         mse = torch.where(ok, mse_new, mse)
