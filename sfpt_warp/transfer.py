@@ -672,7 +672,9 @@ class PoseTransfer:
             for m in hit.warnings:  # a cached preparation warns as the first one did
                 warnings.warn(m, TransferWarning, stacklevel=3)
             return hit
-        net = prepare_for_network(mesh, max_faces=self.max_faces, name=role)  # runs check_mesh
+        # runs check_mesh; on CUDA the maps' closest-point searches run there too (the same maps)
+        net = prepare_for_network(mesh, max_faces=self.max_faces, name=role,
+                                  device=str(self.device) if self.device.type == "cuda" else None)
         msgs = list(net.warnings)
         msgs += orientation_warnings(mesh.vertices, role)
         if net.decimated:

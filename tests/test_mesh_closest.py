@@ -116,6 +116,31 @@ def test_kernel_on_each_device(device):
                           wp.empty(3, dtype=wp.float64))
 
 
+def test_map_back_and_preparation_on_each_device(device):
+    """The map back built by the Warp query on ``device`` (the pose-transfer pipeline's CUDA device)
+    ties every vertex to a closest point as far as the numpy reference's, and rebuilds the mesh; a
+    preparation with that device gives the same network mesh and the same maps' results."""
+    from sfpt_warp.demo import ASSETS_DIR
+    from sfpt_warp.mesh.prepare import prepare_for_network
+
+    body = trimesh.load(ASSETS_DIR / "target_heavy.ply", process=False).subdivide()
+    v, f = np.asarray(body.vertices, float), np.asarray(body.faces)
+    lv, lf = decimate(v, f, 2000)
+    mb = build_map_back(v, lv, lf, device=device)
+    _, _, rdist = closest_triangles_numpy(v, lv, lf)
+    q = np.einsum("nk,nkd->nd", mb.bary, lv[mb.corners])
+    _, tie = tolerances(lv, v)
+    np.testing.assert_allclose(np.linalg.norm(v - q, axis=1), rdist, rtol=0, atol=2 * tie + 1e-15)
+    np.testing.assert_allclose(mb.apply_positions(lv), v, rtol=0, atol=1e-12)
+    ref = prepare_for_network((v, f), max_faces=2000)
+    got = prepare_for_network((v, f), max_faces=2000, device=device)
+    np.testing.assert_array_equal(got.vertices, ref.vertices)
+    np.testing.assert_array_equal(got.faces, ref.faces)
+    moved = ref.vertices * 1.1 + 0.05
+    np.testing.assert_allclose(got.to_file(moved), ref.to_file(moved), rtol=0, atol=1e-9)
+    np.testing.assert_allclose(got.to_network(v), ref.to_network(v), rtol=0, atol=1e-6)
+
+
 def test_bad_arguments():
     v = np.eye(3)
     with pytest.raises(InputError, match="method"):

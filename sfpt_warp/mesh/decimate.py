@@ -166,7 +166,8 @@ def closest_point_on_triangles(p: np.ndarray, a: np.ndarray, b: np.ndarray, c: n
 
 def closest_triangles(points: np.ndarray, vertices: np.ndarray, faces: np.ndarray,
                       k: int = 8, chunk: int = 8192, progress: bool | None = None,
-                      method: str = "auto") -> tuple[np.ndarray, np.ndarray, np.ndarray]:
+                      method: str = "auto", device: str | None = None
+                      ) -> tuple[np.ndarray, np.ndarray, np.ndarray]:
     """Exact closest point on a triangle mesh for each query point.
 
     ``method="warp"``: Warp's BVH (``sfpt_kernels.closest``, on the CPU, or on CUDA where Warp
@@ -182,6 +183,9 @@ def closest_triangles(points: np.ndarray, vertices: np.ndarray, faces: np.ndarra
         vertices: (M, 3), faces: (F, 3) the target mesh (F >= 1).
         k, chunk, progress: the numpy method's candidates, block size and progress bar.
         method: "auto", "warp" or "numpy".
+        device: the Warp device of the warp method ("cpu", "cuda", "cuda:0", ...; None: Warp's
+            CPU backend where it has one, else CUDA). A CUDA device gives the same distances (float64
+            either way), and at ~5k points it is much faster than Warp's single-threaded CPU backend.
     Returns:
         tri (P,) int64 triangle index, bary (P, 3) barycentrics of the closest point,
         dist (P,) float64 distance.
@@ -194,7 +198,7 @@ def closest_triangles(points: np.ndarray, vertices: np.ndarray, faces: np.ndarra
     if len(f) == 0:
         raise InputError("cannot map onto a mesh without faces")
     if method == "warp" or (method == "auto" and len(p)):
-        device = _warp_device()
+        device = _warp_device() if device is None else str(device)
         if device is not None:
             return _closest_triangles_warp(p, v, f, device)
         if method == "warp":
@@ -454,12 +458,12 @@ class MapBack:
 
 
 def build_map_back(points: np.ndarray, low_vertices: np.ndarray, low_faces: np.ndarray,
-                   k: int = 8, method: str = "auto") -> MapBack:
+                   k: int = 8, method: str = "auto", device: str | None = None) -> MapBack:
     """Tie full-resolution points (N, 3) to a low-resolution mesh (exact closest triangle).
 
     Points and low-resolution mesh in the same frame and units (e.g. both normalised).
     Degenerate low-resolution triangles are not used as targets (their frame is undefined).
-    ``method``: of :func:`closest_triangles`.
+    ``method``, ``device``: of :func:`closest_triangles`.
     """
     p = np.asarray(points, dtype=np.float64).reshape(-1, 3)
     lv = np.asarray(low_vertices, dtype=np.float64)
@@ -468,7 +472,7 @@ def build_map_back(points: np.ndarray, low_vertices: np.ndarray, low_faces: np.n
     good = np.nonzero(np.abs(frames[:, 2]).sum(axis=1) > 0)[0]
     if len(good) == 0:
         raise InputError("the low-resolution mesh has no non-degenerate triangle to map onto")
-    t_local, bary, _ = closest_triangles(p, lv, lf[good], k=k, method=method)
+    t_local, bary, _ = closest_triangles(p, lv, lf[good], k=k, method=method, device=device)
     tri = good[t_local]
     corners = lf[tri]
     q = np.einsum("nk,nkd->nd", bary, lv[corners])

@@ -12,6 +12,8 @@ The returned ``NetworkMesh`` knows how to
 from __future__ import annotations
 
 from dataclasses import dataclass
+from functools import partial
+from typing import Callable
 
 import numpy as np
 
@@ -50,7 +52,7 @@ class NetworkMesh:
     faces: np.ndarray
     norm: Normalization
     map_back: MapBack
-    _map_down: MapBack | tuple  # a MapBack, or (low vertices, welded vertices, welded faces) to build it from
+    _map_down: MapBack | Callable[[], MapBack]  # a MapBack, or what builds it on first use
     weld_map: np.ndarray
     weld_first: np.ndarray
     up: str = "+y"
@@ -64,7 +66,7 @@ class NetworkMesh:
     @property
     def map_down(self) -> MapBack:
         if not isinstance(self._map_down, MapBack):
-            self._map_down = build_map_back(*self._map_down)
+            self._map_down = self._map_down()
         return self._map_down
 
     @property
@@ -106,7 +108,7 @@ class NetworkMesh:
 
 def prepare_for_network(mesh: Mesh | tuple[np.ndarray, np.ndarray],
                         max_faces: int = DEFAULT_MAX_FACES, weld_tol: float = 1e-6,
-                        name: str = "target") -> NetworkMesh:
+                        name: str = "target", device: str | None = None) -> NetworkMesh:
     """Weld -> normalise -> decimate a mesh for the network, keeping exact maps back.
 
     Args:
@@ -115,6 +117,8 @@ def prepare_for_network(mesh: Mesh | tuple[np.ndarray, np.ndarray],
         max_faces: the network's face budget (default 5000).
         weld_tol: weld tolerance relative to the bbox diagonal.
         name: the mesh's role in check_mesh's messages ("target", "source rest", ...).
+        device: the Warp device of the closest-point searches of the maps (``closest_triangles``;
+            None: Warp's CPU backend). The pose-transfer pipeline passes its CUDA device.
     Returns:
         NetworkMesh (see its attributes; ``warnings`` = check_mesh's). Raises InputError for
         unusable meshes (check_mesh).
@@ -140,8 +144,8 @@ def prepare_for_network(mesh: Mesh | tuple[np.ndarray, np.ndarray],
     lv, lf = decimate(wv, wf, max_faces)
     decimated = len(lf) < len(wf)
     if decimated:
-        map_back = build_map_back(wv, lv, lf).compose(wmap)
-        map_down = (lv, wv, wf)  # built lazily (NetworkMesh.map_down)
+        map_back = build_map_back(wv, lv, lf, device=device).compose(wmap)
+        map_down = partial(build_map_back, lv, wv, wf, device=device)  # built lazily (NetworkMesh.map_down)
     else:
         lv, lf = wv, wf
         map_back = identity_map_back(wmap, lf)
