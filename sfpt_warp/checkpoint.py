@@ -38,6 +38,18 @@ def load_tensors(path: str | os.PathLike, device: str | torch.device = "cpu") ->
         raise InputError(f"not a readable .safetensors file ({type(e).__name__}: {e})", path=p) from None
 
 
+def load_metadata(path: str | os.PathLike) -> dict[str, str]:
+    """The string metadata of a .safetensors file (header only, no tensors read); InputError if bad."""
+    from safetensors import safe_open
+
+    p = Path(path)
+    try:
+        with safe_open(str(p), framework="pt") as f:
+            return dict(f.metadata() or {})
+    except Exception as e:  # noqa: BLE001 - several types for missing / corrupt files
+        raise InputError(f"not a readable .safetensors file ({type(e).__name__}: {e})", path=p) from None
+
+
 def network_tensors(tensors: dict[str, torch.Tensor]) -> dict[str, torch.Tensor]:
     """The network's state dict from a weights file's tensors: a bare state dict as it is, a
     training checkpoint (``model.``-prefixed network tensors beside ``optim.`` ones) without them."""

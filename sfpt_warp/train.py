@@ -3,8 +3,10 @@
 ``sfpt train --config FILE`` runs :func:`train_from_config`. A run folder holds
 
 - ``last.safetensors`` + ``last.json``: model and optimiser tensors, and the JSON state (step,
-  samples seen, config, best validation score), written atomically every ``ckpt_every`` steps, so
-  a run killed at any moment resumes losing at most one checkpoint interval;
+  samples seen, config, best validation score; inside the tensors file's metadata as well, so that
+  one atomic write holds a whole checkpoint), written every ``ckpt_every`` steps, so a run killed
+  at any moment resumes losing at most one checkpoint interval (metrics rows logged after that
+  checkpoint are dropped on resume);
 - ``best.safetensors``: the model weights with the best validation PMD so far;
 - ``metrics.jsonl``: one JSON line per logged step and per validation;
 - ``curves.png``: losses and validation PMD.
@@ -33,8 +35,9 @@ from tqdm.auto import tqdm
 
 from . import NUM_PARTS
 from .batch import collate_pairs
-from .checkpoint import (load_fitting, load_optimizer, load_tensors, network_tensors, optimizer_tensors, save_json,
-                         save_tensors)
+from .atomic import write_atomic
+from .checkpoint import (load_fitting, load_metadata, load_optimizer, load_tensors, network_tensors,
+                         optimizer_tensors, save_json, save_tensors)
 from .errors import InputError
 from .losses import LossConfig, total_loss
 from .model import SFPT, MaskedBatchNorm, with_optional_state
@@ -189,26 +192,58 @@ def build_val_sets(specs: dict, seed: int, n: int, device: torch.device) -> dict
 
 
 def save_checkpoint(run: Path, model: torch.nn.Module, opt: torch.optim.Optimizer, state: dict) -> None:
-    """Atomically write last.safetensors (model + optimiser) and then last.json (state)."""
+    """Atomically write last.safetensors (model + optimiser tensors, and the JSON state in its
+    metadata: one file, so one atomic write, holds a consistent checkpoint), then last.json (the
+    same state, for people and scripts)."""
     tensors = {f"model.{k}": v for k, v in model.state_dict().items()}
     opt_t, opt_state = optimizer_tensors(opt)
     tensors.update(opt_t)
-    save_tensors(run / "last.safetensors", tensors, metadata={"step": state["step"]})
-    save_json(run / "last.json", {**state, "optimizer": opt_state})
+    full = {**state, "optimizer": opt_state}
+    save_tensors(run / "last.safetensors", tensors, metadata={"step": state["step"], "state": json.dumps(full)})
+    save_json(run / "last.json", full)
 
 
 def load_checkpoint(run: Path, model: torch.nn.Module, opt: torch.optim.Optimizer, device) -> dict | None:
-    """Restore the last checkpoint of ``run`` if there is one; returns its state (None: fresh run)."""
+    """Restore the last checkpoint of ``run`` if there is one; returns its state (None: fresh run).
+
+    The state comes from last.safetensors' own metadata, so a run killed between writing it and
+    last.json resumes from the tensors' step; checkpoints without it (before session 14) read
+    last.json, which must then be at the tensors' step."""
     meta, weights = run / "last.json", run / "last.safetensors"
-    if not (meta.is_file() and weights.is_file()):
+    if not weights.is_file():
         return None
-    state = json.loads(meta.read_text())
+    header = load_metadata(weights)
+    if "state" in header:
+        state = json.loads(header["state"])
+    elif meta.is_file():
+        state = json.loads(meta.read_text())
+        if "step" in header and int(header["step"]) != state["step"]:
+            raise InputError(f"last.safetensors is at step {header['step']} but last.json at step "
+                             f"{state['step']} (a run killed between the two writes): delete both to "
+                             "start again, or resume from a copy of a matching pair", path=run)
+    else:
+        return None
     tensors = load_tensors(weights, device=device)
-    if int(tensors.get("__step__", torch.tensor(state["step"]))) != state["step"]:  # pragma: no cover
-        raise InputError("checkpoint tensors and state disagree", path=run)
     model.load_state_dict(with_optional_state(network_tensors(tensors)))
     load_optimizer(opt, tensors, state.pop("optimizer"))
     return state
+
+
+def _drop_metrics_after(path: Path, step: int) -> None:
+    """Keep the metrics rows up to ``step`` (a resumed run's checkpoint): rows the interrupted run
+    logged after its last checkpoint, and a line torn by the kill, would otherwise stay beside the
+    resumed run's rows for the same steps."""
+    if not path.is_file():
+        return
+    keep = []
+    for line in path.read_text().splitlines():
+        try:
+            row = json.loads(line)
+        except json.JSONDecodeError:
+            continue
+        if row.get("step", 0) <= step:
+            keep.append(line)
+    write_atomic(path, "".join(k + "\n" for k in keep))
 
 
 def init_from_weights(model: torch.nn.Module, weights: str) -> None:
@@ -425,6 +460,8 @@ def train(cfg: TrainConfig, sources: dict | None = None, val_sets: dict | None =
     if rank == 0:
         run.mkdir(parents=True, exist_ok=True)
         save_json(run / "config.json", dataclasses.asdict(cfg))
+    if rank == 0 and resumed:
+        _drop_metrics_after(run / "metrics.jsonl", state["step"])
     log = open(run / "metrics.jsonl", "a") if rank == 0 else None
     gen = torch.Generator(device=device).manual_seed(cfg.seed * 1000 + rank)
     amp = device.type == "cuda" and cfg.precision == "bf16"

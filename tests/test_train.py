@@ -88,6 +88,44 @@ def test_resume_after_interruption_matches_uninterrupted(tmp_path):
         torch.testing.assert_close(wa[k], wb[k], rtol=1e-4, atol=1e-6)
 
 
+def test_a_kill_between_the_checkpoint_files_resumes_from_the_tensors(tmp_path):
+    """Killed after last.safetensors (step 8) was written but before last.json (still step 4):
+    the state travels inside the tensors file, so the run resumes at step 8, not at step 4 with
+    step 8's weights; and metrics.jsonl rows logged after the checkpoint by the killed run are
+    dropped on resume instead of appearing twice."""
+    full = _cfg(tmp_path / "a", steps=12, ckpt_every=4)
+    train(full)
+    run = Path(_cfg(tmp_path / "b").out_dir)
+    train(_cfg(tmp_path / "b", steps=4, ckpt_every=4))
+    stale = (run / "last.json").read_text()
+    train(_cfg(tmp_path / "b", steps=8, ckpt_every=4))
+    (run / "last.json").write_text(stale)  # the kill: the json of step 4 beside the tensors of step 8
+    rows = [json.loads(x) for x in (Path(full.out_dir) / "metrics.jsonl").read_text().splitlines()]
+    with open(run / "metrics.jsonl", "a") as f:  # the killed run had logged steps 9 and 10
+        for r in rows:
+            if r["kind"] == "train" and r["step"] in (9, 10):
+                f.write(json.dumps(r) + "\n")
+    state = train(_cfg(tmp_path / "b", steps=12, ckpt_every=4)).state
+    assert state["step"] == 12
+    la, lb = _losses(Path(full.out_dir)), _losses(run)
+    assert len(lb) == 12
+    np.testing.assert_allclose(la, lb, rtol=1e-4, atol=1e-6)
+    assert json.loads((run / "last.json").read_text())["step"] == 12
+
+
+def test_an_old_checkpoint_whose_files_disagree_is_a_clear_error(tmp_path):
+    """Checkpoints written before the state moved into the tensors file: a last.json at another
+    step than last.safetensors' is refused with a message naming the run, not resumed wrongly."""
+    from safetensors.torch import save_file
+
+    cfg = _cfg(tmp_path, steps=4, ckpt_every=4)
+    train(cfg)
+    run = Path(cfg.out_dir)
+    save_file(load_tensors(run / "last.safetensors"), str(run / "last.safetensors"), metadata={"step": "8"})
+    with pytest.raises(InputError, match="step 8 but last.json at step 4"):
+        train(_cfg(tmp_path, steps=8, ckpt_every=4))
+
+
 def test_bad_config_is_a_clear_error(tmp_path):
     p = tmp_path / "c.json"
     p.write_text(json.dumps({"stepz": 3}))
