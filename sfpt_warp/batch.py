@@ -28,6 +28,7 @@ __all__ = [
     "PairBatch",
     "collate_meshes",
     "collate_frames",
+    "stack_meshes",
     "collate_characters",
     "collate_pairs",
     "vertex_normals_torch",
@@ -275,6 +276,33 @@ def collate_frames(rest: MeshBatch, frames: Sequence[np.ndarray], faces: np.ndar
         nbr_dst=(rest.nbr_dst.unsqueeze(0) + off).reshape(-1),
         nbr_src=(rest.nbr_src.unsqueeze(0) + off).reshape(-1),
         valid_rows=(rest.valid_rows.unsqueeze(0) + off).reshape(-1),
+    )
+
+
+def stack_meshes(batches: Sequence[MeshBatch]) -> MeshBatch:
+    """One padded batch of several one-mesh batches, on their device without host work: equal,
+    tensor for tensor, to ``collate_meshes`` of the meshes together (tested), from batches that
+    are already collated (so a pair's rest halves can run as one network batch on the GPU).
+    Args:
+        batches: MeshBatches of one (unpadded) mesh each, on one device.
+    """
+    if len(batches) == 0 or any(b.batch_size != 1 for b in batches):
+        raise InputError("stack_meshes: needs one or more batches of one mesh each")
+    N = max(b.max_verts for b in batches)
+    E = max(b.edges.shape[1] for b in batches)
+    Fm = max(b.faces.shape[1] for b in batches)
+    rows = lambda x, n: F.pad(x, (0, 0) * (x.dim() - 2) + (0, n - x.shape[1]))  # noqa: E731 - pad dim 1
+    cat = lambda name: torch.cat([getattr(b, name) for b in batches])  # noqa: E731
+    return MeshBatch(
+        verts=torch.cat([rows(b.verts, N) for b in batches]),
+        normals=torch.cat([rows(b.normals, N) for b in batches]),
+        faces=torch.cat([rows(b.faces, Fm) for b in batches]),
+        edges=torch.cat([rows(b.edges, E) for b in batches]),
+        n_verts=cat("n_verts"), n_faces=cat("n_faces"), n_edges=cat("n_edges"),
+        mask=torch.cat([rows(b.mask[..., None], N)[..., 0] for b in batches]),
+        nbr_dst=torch.cat([b.nbr_dst + j * N for j, b in enumerate(batches)]),
+        nbr_src=torch.cat([b.nbr_src + j * N for j, b in enumerate(batches)]),
+        valid_rows=torch.cat([b.valid_rows + j * N for j, b in enumerate(batches)]),
     )
 
 

@@ -52,6 +52,7 @@ __all__ = [
     "rest_halves",
     "RestHalves",
     "mesh_half",
+    "mesh_halves",
     "MeshHalf",
     "pair_halves",
     "transfer_cli",
@@ -311,6 +312,26 @@ def mesh_half(model, rest) -> MeshHalf:
     z = model.encoder(rest, W_pool)
     centres = OPS.part_centroids(rest.verts, W.to(rest.verts.dtype), n_verts=rest.n_verts)  # (1, K, 3)
     return MeshHalf(W, W_pool, z, centres)
+
+
+@torch.no_grad()
+def mesh_halves(model, rests) -> list[MeshHalf]:
+    """:func:`mesh_half` of several meshes (one-mesh ``MeshBatch``es) as one padded network batch:
+    the same halves (eval mode: every layer acts per mesh; tested), about half the operations for
+    two meshes, which is host time on a GPU (on the CPU, where the arithmetic dominates, the
+    padding of the smaller mesh would cost more than it saves: :class:`PoseTransfer` batches
+    only on CUDA)."""
+    from sfpt_warp.batch import stack_meshes
+
+    if len(rests) == 1:
+        return [mesh_half(model, rests[0])]
+    both = mesh_half(model, stack_meshes(rests))
+    out = []
+    for j, r in enumerate(rests):
+        n = r.max_verts
+        out.append(MeshHalf(both.W[j:j + 1, :n].contiguous(), both.W_pool[j:j + 1, :n].contiguous(),
+                            both.z[j:j + 1].contiguous(), both.centres[j:j + 1].contiguous()))
+    return out
 
 
 def pair_halves(src: MeshHalf, tgt: MeshHalf) -> RestHalves:
@@ -725,7 +746,14 @@ class PoseTransfer:
         return half
 
     def _rest_halves(self, src: Prepared, tgt: Prepared, src_b, tgt_b) -> RestHalves:
-        """The pair's rest halves, each mesh's half from the cache when that mesh was seen before."""
+        """The pair's rest halves, each mesh's half from the cache when that mesh was seen before;
+        on CUDA two new meshes run as one network batch (:func:`mesh_halves`)."""
+        if self.device.type == "cuda" and src.key and tgt.key and src.key != tgt.key and \
+                self._recall(self._halves, src.key) is None and self._recall(self._halves, tgt.key) is None:
+            hs, ht = mesh_halves(self.model, [src_b, tgt_b])
+            self._remember(self._halves, src.key, hs)
+            self._remember(self._halves, tgt.key, ht)
+            return pair_halves(hs, ht)
         return pair_halves(self._mesh_half(src, src_b), self._mesh_half(tgt, tgt_b))
 
     def predict(self, src: Prepared, frames_net: Sequence[np.ndarray], tgt: Prepared,

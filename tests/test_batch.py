@@ -71,6 +71,20 @@ def test_collate_frames_equals_collating_each_frame(device):
         assert torch.equal(a, b), k
 
 
+def test_stack_meshes_equals_collating_together(device):
+    """One-mesh batches stacked on the device = collate_meshes of the meshes together."""
+    from sfpt_warp.batch import stack_meshes
+
+    ref = collate_meshes(MESHES, device)
+    got = stack_meshes([collate_meshes([m], device) for m in MESHES])
+    for k in ref.__dataclass_fields__:
+        a, b = getattr(got, k), getattr(ref, k)
+        assert a.dtype == b.dtype and a.device == b.device, k
+        assert torch.equal(a, b), k
+    with pytest.raises(InputError, match="one mesh each"):
+        stack_meshes([ref])
+
+
 def test_collate_frames_rejects_bad_frames():
     v, f = MESHES[1]
     rest = collate_meshes([(v, f)])

@@ -62,6 +62,26 @@ def test_back_halves_are_the_networks_for_the_reversed_pair(pt_cpu, device):
                                    msg=lambda m, k=k: f"{k}: {m}")
 
 
+def test_rest_halves_of_two_meshes_in_one_batch_equal_one_at_a_time(pt_cpu, device):
+    """``mesh_halves`` (the pair as one padded batch, what a CUDA transfer runs) gives each mesh's
+    ``mesh_half``: the smaller mesh padded, both in one network pass."""
+    from sfpt_warp.transfer import mesh_half, mesh_halves
+
+    pt = _pt(pt_cpu, device)
+    import trimesh
+
+    tgt_mesh = trimesh.load(TARGET, process=False).subdivide()  # another topology (decimated to 5k faces)
+    src, tgt = pt.prepare(REST, "source rest"), pt.prepare(tgt_mesh)
+    sb, tb = pt._batch(src), pt._batch(tgt)
+    assert sb.max_verts < tb.max_verts  # the source is padded
+    for got, b in zip(mesh_halves(pt.model, [sb, tb]), (sb, tb)):
+        want = mesh_half(pt.model, b)
+        for k in ("W", "W_pool", "z", "centres"):
+            g, w = getattr(got, k), getattr(want, k)
+            assert g.shape == w.shape and g.is_contiguous(), k
+            torch.testing.assert_close(g, w, atol=1e-5, rtol=1e-4, msg=lambda m, k=k: f"{k}: {m}")
+
+
 def test_cycle_error_equals_the_transfer_back(pt_cpu, device):
     """cycle_errors = mean distance (% height) between the posed source and the LBS of a plain
     PoseTransfer.predict run the other way (target posed by the forward result → source rest)."""
