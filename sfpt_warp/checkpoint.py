@@ -27,27 +27,32 @@ def save_tensors(path: str | os.PathLike, tensors: dict[str, torch.Tensor], meta
         save_file(flat, tmp, metadata=meta)
 
 
-def load_tensors(path: str | os.PathLike, device: str | torch.device = "cpu") -> dict[str, torch.Tensor]:
-    """Read a .safetensors file (never a pickle); raises InputError naming the file if it is bad."""
+def _read(path: str | os.PathLike, read):
+    """``read(str path)`` on a .safetensors file, with the file named in an InputError when it is
+    missing or not readable (safetensors raises several types for corrupt files)."""
     p = Path(path)
     if not p.is_file():
         raise InputError("weights file not found", path=p)
     try:
-        return load_file(str(p), device=str(device))
-    except Exception as e:  # safetensors raises several types for corrupt files
+        return read(str(p))
+    except Exception as e:  # noqa: BLE001
         raise InputError(f"not a readable .safetensors file ({type(e).__name__}: {e})", path=p) from None
+
+
+def load_tensors(path: str | os.PathLike, device: str | torch.device = "cpu") -> dict[str, torch.Tensor]:
+    """Read a .safetensors file (never a pickle); raises InputError naming the file if it is bad."""
+    return _read(path, lambda p: load_file(p, device=str(device)))
 
 
 def load_metadata(path: str | os.PathLike) -> dict[str, str]:
     """The string metadata of a .safetensors file (header only, no tensors read); InputError if bad."""
     from safetensors import safe_open
 
-    p = Path(path)
-    try:
-        with safe_open(str(p), framework="pt") as f:
+    def header(p: str) -> dict[str, str]:
+        with safe_open(p, framework="pt") as f:
             return dict(f.metadata() or {})
-    except Exception as e:  # noqa: BLE001 - several types for missing / corrupt files
-        raise InputError(f"not a readable .safetensors file ({type(e).__name__}: {e})", path=p) from None
+
+    return _read(path, header)
 
 
 def network_tensors(tensors: dict[str, torch.Tensor]) -> dict[str, torch.Tensor]:
