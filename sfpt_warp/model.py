@@ -12,6 +12,7 @@ part transforms act about part centres: ``v' = R_k (v − C_k) + C_k + t_k`` (do
 
 from __future__ import annotations
 
+import functools
 import importlib
 import os
 import pkgutil
@@ -116,29 +117,44 @@ OPS = _Ops()
 # Rotation helpers
 
 
+# Shepperd's four candidates (from x, y, z, w) of 4q_i·q as linear functions of R's nine entries
+# (row-major) and 1: row c, component j lists (coefficient, entry); entry 9 is the constant.
+# Candidate c's own 4q_c² = t_c sits on the diagonal (component c).
+_SHEPPERD = (
+    ((1, 9), (1, 0), (-1, 4), (-1, 8)), ((1, 1), (1, 3)), ((1, 2), (1, 6)), ((1, 7), (-1, 5)),  # from x
+    ((1, 1), (1, 3)), ((1, 9), (-1, 0), (1, 4), (-1, 8)), ((1, 5), (1, 7)), ((1, 2), (-1, 6)),  # from y
+    ((1, 2), (1, 6)), ((1, 5), (1, 7)), ((1, 9), (-1, 0), (-1, 4), (1, 8)), ((1, 3), (-1, 1)),  # from z
+    ((1, 7), (-1, 5)), ((1, 2), (-1, 6)), ((1, 3), (-1, 1)), ((1, 9), (1, 0), (1, 4), (1, 8)),  # from w
+)
+
+
+@functools.lru_cache(maxsize=16)
+def _shepperd_map(dtype: torch.dtype, device: torch.device) -> tuple[torch.Tensor, torch.Tensor]:
+    """(16, 9) matrix and (16,) bias of ``_SHEPPERD``, made once per dtype and device (entries 0, ±1:
+    the candidates are exact sums and differences of R's entries)."""
+    A = torch.zeros(16, 10, dtype=dtype)
+    for row, terms in enumerate(_SHEPPERD):
+        for coef, entry in terms:
+            A[row, entry] = coef
+    A = A.to(device)
+    return A[:, :9].contiguous(), A[:, 9].contiguous()
+
+
 def matrix_to_quaternion(R: torch.Tensor) -> torch.Tensor:
     """Rotation matrices → unit quaternions xyzw with w ≥ 0, robust near 180° (Shepperd's method).
 
-    The four candidate formulas divide by 2·sqrt(t) where t ∈ {4w², 4x², 4y², 4z²} comes from the
-    trace and diagonal; the largest t (always ≥ 1 for a rotation) is used, so no branch is ill-posed.
+    The four candidates 4q_c·q (c ∈ {x, y, z, w}) are linear in R's entries (one product with a
+    constant 16 × 9 map); candidate c has 4q_c² = t_c ∈ {1 + r00 − r11 − r22, …, 1 + tr R} as its
+    own component, and the one with the largest t_c (always ≥ 1 for a rotation) is normalised, so
+    no branch is ill-posed.
     Args:
         R: (..., 3, 3) proper rotations.
     Returns:
         (..., 4) xyzw, unit length, w ≥ 0 (``q`` and ``-q`` are the same rotation).
     """
-    m = R
-    r00, r01, r02 = m[..., 0, 0], m[..., 0, 1], m[..., 0, 2]
-    r10, r11, r12 = m[..., 1, 0], m[..., 1, 1], m[..., 1, 2]
-    r20, r21, r22 = m[..., 2, 0], m[..., 2, 1], m[..., 2, 2]
-    t = torch.stack([1 + r00 + r11 + r22, 1 + r00 - r11 - r22, 1 - r00 + r11 - r22, 1 - r00 - r11 + r22], -1)
-    cands = torch.stack([
-        torch.stack([r21 - r12, r02 - r20, r10 - r01, t[..., 0]], -1),  # from w
-        torch.stack([t[..., 1], r01 + r10, r02 + r20, r21 - r12], -1),  # from x
-        torch.stack([r01 + r10, t[..., 2], r12 + r21, r02 - r20], -1),  # from y
-        torch.stack([r02 + r20, r12 + r21, t[..., 3], r10 - r01], -1),  # from z
-    ], -2)  # (..., 4 candidates, 4)
-    cands = cands / (2 * torch.sqrt(t.clamp_min(1e-12))).unsqueeze(-1)
-    best = t.argmax(-1)
+    A, b = _shepperd_map(R.dtype, R.device)
+    cands = F.linear(R.flatten(-2), A, b).unflatten(-1, (4, 4))  # (..., 4 candidates, 4)
+    best = cands.diagonal(dim1=-2, dim2=-1).argmax(-1)  # the largest t_c
     q = torch.gather(cands, -2, best[..., None, None].expand(*best.shape, 1, 4)).squeeze(-2)
     q = F.normalize(q, dim=-1)
     return torch.where(q[..., 3:4] < 0, -q, q)

@@ -96,6 +96,17 @@ def test_matrix_to_quaternion_matches_roma_including_180_degrees():
     torch.testing.assert_close(roma.unitquat_to_rotmat(got), R)
 
 
+def test_matrix_to_quaternion_gradient_matches_finite_differences():
+    """Its derivative (through the chosen candidate and the normalisation) in float64, at rotations
+    of every branch: small angles (w), and near 180° about x, y and z."""
+    g = torch.Generator().manual_seed(3)
+    q = torch.nn.functional.normalize(torch.tensor(
+        [[0.1, 0.2, 0.1, 0.97], [0.98, 0.1, 0.1, 0.05], [0.1, 0.98, 0.1, 0.05], [0.1, 0.1, 0.98, 0.05]],
+        dtype=torch.float64), dim=-1)
+    R = roma.unitquat_to_rotmat(q) + 1e-3 * torch.randn(4, 3, 3, generator=g, dtype=torch.float64)
+    assert torch.autograd.gradcheck(matrix_to_quaternion, (R.requires_grad_(),))
+
+
 def test_masked_batchnorm_train_equals_batchnorm_on_valid_rows():
     g = torch.Generator().manual_seed(1)
     x = torch.randn(3, 7, 5, generator=g, dtype=torch.float64)
