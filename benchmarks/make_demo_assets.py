@@ -30,13 +30,13 @@ from __future__ import annotations
 
 import argparse
 import json
-import os
 import sys
 from pathlib import Path
 
 import numpy as np
 import torch
 
+from sfpt_warp.atomic import write_atomic
 from sfpt_warp.data import anny_bodies as ab
 from sfpt_warp.data.anny_pairs import pose_parameters
 from sfpt_warp.rig.retarget import min_rotation
@@ -225,9 +225,7 @@ def main(argv=None) -> int:
         return 1 if changed else 0
     out.mkdir(parents=True, exist_ok=True)
     for name, data in files.items():
-        tmp = out / (name + ".tmp")
-        tmp.write_bytes(data)
-        os.replace(tmp, out / name)
+        write_atomic(out / name, data)
         print(f"wrote {out / name} ({len(data) / 1024:.0f} KB)")
     print(f"total {sum(map(len, files.values())) / 1024:.0f} KB")
     return 0

@@ -21,13 +21,13 @@ their predicted parts) and ``summary.json`` (every number printed) are written.
 from __future__ import annotations
 
 import json
-import os
 import time
 from dataclasses import dataclass, field
 from pathlib import Path
 
 import numpy as np
 
+from sfpt_warp.atomic import atomic_path, write_atomic
 from sfpt_warp.errors import InputError
 
 __all__ = ["ASSETS_DIR", "DemoAssets", "DemoReport", "load_assets", "render_preview", "run_demo"]
@@ -187,11 +187,8 @@ def render_preview(path, source: dict, targets: dict, size: int = 200) -> np.nda
     if path is not None:
         from PIL import Image
 
-        path = Path(path)
-        path.parent.mkdir(parents=True, exist_ok=True)
-        tmp = path.with_name(path.name + ".tmp")
-        Image.fromarray(image).save(tmp, format="PNG")
-        os.replace(tmp, path)
+        with atomic_path(path) as tmp:
+            Image.fromarray(image).save(tmp, format="PNG")
     return image
 
 
@@ -286,10 +283,8 @@ def run_demo(out_dir="sfpt_demo", device="cpu", refine: bool = False, assets_dir
     report.timings["preview"] = time.perf_counter() - t0
     report.timings["total"] = time.perf_counter() - t_start
     summary = out / "summary.json"
-    tmp = summary.with_name(summary.name + ".tmp")
     report.files.append(summary)
-    tmp.write_text(json.dumps(report.as_dict(), indent=1) + "\n")
-    os.replace(tmp, summary)
+    write_atomic(summary, json.dumps(report.as_dict(), indent=1) + "\n")
     for p in report.files:
         _say(f"wrote {p}", verbose)
     tt = report.timings

@@ -168,7 +168,7 @@ def test_stylized_pairs_and_unpaired(bank, model):
 # ---------------------------------------------------------------------------------------------
 @pytest.mark.shared
 def test_motion_bank_roundtrip(bank, tmp_path, shared_dir):
-    path = tmp_path / "bank.safetensors"
+    path = tmp_path / "new" / "bank.safetensors"  # a folder that does not exist yet is made
     size = bank.save(path)
     assert 0 < size < 200_000
     back = MotionBank.load(path)

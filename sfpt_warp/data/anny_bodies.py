@@ -26,6 +26,7 @@ from dataclasses import dataclass, field
 import numpy as np
 import torch
 
+from sfpt_warp.atomic import atomic_path
 from sfpt_warp.errors import InputError
 
 ANNY_RIG = "cmu_mb"
@@ -100,10 +101,8 @@ def export_compact_cache(dst: str | os.PathLike) -> int:
     if not src.exists():
         load_anny()
     out = compact_cache_file(dst)
-    out.parent.mkdir(parents=True, exist_ok=True)
-    tmp = out.with_name(out.name + ".tmp")
-    shutil.copyfile(src, tmp)
-    os.replace(tmp, out)
+    with atomic_path(out) as tmp:
+        shutil.copyfile(src, tmp)
     return Path(out).stat().st_size
 
 

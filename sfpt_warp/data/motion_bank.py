@@ -19,6 +19,7 @@ import numpy as np
 import torch
 from tqdm import tqdm
 
+from sfpt_warp.atomic import atomic_path
 from sfpt_warp.errors import InputError
 
 
@@ -121,11 +122,9 @@ class MotionBank:
             tensors[f"clip/{i}/root"] = c.root.float().contiguous()
         meta = {"clips": json.dumps(self.names), "fps": json.dumps([c.fps for c in self.clips]),
                 "bone_names": json.dumps(self.bone_names), "format": "sfpt-motion-bank-1"}
-        path = Path(path)
-        tmp = path.with_name(path.name + ".tmp")
-        save_file(tensors, str(tmp), metadata=meta)
-        os.replace(tmp, path)
-        return path.stat().st_size
+        with atomic_path(path) as tmp:  # makes the folder, too
+            save_file(tensors, tmp, metadata=meta)
+        return Path(path).stat().st_size
 
     @classmethod
     def load(cls, path: str | os.PathLike) -> "MotionBank":
