@@ -1,0 +1,39 @@
+#!/usr/bin/env bash
+# Makes, on a fresh development machine, the ignored folders a two-call GPU lease carries
+# (benchmarks/device/README.md): .gpuwhl_min (pure-Python / cp312 wheels the GPU machine lacks),
+# .annyslim (anny without the data files its compact cache replaces), .gpu (motion bank, compact
+# anny cache, packed train characters) and .gpuz (.gpu gzipped). Warp itself: ../shared/device/pack-warp.sh.
+# Usage, from the checkout's root: SFPT_SHARED_DIR=../shared bash benchmarks/device/pack_carry.sh
+set -euo pipefail
+: "${SFPT_SHARED_DIR:?set SFPT_SHARED_DIR to the shared data folder}"
+mkdir -p .git/info && touch .git/info/exclude
+for p in /.gpu/ /.gpuz/ /.gpuwhl_min/ /.annyslim/ /.bench_old/ /runs/ /out/; do
+  grep -qxF "$p" .git/info/exclude || echo "$p" >> .git/info/exclude
+done
+if [ ! -d .gpuwhl_min ]; then  # the GPU machine runs CPython 3.12 on x86_64
+  python3 -m pip download -q --no-deps -d .gpuwhl_min trimesh roma tqdm
+  python3 -m pip download -q --no-deps --only-binary=:all: --python-version 3.12 \
+    --platform manylinux2014_x86_64 --platform manylinux_2_17_x86_64 -d .gpuwhl_min fast-simplification
+fi
+if [ ! -f .annyslim/anny-slim.tar.gz ]; then
+  anny_dir=$(python3 -c 'import anny, os; print(os.path.dirname(anny.__file__))')
+  parent=$(dirname "$anny_dir")
+  keep='data/mpfb2/rigs/standard/(rig|weights)\.cmu_mb\.json$'  # the upright test's rig (session 9)
+  list=$(mktemp)
+  (cd "$parent" && find anny -type f ! -name '*.pyc' -print | while read -r f; do
+     size=$(stat -c %s "$f")
+     if [ "$size" -le 20480 ] || [[ "$f" =~ $keep ]]; then echo "$f"; fi
+   done) > "$list"
+  mkdir -p .annyslim
+  tar czf .annyslim/anny-slim.tar.gz -C "$parent" -T "$list" \
+    "$(cd "$parent" && ls -d anny-*.dist-info)"
+  rm -f "$list"
+fi
+if [ ! -f .gpu/motion_bank.safetensors ]; then
+  python3 benchmarks/build_motion_bank.py --out .gpu/motion_bank.safetensors --anny-cache-out .gpu/anny_cache
+fi
+if [ ! -f .gpu/characters_train.safetensors ]; then
+  python3 -m sfpt_warp.data.sources --pack-characters .gpu/characters_train.safetensors --split train
+fi
+mkdir -p .gpuz && tar czf .gpuz/gpu.tar.gz -C .gpu .
+du -sh .gpuwhl_min .annyslim .gpuz .gpu
