@@ -314,6 +314,14 @@ class MLP(nn.Module):
         return x
 
 
+def _fold_batchnorm(bn: MaskedBatchNorm, lin: nn.Linear) -> tuple[torch.Tensor, torch.Tensor]:
+    """``lin`` applied after ``bn`` in eval mode (y = s·r + t per channel) as one linear layer on r:
+    weight W diag(s) (out, in) and bias W t + b (out,)."""
+    s = bn.weight * torch.rsqrt(bn.running_var + bn.eps)
+    t = torch.addcmul(bn.bias, bn.running_mean, s, value=-1.0)
+    return lin.weight * s, torch.addmv(lin.bias, lin.weight, t)
+
+
 class EdgeConv(nn.Module):
     """Static EdgeConv: ``x'_i = max_{j ∈ N(i) ∪ {i}} MLP([x_i, x_j − x_i])``.
 
@@ -340,10 +348,10 @@ class EdgeConv(nn.Module):
         own = F.linear(flat, w_i - w_d, first.bias)  # (B·N, out): (A − B) x_i + b
         nbr = F.linear(flat, w_d)  # (B·N, out): B x_j
         # index_select, not own[idx]: the same gather, ~2.5x faster on the CPU
-        msg = own.index_select(0, mesh.nbr_dst).add_(nbr.index_select(0, mesh.nbr_src))
-        msg = self.mlp.norms[0](F.relu(msg))  # (M, out)
+        msg = own.index_select(0, mesh.nbr_dst).add_(nbr.index_select(0, mesh.nbr_src))  # (M, out)
         if not self.training and not torch.is_grad_enabled():
-            return self._max_then_last_layer(msg, mesh, B, N)
+            return self._inference(msg, mesh, B, N)
+        msg = self.mlp.norms[0](F.relu(msg))
         for lin, bn in zip(self.mlp.linears[1:], self.mlp.norms[1:]):
             msg = bn(F.relu(lin(msg)))
         out = msg.new_zeros(B * N, self.c_out)
@@ -351,24 +359,28 @@ class EdgeConv(nn.Module):
         out = out.scatter_reduce(0, idx, msg, reduce="amax", include_self=False)
         return out.reshape(B, N, self.c_out)
 
-    def _max_then_last_layer(self, msg: torch.Tensor, mesh: MeshBatch, B: int, N: int) -> torch.Tensor:
-        """Inference (eval mode, no autograd): the same values with the last ReLU + BatchNorm on the
-        N vertices instead of the M messages.
+    def _inference(self, msg: torch.Tensor, mesh: MeshBatch, B: int, N: int) -> torch.Tensor:
+        """Inference (eval mode, no autograd) from the first layer's pre-activations msg (M, out):
+        the same values with no BatchNorm pass over the M messages.
 
-        In eval mode that BatchNorm is ``y = s·r + t`` per channel, monotone in r like the ReLU, so
+        In eval mode each BatchNorm is ``y = s·r + t`` per channel, so the ones between two linear
+        layers fold into the next layer (``W diag(s)``, ``W t + b``). The last ReLU + BatchNorm
+        runs on the N vertices after the max: it is monotone in r like the ReLU, so
         ``max_j bn(relu(z_j)) = bn(relu(max_j z_j))`` where s ≥ 0 and ``bn(relu(min_j z_j))`` where
-        s < 0; the min is taken as the max of the exactly negated channel (weight rows × −1).
+        s < 0; the min is taken as the max of the exactly negated channel (weight rows × −1; the
+        sign of s is the sign of the BatchNorm weight).
         """
-        *middle, last = self.mlp.linears[1:]
-        for lin, bn in zip(middle, self.mlp.norms[1:-1]):
-            msg = bn(F.relu(lin(msg)))
-        bn = self.mlp.norms[-1]
-        sign = torch.where(bn.weight * torch.rsqrt(bn.running_var + bn.eps) < 0, -1.0, 1.0)
-        z = F.linear(msg, last.weight * sign.to(last.weight.dtype)[:, None], last.bias * sign.to(last.bias.dtype))
-        out = z.new_zeros(B * N, self.c_out)
+        lins, norms = self.mlp.linears, self.mlp.norms
+        sign = torch.where(norms[-1].weight < 0, -1.0, 1.0).to(msg.dtype)
+        for lin, bn in zip(lins[1:], norms[:-1]):
+            w, b = _fold_batchnorm(bn, lin)
+            if lin is lins[-1]:
+                w, b = w * sign[:, None], b * sign
+            msg = F.linear(F.relu(msg), w, b)
+        out = msg.new_zeros(B * N, self.c_out)
         idx = mesh.nbr_dst.unsqueeze(-1).expand(-1, self.c_out)
-        out = out.scatter_reduce(0, idx, z, reduce="amax", include_self=False) * sign.to(z.dtype)
-        return bn(F.relu(out), mesh.mask.reshape(B * N), mesh.valid_rows).reshape(B, N, self.c_out)
+        out = out.scatter_reduce(0, idx, msg, reduce="amax", include_self=False) * sign
+        return norms[-1](F.relu(out), mesh.mask.reshape(B * N), mesh.valid_rows).reshape(B, N, self.c_out)
 
 
 class GCU(nn.Module):
