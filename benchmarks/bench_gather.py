@@ -22,7 +22,8 @@ import trimesh
 
 from sfpt_warp import model as M
 from sfpt_warp.demo import ASSETS_DIR
-from sfpt_warp.transfer import PoseTransfer, rest_halves
+from sfpt_warp.halves import rest_halves
+from sfpt_warp.transfer import PoseTransfer
 
 
 def _indexed_forward(self, x, mesh):

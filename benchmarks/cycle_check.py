@@ -38,7 +38,7 @@ def _score(model, sample, device, corrections=()):
     from sfpt_warp.batch import collate_meshes
     from sfpt_warp.cycle import cycle_errors
     from sfpt_warp.model import correct_by_error, matrix_to_quaternion
-    from sfpt_warp.transfer import _lbs_frames, mesh_half, pair_halves, predict_transforms
+    from sfpt_warp.halves import lbs_frames, mesh_half, pair_halves, predict_transforms
 
     sb = collate_meshes([(sample.src.rest, sample.src.faces)], device)
     tb = collate_meshes([(sample.tgt.rest, sample.tgt.faces)], device)
@@ -48,7 +48,7 @@ def _score(model, sample, device, corrections=()):
         h, back_h = pair_halves(hs, ht), pair_halves(ht, hs)
         frames = [np.asarray(sample.src_posed, np.float64)]
         pred = predict_transforms(model, sb, frames, sample.src.faces, tb, halves=h)
-        posed = _lbs_frames(tb.verts[0], pred.weights, pred.centres, pred.quats, pred.translations)[0]
+        posed = lbs_frames(tb.verts[0], pred.weights, pred.centres, pred.quats, pred.translations)[0]
         cyc = cycle_errors(model, sb, tb, sample.tgt.faces, back_h, pred, frames)[0]
         if corrections:  # the decoder's self-correction, with the round trip's error instead
             back = predict_transforms(model, tb, [posed.double().cpu().numpy()], sample.tgt.faces, sb,
@@ -57,7 +57,7 @@ def _score(model, sample, device, corrections=()):
             for a_rot, a_trans in corrections:
                 t, q = correct_by_error(pred.translations, pred.quats, pred.src_trans.to(pred.quats), q_s,
                                         back.translations, back.quats, a_rot, a_trans)
-                corrected.append(_lbs_frames(tb.verts[0], pred.weights, pred.centres, q, t)[0].double().cpu().numpy())
+                corrected.append(lbs_frames(tb.verts[0], pred.weights, pred.centres, q, t)[0].double().cpu().numpy())
     return posed.double().cpu().numpy(), float(cyc), corrected
 
 

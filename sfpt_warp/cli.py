@@ -85,7 +85,7 @@ frames are given: name_0000.obj, ...) or .glb (a skinned, animated glTF 2.0 asse
 
 
 def _run_transfer(args) -> int:
-    from .transfer import transfer_cli
+    from .transfer_cli import transfer_cli
 
     transfer_cli(args)
     return EXIT_OK

@@ -12,7 +12,7 @@ cases were flagged, with 20 false alarms among the other 88 (docs/results.md). I
 light, not a measurement of the forward error.
 
 The backward pass uses the two meshes' rest halves (skinning weights, rest encodings, part
-centres: ``sfpt_warp.transfer.MeshHalf``) in swapped roles, ``pair_halves(target, source)``, so it
+centres: ``sfpt_warp.halves.MeshHalf``) in swapped roles, ``pair_halves(target, source)``, so it
 costs one encoder pass over the posed target, the source fit and the decoder per frame: no second
 skinning or rest encoding.
 
@@ -27,7 +27,7 @@ import numpy as np
 import torch
 
 from sfpt_warp.batch import MeshBatch
-from sfpt_warp.transfer import Prediction, RestHalves, _lbs_frames, predict_transforms
+from sfpt_warp.halves import Prediction, RestHalves, lbs_frames, predict_transforms
 
 __all__ = ["UNRELIABLE_ABOVE", "cycle_distances", "cycle_errors"]
 
@@ -48,7 +48,7 @@ def cycle_distances(model, src_rest: MeshBatch, tgt_rest: MeshBatch, tgt_faces: 
         tgt_faces: (F_t, 3) the target's network faces.
         back_halves: the rest halves of the reversed pair (target → source), e.g.
             ``pair_halves(mesh_half(model, tgt_rest), mesh_half(model, src_rest))``.
-        pred: the forward :class:`~sfpt_warp.transfer.Prediction` for T frames (refined or not).
+        pred: the forward :class:`~sfpt_warp.halves.Prediction` for T frames (refined or not).
         src_frames: the T posed source frames (M_s, 3), network space, that ``pred`` was made from.
         batch_size: frames per network batch.
     Returns:
@@ -57,12 +57,12 @@ def cycle_distances(model, src_rest: MeshBatch, tgt_rest: MeshBatch, tgt_faces: 
     """
     n_t, n_s = int(tgt_rest.n_verts[0]), int(src_rest.n_verts[0])
     dt = tgt_rest.verts.dtype
-    posed_t = _lbs_frames(tgt_rest.verts[0, :n_t], pred.weights.to(dt), pred.centres.to(dt),
+    posed_t = lbs_frames(tgt_rest.verts[0, :n_t], pred.weights.to(dt), pred.centres.to(dt),
                           pred.quats.to(dt), pred.translations.to(dt))  # (T, M_t, 3)
     frames_t = [f for f in posed_t.to("cpu", torch.float64).numpy()]
     back = predict_transforms(model, tgt_rest, frames_t, tgt_faces, src_rest, batch_size,
                               halves=back_halves)
-    posed_s = _lbs_frames(src_rest.verts[0, :n_s], back.weights.to(dt), back.centres.to(dt),
+    posed_s = lbs_frames(src_rest.verts[0, :n_s], back.weights.to(dt), back.centres.to(dt),
                           back.quats.to(dt), back.translations.to(dt)).to("cpu", torch.float64).numpy()
     given = np.stack([np.asarray(f, np.float64) for f in src_frames])
     return 100.0 * np.linalg.norm(posed_s - given, axis=-1)

@@ -1,13 +1,14 @@
-"""What a user touches: ``PoseTransfer`` (Python API) and ``sfpt transfer`` (``transfer_cli``).
+"""What a user touches from Python: ``PoseTransfer`` (``sfpt transfer`` is ``sfpt_warp.transfer_cli``).
 
 Pipeline for one pose (docs/usage.md):
 
-1. read the three meshes without reordering (``sfpt_warp.mesh.load_mesh``; paths, trimesh
-   meshes, ``Mesh`` objects or (vertices, faces) arrays are accepted), validate them;
+1. read the three meshes without reordering (``sfpt_warp.inputs``; paths, trimesh meshes,
+   ``Mesh`` objects or (vertices, faces) arrays are accepted), validate them;
 2. weld + decimate + normalise source rest and target (``prepare_for_network``); the posed
    source must have the source rest's vertices and uses the source rest's normalisation;
 3. the network (eval mode, no_grad) predicts the target's skinning weights, part centres and
-   part transforms (``sfpt_warp.model.SFPT``), optionally refined (``sfpt_warp.refine``);
+   part transforms (``sfpt_warp.model.SFPT``, run in halves: ``sfpt_warp.halves``), optionally
+   refined (``sfpt_warp.refine``);
 4. LBS poses the target's network mesh; the result is mapped back onto every vertex of the
    target file, in the file's order, axes and units (``NetworkMesh.to_file``).
 
@@ -21,8 +22,6 @@ Part transforms act about part centres: ``v' = R_k (v - C_k) + C_k + t_k`` (docs
 from __future__ import annotations
 
 import hashlib
-import os
-import sys
 import time
 import warnings
 from collections import OrderedDict
@@ -34,28 +33,23 @@ import numpy as np
 import torch
 
 from sfpt_warp.errors import InputError
-from sfpt_warp.mesh import (DEFAULT_MAX_FACES, Mesh, NetworkMesh, axis_rotation, check_pair,
-                            from_project_frame, load_mesh, prepare_for_network, save_mesh,
-                            to_project_frame)
+from sfpt_warp.halves import (MeshHalf, Prediction, RestHalves, lbs_frames, mesh_half, mesh_halves,
+                              pair_halves, predict_transforms)
+from sfpt_warp.inputs import TransferWarning, as_mesh, clip_frames, orientation_warnings, posed_points
+from sfpt_warp.mesh import (DEFAULT_MAX_FACES, Mesh, NetworkMesh, axis_rotation, from_project_frame,
+                            prepare_for_network, save_mesh, to_project_frame)
 
 __all__ = [
     "DEFAULT_WEIGHTS",
-    "TransferWarning",
     "Prepared",
-    "Prediction",
     "TransferResult",
     "PoseTransfer",
-    "as_mesh",
     "load_model",
+    # what a user hands in (sfpt_warp.inputs), here too for the API's users
+    "TransferWarning",
+    "as_mesh",
+    "clip_frames",
     "orientation_warnings",
-    "predict_transforms",
-    "rest_halves",
-    "RestHalves",
-    "mesh_half",
-    "mesh_halves",
-    "MeshHalf",
-    "pair_halves",
-    "transfer_cli",
 ]
 
 DEFAULT_WEIGHTS = Path(__file__).resolve().parent / "weights" / "sfpt_default.safetensors"
@@ -63,145 +57,6 @@ DEFAULT_WEIGHTS = Path(__file__).resolve().parent / "weights" / "sfpt_default.sa
 
 MESH_OUTPUTS = (".obj", ".ply", ".off")
 """Extensions written by ``save_mesh`` with exactly the target's vertices and faces."""
-
-
-class TransferWarning(UserWarning):
-    """A fixable problem with the inputs (the transfer goes on): scale, orientation, topology."""
-
-
-# ----------------------------------------------------------------------------------------------
-# Inputs
-
-
-def _triangulate(faces, what: str, path=None) -> np.ndarray:
-    """(F, 3) int64 triangles from (F, k >= 3) polygons or a list of polygons (fan, in place)."""
-    if isinstance(faces, np.ndarray) or hasattr(faces, "detach"):
-        f = np.asarray(faces.detach().cpu() if hasattr(faces, "detach") else faces)
-        if f.ndim == 2 and f.shape[1] == 3:
-            return f
-        if f.ndim == 2 and f.shape[1] > 3:
-            idx = np.arange(1, f.shape[1] - 1)
-            tris = np.stack([np.repeat(f[:, :1], len(idx), 1), f[:, idx], f[:, idx + 1]], -1)
-            return tris.reshape(-1, 3)
-        if f.size == 0:
-            return f.reshape(0, 3)
-        raise InputError(f"{what}: faces must be (F, 3) triangles or (F, k) polygons with k >= 3, "
-                         f"got shape {f.shape}", path)
-    tris = []
-    for poly in faces:
-        poly = list(poly)
-        if len(poly) < 3:
-            raise InputError(f"{what}: a face has {len(poly)} corners (need at least 3)", path)
-        tris += [(poly[0], poly[i], poly[i + 1]) for i in range(1, len(poly) - 1)]
-    return np.asarray(tris).reshape(-1, 3)
-
-
-def _is_array(x) -> bool:
-    return isinstance(x, np.ndarray) or isinstance(x, torch.Tensor)
-
-
-def as_mesh(obj, up: str = "+y", front: str = "+z", role: str = "target") -> Mesh:
-    """Any accepted mesh input -> ``sfpt_warp.mesh.Mesh`` (project frame, input order kept).
-
-    Args:
-        obj: a path (OBJ, OFF, PLY, STL, glTF, GLB), a ``trimesh.Trimesh``, a ``Mesh`` (used as
-            it is: its own ``up`` / ``front``), or a (vertices (N, 3), faces (F, k)) pair
-            (polygons are fan-triangulated).
-        up, front: the axes of a path / trimesh / array input (default glTF's +Y up, +Z front).
-        role: "target", "source rest", ... for messages.
-    Raises:
-        InputError: unreadable files, unsupported objects, malformed arrays.
-    """
-    if isinstance(obj, Mesh):
-        return obj
-    if isinstance(obj, (str, os.PathLike)):
-        return load_mesh(obj, up=up, front=front)
-    name = type(obj).__name__
-    if name == "Scene" and hasattr(obj, "geometry"):
-        raise InputError(f"the {role} is a trimesh.Scene: pass a single mesh (scene.to_mesh()) or "
-                         "the file's path")
-    if hasattr(obj, "vertices") and hasattr(obj, "faces"):  # trimesh.Trimesh and look-alikes
-        v, f = np.asarray(obj.vertices), np.asarray(obj.faces)
-    elif isinstance(obj, (tuple, list)) and len(obj) == 2:
-        v, f = obj
-        v = np.asarray(v.detach().cpu() if hasattr(v, "detach") else v)
-    else:
-        raise InputError(f"the {role}: expected a mesh file path, a trimesh.Trimesh, a "
-                         f"sfpt_warp.mesh.Mesh or a (vertices, faces) pair, got {name}")
-    what = f"the {role} mesh"
-    try:
-        v = np.asarray(v, dtype=np.float64)
-    except (TypeError, ValueError):
-        raise InputError(f"{what}: vertices are not numbers") from None
-    if v.ndim != 2 or v.shape[1] != 3:
-        raise InputError(f"{what}: vertices must be an (N, 3) array, got shape {v.shape}")
-    f = _triangulate(f, what)
-    if f.size and not np.issubdtype(f.dtype, np.integer):
-        if not np.all(np.isfinite(f)) or not np.all(f == np.round(f)):
-            raise InputError(f"{what}: face indices must be integers")
-    rot = axis_rotation(up, front)
-    return Mesh(v @ rot.T, f.astype(np.int64).reshape(-1, 3), None, up, front)
-
-
-def _posed_points(obj, rest: Mesh, role: str, up: str, front: str) -> tuple[np.ndarray, Any]:
-    """A posed frame of ``rest`` -> ((N, 3) project-frame points, path or None).
-
-    ``obj``: anything ``as_mesh`` takes, or an (N, 3) array of vertices in ``rest``'s axes.
-    """
-    if _is_array(obj):
-        p = np.asarray(obj.detach().cpu() if hasattr(obj, "detach") else obj, dtype=np.float64)
-        path = None
-        if p.ndim == 2 and p.shape[1] == 3:
-            p = to_project_frame(p, rest.up, rest.front)
-    else:
-        m = as_mesh(obj, up, front, role)
-        p, path = m.vertices, m.path
-    check_pair(rest.vertices, p, path=path, name=role.replace("posed ", ""))
-    return np.asarray(p, dtype=np.float64), path
-
-
-def orientation_warnings(vertices: np.ndarray, name: str = "target") -> list[str]:
-    """Simple checks that a rest mesh stands upright (+Y up) and faces +Z.
-
-    - Lying down / not Y-up: the Y extent (height) is the smallest of the three bounding-box
-      extents and less than half the largest. (Flat creatures - spread wings, fish, spiders,
-      snakes: 9 of the 51 shared character files - trigger it too: the message says so.)
-    - Facing away (-Z): for humanoid-shaped meshes (depth Z < 0.6 x height), the feet (lowest
-      4 % of the height) lie behind the shins (12-25 %) by more than 2 % of the height. Toes point
-      forwards: on the 10 humanoid-shaped shared characters this feature is -0.019 .. +0.052,
-      so only clearly reversed feet are reported (7 of the 10 when turned around).
-    Args:
-        vertices: (N, 3) project-frame positions (+Y up, +Z front expected), any units.
-    Returns:
-        Warning sentences (possibly none), each saying what to pass.
-    """
-    v = np.asarray(vertices, dtype=np.float64).reshape(-1, 3)
-    if len(v) < 4 or not np.isfinite(v).all():
-        return []
-    lo, hi = v.min(0), v.max(0)
-    ext = hi - lo
-    h = float(ext[1])
-    out = []
-    if h <= 0:
-        return out
-    if ext[1] < min(ext[0], ext[2]) and ext[1] < 0.5 * ext.max():
-        axis = "XZ"[int(np.argmax(ext[[0, 2]]))]
-        out.append(f"the {name} may be lying down or not +Y up: its height (Y extent {h:.3g}) is "
-                   f"its smallest extent, {ext.max() / h:.1f}x below its {axis} extent. If the "
-                   f"file is Z-up (Blender, anny), pass --up +z --front -y (API: up='+z', "
-                   f"front='-y'); if the {axis} axis is its up, pass --up +{axis.lower()} (or "
-                   f"-{axis.lower()}); ignore this for a flat creature (wings, spider, snake)")
-        return out
-    if ext[2] < 0.6 * h:
-        y = (v[:, 1] - lo[1]) / h
-        feet, shin = v[y < 0.04], v[(y > 0.12) & (y < 0.25)]
-        if len(feet) and len(shin):
-            toe = (feet[:, 2].mean() - shin[:, 2].mean()) / h
-            if toe < -0.02:
-                out.append(f"the {name} may face away (-Z): its feet point to -Z ({toe:+.3f} x "
-                           "height behind the shins). The network expects +Z front: if the "
-                           "character faces -Z, pass --front -z (API: front='-z')")
-    return out
 
 
 @dataclass
@@ -231,164 +86,6 @@ class Prepared:
         return self.net.to_network(from_project_frame(project_points, self.net.up, self.net.front))
 
 
-# ----------------------------------------------------------------------------------------------
-# The network, frames batched
-
-
-@dataclass
-class Prediction:
-    """Network-space outputs for T frames of one (source, target) pair (torch, on the device).
-
-    Attributes:
-        weights: (M, K) target skinning weights on its network vertices.
-        centres: (K, 3) target part centres (network space).
-        quats: (T, K, 4) xyzw, translations: (T, K, 3): target part transforms.
-        src_rot: (T, K, 3, 3), src_trans: (T, K, 3): source part transforms (weighted Procrustes).
-        refine_info: what ``refine_transforms`` reported, or None.
-        cycle_errors: (T,) cycle-check errors (% of the source's height), or None.
-        cycle_source: (T, N_s) the round-trip distances on the source file's vertices (same
-            units; the preview's colours), or None.
-    """
-
-    weights: torch.Tensor
-    centres: torch.Tensor
-    quats: torch.Tensor
-    translations: torch.Tensor
-    src_rot: torch.Tensor
-    src_trans: torch.Tensor
-    refine_info: Any = None
-    cycle_errors: np.ndarray | None = None
-    cycle_source: np.ndarray | None = None
-
-    @property
-    def rotations(self) -> torch.Tensor:
-        """(T, K, 3, 3) rotation matrices of ``quats``."""
-        from sfpt_warp.model import quaternion_to_matrix
-
-        return quaternion_to_matrix(self.quats)
-
-
-def _progress(total: int, desc: str):
-    from tqdm import tqdm
-
-    return tqdm(total=total, desc=desc, unit="frame", disable=None, leave=False)
-
-
-@dataclass
-class RestHalves:
-    """What SFPT computes from the two rest meshes alone (network space, on the model's device):
-    the source's skinning weights ``Ws`` (1, Ms, K) and their column-normalised pooling weights
-    ``Ws_pool``, the target's ``Wt`` (1, Mt, K), the encodings ``z_rest`` / ``z_tgt`` (1, K, 128),
-    the target's part centres ``centres`` and the source's ``src_centres`` (1, K, 3)."""
-
-    Ws: torch.Tensor
-    Ws_pool: torch.Tensor
-    Wt: torch.Tensor
-    z_rest: torch.Tensor
-    z_tgt: torch.Tensor
-    centres: torch.Tensor
-    src_centres: torch.Tensor
-
-
-@dataclass
-class MeshHalf:
-    """What SFPT computes from one rest mesh alone (network space, on the model's device): its
-    skinning weights ``W`` (1, M, K), their column-normalised pooling weights ``W_pool``, its
-    rest encoding ``z`` (1, K, 128) and its part centres (1, K, 3). Independent of the other
-    character (eval mode), so a mesh's half serves it as a source and as a target."""
-
-    W: torch.Tensor
-    W_pool: torch.Tensor
-    z: torch.Tensor
-    centres: torch.Tensor
-
-
-@torch.no_grad()
-def mesh_half(model, rest) -> MeshHalf:
-    """The rest-mesh half of SFPT for one mesh (``MeshBatch`` of one mesh)."""
-    from sfpt_warp.model import OPS
-
-    _, W, W_pool = model.skinning(rest)
-    z = model.encoder(rest, W_pool)
-    centres = OPS.part_centroids(rest.verts, W.to(rest.verts.dtype), n_verts=rest.n_verts)  # (1, K, 3)
-    return MeshHalf(W, W_pool, z, centres)
-
-
-@torch.no_grad()
-def mesh_halves(model, rests) -> list[MeshHalf]:
-    """:func:`mesh_half` of several meshes (one-mesh ``MeshBatch``es) as one padded network batch:
-    the same halves (eval mode: every layer acts per mesh; tested), about half the operations for
-    two meshes, which is host time on a GPU (on the CPU, where the arithmetic dominates, the
-    padding of the smaller mesh would cost more than it saves: :class:`PoseTransfer` batches
-    only on CUDA)."""
-    from sfpt_warp.batch import stack_meshes
-
-    if len(rests) == 1:
-        return [mesh_half(model, rests[0])]
-    both = mesh_half(model, stack_meshes(rests))
-    out = []
-    for j, r in enumerate(rests):
-        n = r.max_verts
-        out.append(MeshHalf(both.W[j:j + 1, :n].contiguous(), both.W_pool[j:j + 1, :n].contiguous(),
-                            both.z[j:j + 1].contiguous(), both.centres[j:j + 1].contiguous()))
-    return out
-
-
-def pair_halves(src: MeshHalf, tgt: MeshHalf) -> RestHalves:
-    """The :class:`RestHalves` of a (source, target) pair from the two meshes' halves."""
-    return RestHalves(src.W, src.W_pool, tgt.W.to(tgt.centres.dtype), src.z, tgt.z, tgt.centres, src.centres)
-
-
-def rest_halves(model, src_rest, tgt_rest) -> RestHalves:
-    """The rest-mesh half of SFPT for one source and one target (``MeshBatch`` of one mesh each)."""
-    return pair_halves(mesh_half(model, src_rest), mesh_half(model, tgt_rest))
-
-
-@torch.no_grad()
-def predict_transforms(model, src_rest, src_frames: Sequence[np.ndarray], src_faces: np.ndarray,
-                       tgt_rest, batch_size: int = 8, halves: RestHalves | None = None) -> Prediction:
-    """SFPT's prediction for T posed frames of one source and one target, rest halves computed once.
-
-    Same result as ``model.transfer`` on each frame (tested), but the skinning of both rest
-    meshes and the encodings of the source rest and the target run once (or not at all when
-    ``halves`` from :func:`rest_halves` is given); only the posed source is encoded per frame,
-    ``batch_size`` frames per batch (B = frames).
-    Args:
-        model: an ``SFPT`` in eval mode.
-        src_rest, tgt_rest: ``MeshBatch`` of one mesh each (network space), on the model's device.
-        src_frames: T arrays (M_s, 3) of the posed source at the network's resolution.
-        src_faces: (F_s, 3) the source's network faces.
-        batch_size: frames per network batch.
-        halves: this pair's :class:`RestHalves` (None = computed here).
-    """
-    from sfpt_warp.batch import collate_frames
-
-    h = rest_halves(model, src_rest, tgt_rest) if halves is None else halves
-    src_c = h.src_centres
-    quats, trans, s_rot, s_trans = [], [], [], []
-    bar = _progress(len(src_frames), "network") if len(src_frames) > batch_size else None
-    for a in range(0, len(src_frames), batch_size):
-        chunk = src_frames[a:a + batch_size]
-        B = len(chunk)
-        posed = collate_frames(src_rest, chunk, src_faces, "posed source")  # the rest's graph, no new edges
-        rest_b = replace(src_rest, verts=src_rest.verts.expand(B, -1, -1).contiguous(),
-                         n_verts=src_rest.n_verts.expand(B).contiguous())
-        R, t, _, tq, tt = model.pose_parts(rest_b, posed, h.Ws.expand(B, -1, -1).contiguous(),
-                                           h.Ws_pool.expand(B, -1, -1).contiguous(), src_c.expand(B, -1, -1),
-                                           h.z_rest.expand(B, -1, -1), h.z_tgt.expand(B, -1, -1), tgt_rest,
-                                           h.centres.expand(B, -1, -1))
-        quats.append(tq)
-        trans.append(tt)
-        s_rot.append(R)
-        s_trans.append(t)
-        if bar is not None:
-            bar.update(B)
-    if bar is not None:
-        bar.close()
-    return Prediction(h.Wt[0], h.centres[0], torch.cat(quats), torch.cat(trans), torch.cat(s_rot),
-                      torch.cat(s_trans))
-
-
 def _digest(*parts) -> str:
     """Content digest of arrays (dtype, shape and bytes) and plain values."""
     h = hashlib.blake2b(digest_size=16)
@@ -401,16 +98,6 @@ def _digest(*parts) -> str:
             h.update(repr(x).encode())
         h.update(b"|")
     return h.hexdigest()
-
-
-def _lbs_frames(verts: torch.Tensor, weights: torch.Tensor, centres: torch.Tensor,
-                quats: torch.Tensor, trans: torch.Tensor) -> torch.Tensor:
-    """LBS of one rest mesh (M, 3) by T frames of part transforms -> (T, M, 3) (Warp op)."""
-    from sfpt_warp.model import OPS
-
-    T = quats.shape[0]
-    return OPS.lbs(verts.expand(T, -1, -1).contiguous(), weights.contiguous(),
-                   centres.expand(T, -1, -1).contiguous(), quats.contiguous(), trans.contiguous())
 
 
 # ----------------------------------------------------------------------------------------------
@@ -719,7 +406,7 @@ class PoseTransfer:
         proj, net = [], []
         for i, p in enumerate(posed):
             role = "posed source" if len(posed) == 1 else f"posed source (frame {i})"
-            pts, _ = _posed_points(p, src.mesh, role, up, front)
+            pts, _ = posed_points(p, src.mesh, role, up, front)
             proj.append(pts)
             net.append(src.to_network(pts))
         return proj, net
@@ -812,7 +499,7 @@ class PoseTransfer:
         t = pred.translations if translations is None else torch.as_tensor(
             translations, dtype=pred.quats.dtype, device=pred.quats.device)
         verts = torch.as_tensor(tgt.net.vertices, dtype=q.dtype, device=q.device)
-        posed = _np(_lbs_frames(verts, pred.weights, pred.centres, q, t))
+        posed = _np(lbs_frames(verts, pred.weights, pred.centres, q, t))
         if not np.isfinite(posed).all():  # never hand out a NaN mesh
             raise InputError("the network produced non-finite positions for this target (check "
                              "the weights file and the meshes)", tgt.mesh.path)
@@ -905,142 +592,3 @@ class PoseTransfer:
             timings["check_s"] = time.perf_counter() - t3
             _warn_cycle(errs, tgt)
         return src, tgt, proj, pred, timings
-
-
-# ----------------------------------------------------------------------------------------------
-# sfpt transfer
-
-
-def _frame_files(folder: Path) -> list[Path]:
-    from sfpt_warp.mesh.io import MESH_EXTENSIONS
-
-    files = sorted(p for p in folder.iterdir() if p.is_file() and p.suffix.lower() in MESH_EXTENSIONS)
-    if not files:
-        raise InputError(f"the folder holds no mesh files ({', '.join(MESH_EXTENSIONS)})", folder)
-    return files
-
-
-def _has_animation(path: Path) -> bool:
-    """Whether a glTF / GLB file holds at least one animation (JSON only)."""
-    from sfpt_warp.mesh.io import read_gltf
-
-    return bool(read_gltf(path).json.get("animations"))
-
-
-def clip_frames(path, fps: float | None = None) -> tuple[list[np.ndarray], float, str]:
-    """Sample the first clip of an animated glTF: (frames (N, 3) in the file's axes, fps, name).
-
-    Frames at the file's keyframe rate when its keys are evenly spaced (else 30 fps, or ``fps``),
-    from the clip's start to its end, vertices in the order ``load_mesh`` gives (bind pose).
-    """
-    from sfpt_warp.rig.gltf import load_rigged
-
-    path = Path(path)
-    rig = load_rigged(path)
-    if not rig.clips:
-        raise InputError("the glTF file has no animation clip", path)
-    clip = rig.clips[0]
-    if fps is None:
-        fps = 30.0
-        longest = max(clip.channels, key=lambda c: len(c.times))
-        dt = np.diff(np.asarray(longest.times, dtype=np.float64))
-        if len(dt) and dt.min() > 0 and (dt.max() - dt.min()) <= 1e-3 * dt.mean():
-            fps = float(round(1.0 / dt.mean(), 3))
-    n = max(int(np.floor(clip.duration * fps + 1e-6)) + 1, 1)
-    times = clip.start + np.arange(n) / fps
-    frames = [rig.pose(clip, float(t)) for t in times]
-    return frames, float(fps), clip.name
-
-
-def _source_inputs(items: Sequence[str], up: str, front: str):
-    """--source-posed values -> (list of frame inputs, fps or None, description)."""
-    paths = [Path(p) for p in items]
-    if len(paths) == 1 and paths[0].is_dir():
-        files = _frame_files(paths[0])
-        return [str(f) for f in files], None, f"{len(files)} frames from {paths[0]}"
-    if len(paths) == 1 and paths[0].suffix.lower() in (".glb", ".gltf") and paths[0].is_file():
-        if _has_animation(paths[0]):
-            frames, fps, name = clip_frames(paths[0])  # (N, 3) arrays in the file's axes
-            return frames, fps, f"clip {name!r} of {paths[0]} ({len(frames)} frames at {fps:g} fps)"
-    for p in paths:
-        if p.is_dir():
-            raise InputError("a folder of frames must be the only --source-posed value", p)
-    return [str(p) for p in paths], None, f"{len(paths)} frame{'s' if len(paths) > 1 else ''}"
-
-
-def _verdict(err: float) -> str:
-    from sfpt_warp.cycle import UNRELIABLE_ABOVE
-
-    return "likely unreliable" if err > UNRELIABLE_ABOVE else f"at most {UNRELIABLE_ABOVE:g}: no sign of trouble"
-
-
-def _say(msg: str) -> None:
-    print(f"sfpt: {msg}", flush=True)
-
-
-def transfer_cli(args) -> int:
-    """``sfpt transfer``: one pose -> OUT; several frames / a folder / an animated glTF -> animation.
-
-    Prints one line per output written and the timings; warnings go to stderr as
-    ``sfpt: warning: ...``. Bad input raises InputError (the CLI prints it and exits 2).
-    """
-    out = Path(args.out)
-    ext = out.suffix.lower()
-    if ext not in MESH_OUTPUTS + (".glb",):
-        raise InputError(f"cannot write {ext or '(no extension)'!r}: use .obj, .ply or .glb", out)
-    if out.parent and not out.parent.exists():
-        raise InputError("the output folder does not exist: create it first", out.parent)
-    if args.smooth is not None and not (np.isfinite(args.smooth) and args.smooth >= 0):
-        raise InputError(f"--smooth must be a number >= 0 (Gaussian sigma in frames), got {args.smooth}")
-    up, front = args.up, args.front
-    axis_rotation(up, front)  # validate early
-    t0 = time.perf_counter()
-    with warnings.catch_warnings():
-        warnings.simplefilter("always", TransferWarning)
-        warnings.simplefilter("ignore", RuntimeWarning)  # numpy on NaN input: reported as an error
-        original = warnings.showwarning
-
-        def show(message, category, filename, lineno, file=None, line=None):
-            if issubclass(category, TransferWarning):
-                print(f"sfpt: warning: {message}", file=sys.stderr, flush=True)
-            else:
-                original(message, category, filename, lineno, file, line)
-
-        warnings.showwarning = show
-        pt = PoseTransfer.from_pretrained(args.weights, args.device)
-        frames, fps, what = _source_inputs(args.source_posed, up, front)
-        t_load = time.perf_counter() - t0
-        _say(f"model on {pt.device} ({'bundled weights' if args.weights is None else args.weights}), "
-             f"source: {what}  [{t_load:.1f} s]")
-        if len(frames) == 1:
-            if args.smooth:
-                _say("--smooth ignored: a single frame")
-            res = pt.transfer(args.source_rest, frames[0], args.target, refine=args.refine,
-                              up=up, front=front, check=args.check)
-            t1 = time.perf_counter()
-            res.save(out, fps=fps or 30.0)
-            tim = ", ".join(f"{k[:-2]} {v:.1f} s" for k, v in res.timings.items())
-            _say(f"wrote {out} ({res.n_verts} vertices, {len(res.faces)} faces, 1 pose; {tim}; "
-                 f"write {time.perf_counter() - t1:.1f} s)")
-            if res.cycle_error is not None:
-                _say(f"cycle check: {res.cycle_error:.2f} % of the source's height ({_verdict(res.cycle_error)})")
-        else:
-            from sfpt_warp.motion import transfer_sequence
-
-            seq = transfer_sequence(pt, args.source_rest, frames, args.target,
-                                    smooth=args.smooth, refine=args.refine, fps=fps or 30.0,
-                                    up=up, front=front, check=args.check)
-            t1 = time.perf_counter()
-            written = seq.save(out)
-            dt_write = time.perf_counter() - t1
-            for p in written:
-                _say(f"wrote {p}")
-            tim = ", ".join(f"{k[:-2]} {v:.1f} s" for k, v in seq.timings.items())
-            _say(f"{len(seq)} frames at {seq.fps:g} fps, {seq.vertices.shape[1]} vertices "
-                 f"each ({tim}; write {dt_write:.1f} s)")
-            if seq.cycle_errors is not None:
-                e = seq.cycle_errors
-                _say(f"cycle check: median {np.median(e):.2f}, worst {e.max():.2f} % of the source's height "
-                     f"(frame {int(e.argmax())}; {_verdict(float(e.max()))})")
-    _say(f"done in {time.perf_counter() - t0:.1f} s")
-    return 0

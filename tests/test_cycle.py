@@ -17,7 +17,8 @@ from sfpt_warp.cycle import UNRELIABLE_ABOVE
 from sfpt_warp.demo import ASSETS_DIR
 from sfpt_warp.mesh import load_mesh
 from sfpt_warp.model import quat_mul, quaternion_to_matrix
-from sfpt_warp.transfer import PoseTransfer, TransferWarning, _warn_cycle, pair_halves
+from sfpt_warp.halves import pair_halves
+from sfpt_warp.transfer import PoseTransfer, TransferWarning, _warn_cycle
 
 pytestmark = pytest.mark.filterwarnings("ignore::sfpt_warp.transfer.TransferWarning")
 
@@ -65,7 +66,7 @@ def test_back_halves_are_the_networks_for_the_reversed_pair(pt_cpu, device):
 def test_rest_halves_of_two_meshes_in_one_batch_equal_one_at_a_time(pt_cpu, device):
     """``mesh_halves`` (the pair as one padded batch, what a CUDA transfer runs) gives each mesh's
     ``mesh_half``: the smaller mesh padded, both in one network pass."""
-    from sfpt_warp.transfer import mesh_half, mesh_halves
+    from sfpt_warp.halves import mesh_half, mesh_halves
 
     pt = _pt(pt_cpu, device)
     import trimesh

@@ -1,0 +1,130 @@
+"""``sfpt transfer``: the command line's flags to a posed mesh or an animation on disk, with one
+line printed per file written and warnings on stderr (``sfpt_warp.cli`` parses the flags)."""
+
+from __future__ import annotations
+
+import sys
+import time
+import warnings
+from pathlib import Path
+from typing import Sequence
+
+import numpy as np
+
+from sfpt_warp.errors import InputError
+from sfpt_warp.inputs import TransferWarning, clip_frames
+from sfpt_warp.mesh import axis_rotation
+from sfpt_warp.transfer import MESH_OUTPUTS, PoseTransfer
+
+__all__ = ["transfer_cli"]
+
+
+
+def _frame_files(folder: Path) -> list[Path]:
+    from sfpt_warp.mesh.io import MESH_EXTENSIONS
+
+    files = sorted(p for p in folder.iterdir() if p.is_file() and p.suffix.lower() in MESH_EXTENSIONS)
+    if not files:
+        raise InputError(f"the folder holds no mesh files ({', '.join(MESH_EXTENSIONS)})", folder)
+    return files
+
+
+def _has_animation(path: Path) -> bool:
+    """Whether a glTF / GLB file holds at least one animation (JSON only)."""
+    from sfpt_warp.mesh.io import read_gltf
+
+    return bool(read_gltf(path).json.get("animations"))
+
+
+def _source_inputs(items: Sequence[str], up: str, front: str):
+    """--source-posed values -> (list of frame inputs, fps or None, description)."""
+    paths = [Path(p) for p in items]
+    if len(paths) == 1 and paths[0].is_dir():
+        files = _frame_files(paths[0])
+        return [str(f) for f in files], None, f"{len(files)} frames from {paths[0]}"
+    if len(paths) == 1 and paths[0].suffix.lower() in (".glb", ".gltf") and paths[0].is_file():
+        if _has_animation(paths[0]):
+            frames, fps, name = clip_frames(paths[0])  # (N, 3) arrays in the file's axes
+            return frames, fps, f"clip {name!r} of {paths[0]} ({len(frames)} frames at {fps:g} fps)"
+    for p in paths:
+        if p.is_dir():
+            raise InputError("a folder of frames must be the only --source-posed value", p)
+    return [str(p) for p in paths], None, f"{len(paths)} frame{'s' if len(paths) > 1 else ''}"
+
+
+def _verdict(err: float) -> str:
+    from sfpt_warp.cycle import UNRELIABLE_ABOVE
+
+    return "likely unreliable" if err > UNRELIABLE_ABOVE else f"at most {UNRELIABLE_ABOVE:g}: no sign of trouble"
+
+
+def _say(msg: str) -> None:
+    print(f"sfpt: {msg}", flush=True)
+
+
+def transfer_cli(args) -> int:
+    """``sfpt transfer``: one pose -> OUT; several frames / a folder / an animated glTF -> animation.
+
+    Prints one line per output written and the timings; warnings go to stderr as
+    ``sfpt: warning: ...``. Bad input raises InputError (the CLI prints it and exits 2).
+    """
+    out = Path(args.out)
+    ext = out.suffix.lower()
+    if ext not in MESH_OUTPUTS + (".glb",):
+        raise InputError(f"cannot write {ext or '(no extension)'!r}: use .obj, .ply or .glb", out)
+    if out.parent and not out.parent.exists():
+        raise InputError("the output folder does not exist: create it first", out.parent)
+    if args.smooth is not None and not (np.isfinite(args.smooth) and args.smooth >= 0):
+        raise InputError(f"--smooth must be a number >= 0 (Gaussian sigma in frames), got {args.smooth}")
+    up, front = args.up, args.front
+    axis_rotation(up, front)  # validate early
+    t0 = time.perf_counter()
+    with warnings.catch_warnings():
+        warnings.simplefilter("always", TransferWarning)
+        warnings.simplefilter("ignore", RuntimeWarning)  # numpy on NaN input: reported as an error
+        original = warnings.showwarning
+
+        def show(message, category, filename, lineno, file=None, line=None):
+            if issubclass(category, TransferWarning):
+                print(f"sfpt: warning: {message}", file=sys.stderr, flush=True)
+            else:
+                original(message, category, filename, lineno, file, line)
+
+        warnings.showwarning = show
+        pt = PoseTransfer.from_pretrained(args.weights, args.device)
+        frames, fps, what = _source_inputs(args.source_posed, up, front)
+        t_load = time.perf_counter() - t0
+        _say(f"model on {pt.device} ({'bundled weights' if args.weights is None else args.weights}), "
+             f"source: {what}  [{t_load:.1f} s]")
+        if len(frames) == 1:
+            if args.smooth:
+                _say("--smooth ignored: a single frame")
+            res = pt.transfer(args.source_rest, frames[0], args.target, refine=args.refine,
+                              up=up, front=front, check=args.check)
+            t1 = time.perf_counter()
+            res.save(out, fps=fps or 30.0)
+            tim = ", ".join(f"{k[:-2]} {v:.1f} s" for k, v in res.timings.items())
+            _say(f"wrote {out} ({res.n_verts} vertices, {len(res.faces)} faces, 1 pose; {tim}; "
+                 f"write {time.perf_counter() - t1:.1f} s)")
+            if res.cycle_error is not None:
+                _say(f"cycle check: {res.cycle_error:.2f} % of the source's height ({_verdict(res.cycle_error)})")
+        else:
+            from sfpt_warp.motion import transfer_sequence
+
+            seq = transfer_sequence(pt, args.source_rest, frames, args.target,
+                                    smooth=args.smooth, refine=args.refine, fps=fps or 30.0,
+                                    up=up, front=front, check=args.check)
+            t1 = time.perf_counter()
+            written = seq.save(out)
+            dt_write = time.perf_counter() - t1
+            for p in written:
+                _say(f"wrote {p}")
+            tim = ", ".join(f"{k[:-2]} {v:.1f} s" for k, v in seq.timings.items())
+            _say(f"{len(seq)} frames at {seq.fps:g} fps, {seq.vertices.shape[1]} vertices "
+                 f"each ({tim}; write {dt_write:.1f} s)")
+            if seq.cycle_errors is not None:
+                e = seq.cycle_errors
+                _say(f"cycle check: median {np.median(e):.2f}, worst {e.max():.2f} % of the source's height "
+                     f"(frame {int(e.argmax())}; {_verdict(float(e.max()))})")
+    _say(f"done in {time.perf_counter() - t0:.1f} s")
+    return 0
