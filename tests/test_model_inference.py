@@ -28,13 +28,13 @@ def _randomise_batchnorms(module: torch.nn.Module, gen: torch.Generator) -> None
             bn.running_var.copy_(torch.rand(C, generator=gen) + 0.1)
 
 
-def test_edgeconv_inference_path_equals_autograd_path():
+def test_edgeconv_inference_path_equals_autograd_path(device):
     gen = torch.Generator().manual_seed(0)
-    mb = collate_meshes(_meshes())  # padded: the first mesh has more vertices
+    mb = collate_meshes(_meshes(), device)  # padded: the first mesh has more vertices
     conv = EdgeConv(6, 32)
     _randomise_batchnorms(conv, gen)
-    conv.eval()
-    x = mb.features() + 0.1 * torch.randn(mb.features().shape, generator=gen)
+    conv.eval().to(device)
+    x = mb.features() + 0.1 * torch.randn(mb.features().shape, generator=gen).to(device)
     ref = conv(x, mb)  # grad enabled: the per-message path
     assert ref.requires_grad
     with torch.no_grad():
@@ -53,12 +53,12 @@ def test_edgeconv_inference_path_equals_autograd_path():
     assert not torch.allclose(train_out, fast)
 
 
-def test_sfpt_skinning_and_encoder_unchanged_by_the_inference_path():
+def test_sfpt_skinning_and_encoder_unchanged_by_the_inference_path(device):
     gen = torch.Generator().manual_seed(1)
     net = SFPT()
     _randomise_batchnorms(net, gen)
-    net.eval()
-    mb = collate_meshes(_meshes())
+    net.eval().to(device)
+    mb = collate_meshes(_meshes(), device)
     _, W, W_t = net.skinning(mb)
     Z = net.encoder(mb, W_t)
     with torch.inference_mode():
