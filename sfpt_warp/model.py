@@ -132,12 +132,13 @@ _SHEPPERD = (
 def _shepperd_map(dtype: torch.dtype, device: torch.device) -> tuple[torch.Tensor, torch.Tensor]:
     """(16, 9) matrix and (16,) bias of ``_SHEPPERD``, made once per dtype and device (entries 0, ±1:
     the candidates are exact sums and differences of R's entries)."""
-    A = torch.zeros(16, 10, dtype=dtype)
-    for row, terms in enumerate(_SHEPPERD):
-        for coef, entry in terms:
-            A[row, entry] = coef
-    A = A.to(device)
-    return A[:, :9].contiguous(), A[:, 9].contiguous()
+    with torch.inference_mode(False):  # ordinary tensors even when first asked for in inference mode
+        A = torch.zeros(16, 10, dtype=dtype)
+        for row, terms in enumerate(_SHEPPERD):
+            for coef, entry in terms:
+                A[row, entry] = coef
+        A = A.to(device)
+        return A[:, :9].contiguous(), A[:, 9].contiguous()
 
 
 def matrix_to_quaternion(R: torch.Tensor) -> torch.Tensor:

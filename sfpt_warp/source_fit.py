@@ -54,10 +54,11 @@ class FitInfo:
 def _minus_levi_civita(dtype: torch.dtype, device: torch.device) -> torch.Tensor:
     """(3, 3, 3) −ε_abc (ε_012 = 1), made once per dtype and device: ``_skew`` and ``_vee`` are
     single products with it (exact: every term is 0 or ±1 times an entry)."""
-    e = torch.zeros(3, 3, 3, dtype=dtype)
-    e[0, 2, 1] = e[2, 1, 0] = e[1, 0, 2] = 1.0
-    e[0, 1, 2] = e[1, 2, 0] = e[2, 0, 1] = -1.0
-    return e.to(device)
+    with torch.inference_mode(False):  # ordinary tensors even when first asked for in inference mode
+        e = torch.zeros(3, 3, 3, dtype=dtype)
+        e[0, 2, 1] = e[2, 1, 0] = e[1, 0, 2] = 1.0
+        e[0, 1, 2] = e[1, 2, 0] = e[2, 0, 1] = -1.0
+        return e.to(device)
 
 
 def _skew(v: torch.Tensor) -> torch.Tensor:

@@ -107,6 +107,20 @@ def test_matrix_to_quaternion_gradient_matches_finite_differences():
     assert torch.autograd.gradcheck(matrix_to_quaternion, (R.requires_grad_(),))
 
 
+def test_matrix_to_quaternion_differentiable_after_a_first_call_in_inference_mode():
+    """Its cached constant map is an ordinary tensor even when made under ``inference_mode`` (an
+    inference tensor cannot be saved for backward: training after an inference call would fail)."""
+    from sfpt_warp.model import _shepperd_map
+
+    _shepperd_map.cache_clear()
+    R = torch.eye(3, dtype=torch.float64).expand(2, 3, 3).clone()
+    with torch.inference_mode():
+        matrix_to_quaternion(R)
+    R.requires_grad_()
+    matrix_to_quaternion(R)[..., :3].sum().backward()
+    assert R.grad is not None and torch.isfinite(R.grad).all()
+
+
 def test_masked_batchnorm_train_equals_batchnorm_on_valid_rows():
     g = torch.Generator().manual_seed(1)
     x = torch.randn(3, 7, 5, generator=g, dtype=torch.float64)
