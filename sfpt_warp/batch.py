@@ -175,13 +175,18 @@ def vertex_normals_torch(verts: torch.Tensor, faces: torch.Tensor) -> torch.Tens
 # Collation
 
 
+def _check_finite(verts: np.ndarray, what: str) -> None:
+    """InputError naming ``what`` when a coordinate is NaN or infinite."""
+    if not np.all(np.isfinite(verts)):
+        raise InputError(f"{what}: vertices contain NaN or infinite coordinates; fix or re-export the mesh")
+
+
 def _check_mesh(verts: np.ndarray, faces: np.ndarray, what: str) -> tuple[np.ndarray, np.ndarray]:
     verts = np.asarray(verts)
     faces = np.asarray(faces)
     if verts.ndim != 2 or verts.shape[1] != 3 or len(verts) == 0:
         raise InputError(f"{what}: vertices must have shape (N, 3) with N > 0, got {verts.shape}")
-    if not np.all(np.isfinite(verts)):
-        raise InputError(f"{what}: vertices contain NaN or infinite coordinates; fix or re-export the mesh")
+    _check_finite(verts, what)
     if faces.ndim != 2 or faces.shape[1] != 3:
         raise InputError(f"{what}: faces must have shape (F, 3), got {faces.shape}")
     if faces.size and (faces.min() < 0 or faces.max() >= len(verts)):
@@ -261,8 +266,7 @@ def collate_frames(rest: MeshBatch, frames: Sequence[np.ndarray], faces: np.ndar
         what = name if len(frames) == 1 else f"{name} {b}"
         if f.shape != (N, 3):
             raise InputError(f"{what}: expected ({N}, 3) vertices like the rest mesh, got {f.shape}")
-        if not np.all(np.isfinite(f)):
-            raise InputError(f"{what}: vertices contain NaN or infinite coordinates; fix or re-export the mesh")
+        _check_finite(f, what)
         pts.append(f.astype(np.float32))
     faces = np.asarray(faces, dtype=np.int64)
     B, dev = len(pts), rest.device
