@@ -11,6 +11,8 @@ for p in /.gpu/ /.gpuz/ /.gpuwhl_min/ /.annyslim/ /.bench_old/ /runs/ /out/; do
   grep -qxF "$p" .git/info/exclude || echo "$p" >> .git/info/exclude
 done
 if [ ! -d .gpuwhl_min ]; then  # the GPU machine runs CPython 3.12 on x86_64
+  # fast-simplification: the newest release with a manylinux2014 wheel (0.1.12 on 2026-12-17; 0.2.0
+  # needs glibc 2.28) - its simplify(points, triangles, target_count=) is the call decimate.py makes
   python3 -m pip download -q --no-deps -d .gpuwhl_min trimesh roma tqdm
   python3 -m pip download -q --no-deps --only-binary=:all: --python-version 3.12 \
     --platform manylinux2014_x86_64 --platform manylinux_2_17_x86_64 -d .gpuwhl_min fast-simplification
