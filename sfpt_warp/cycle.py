@@ -58,12 +58,12 @@ def cycle_distances(model, src_rest: MeshBatch, tgt_rest: MeshBatch, tgt_faces: 
     n_t, n_s = int(tgt_rest.n_verts[0]), int(src_rest.n_verts[0])
     dt = tgt_rest.verts.dtype
     posed_t = lbs_frames(tgt_rest.verts[0, :n_t], pred.weights.to(dt), pred.centres.to(dt),
-                          pred.quats.to(dt), pred.translations.to(dt))  # (T, M_t, 3)
+                         pred.quats.to(dt), pred.translations.to(dt))  # (T, M_t, 3)
     frames_t = [f for f in posed_t.to("cpu", torch.float64).numpy()]
     back = predict_transforms(model, tgt_rest, frames_t, tgt_faces, src_rest, batch_size,
                               halves=back_halves)
     posed_s = lbs_frames(src_rest.verts[0, :n_s], back.weights.to(dt), back.centres.to(dt),
-                          back.quats.to(dt), back.translations.to(dt)).to("cpu", torch.float64).numpy()
+                         back.quats.to(dt), back.translations.to(dt)).to("cpu", torch.float64).numpy()
     given = np.stack([np.asarray(f, np.float64) for f in src_frames])
     return 100.0 * np.linalg.norm(posed_s - given, axis=-1)
 

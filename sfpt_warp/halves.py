@@ -170,7 +170,7 @@ def predict_transforms(model, src_rest, src_frames: Sequence[np.ndarray], src_fa
 
 
 def lbs_frames(verts: torch.Tensor, weights: torch.Tensor, centres: torch.Tensor,
-                quats: torch.Tensor, trans: torch.Tensor) -> torch.Tensor:
+               quats: torch.Tensor, trans: torch.Tensor) -> torch.Tensor:
     """LBS of one rest mesh (M, 3) by T frames of part transforms -> (T, M, 3) (Warp op)."""
     from sfpt_warp.model import OPS
 
