@@ -16,7 +16,6 @@ import matplotlib
 
 matplotlib.use("Agg")
 import matplotlib.pyplot as plt  # noqa: E402
-import numpy as np  # noqa: E402
 
 from sfpt_warp.data.anny_bodies import load_anny  # noqa: E402
 from sfpt_warp.data.anny_pairs import AnnyPairSampler, PoseRef  # noqa: E402

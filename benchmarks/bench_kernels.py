@@ -25,7 +25,6 @@ import sys
 import time
 from pathlib import Path
 
-import numpy as np
 import torch
 import warp as wp
 
@@ -358,8 +357,8 @@ def main(argv=None) -> int:
         res: dict[str, dict[str, float]] = {}
         for lname, lib in libs.items():
             for oname, fn in op_fns(lib, X, Y, W, edges, R, t).items():
-                def step(fn=fn):
-                    for leaf in (X, Y, W, R, t):
+                def step(fn=fn, leaves=(X, Y, W, R, t)):
+                    for leaf in leaves:
                         leaf.grad = None
                     fn().backward()
                 try:

@@ -21,7 +21,6 @@ from __future__ import annotations
 import argparse
 import math
 import sys
-import time
 
 import numpy as np
 import torch
@@ -148,7 +147,7 @@ def main(argv: list[str] | None = None) -> int:
     refine_transforms(warm["rest"], warm["weights"], warm["centres"], warm["quats"], warm["translations"],
                       warm["edges"], n_verts=warm.get("n_verts"), source=warm["source"], steps=3)  # fmt: skip
     rows = []
-    print(f"| pair | PMD before | PMD after | change | steps | ms/target |" + (" GT fit |" if not model else ""))
+    print("| pair | PMD before | PMD after | change | steps | ms/target |" + (" GT fit |" if not model else ""))
     print("|---|---|---|---|---|---|" + ("---|" if not model else ""))
     for i, s in enumerate(pairs):
         case = model_case(model, s, a.device) if model else proxy_case(s, a.rot_noise, a.trans_noise, a.seed + i, a.device)

@@ -18,7 +18,6 @@ import argparse
 import os
 from dataclasses import replace
 
-import numpy as np
 import torch
 
 from sfpt_warp.batch import collate_pairs

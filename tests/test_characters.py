@@ -8,7 +8,6 @@ import pytest
 from sfpt_warp.data import characters as C
 from sfpt_warp.data.sample import Character, PairSample
 from sfpt_warp.errors import InputError
-from sfpt_warp.rig.gltf import quat_to_matrix
 
 
 def test_catalogue_is_consistent():
