@@ -58,6 +58,8 @@ examples:
   sfpt transfer --source-rest r.obj --source-posed frames/ --target t.ply --out out.glb --refine --device cuda
   # also score how reliable the transfer looks (transferred back onto the source: --check)
   sfpt transfer --source-rest r.obj --source-posed pose.obj --target t.obj --out out.obj --check
+  # and look at it: source | target at rest | result, coloured by part
+  sfpt transfer --source-rest r.obj --source-posed pose.obj --target t.obj --out out.obj --preview out.png
 
 The output format follows the extension of --out: .obj, .ply (one file per frame when several
 frames are given: name_0000.obj, ...) or .glb (a skinned, animated glTF 2.0 asset).
@@ -79,6 +81,9 @@ frames are given: name_0000.obj, ...) or .glb (a skinned, animated glTF 2.0 asse
                    help="cycle check: transfer the result back onto the source and print how far it lands "
                         "from the posed source (%% of its height; above 2 the transfer is likely unreliable "
                         "and a warning is printed); one more network pass per frame")
+    p.add_argument("--preview", default=None, metavar="PNG",
+                   help="also write a picture: source, target at rest and result, front and side views, "
+                        "the target coloured by part (an animation: 4 evenly spaced frames)")
     p.add_argument("--up", default="+y", help="up axis of the input files (default +y)")
     p.add_argument("--front", default="+z", help="front axis of the input files (default +z)")
     p.set_defaults(func=_run_transfer)

@@ -257,6 +257,25 @@ class SequenceResult:
             out.append(p)
         return out
 
+    def preview(self, path, n_frames: int = 4, size: int = 240) -> Path:
+        """PNG: the target at rest, then ``n_frames`` evenly spaced frames (the first, and from
+        2 on the last, included), each as the posed source beside the transferred target; front and side views,
+        the target coloured by part (``sfpt_warp.render``, no display needed)."""
+        from sfpt_warp.render import part_colors, render_views
+
+        if int(n_frames) < 1:
+            raise InputError(f"preview: n_frames must be at least 1, got {n_frames}")
+        picks = np.unique(np.linspace(0, len(self) - 1, min(int(n_frames), len(self))).round().astype(int))
+        col = part_colors(self.weights)
+        meshes = [(to_project_frame(self.rest_vertices, self.up, self.front), self.faces, col, "target rest")]
+        for i in picks:
+            fr = self.frame(int(i))
+            if fr.source_posed is not None:
+                meshes.append((fr.source_posed, fr.source_faces, None, f"source, frame {i}"))
+            meshes.append((fr.project_vertices(), self.faces, col, f"result, frame {i}"))
+        render_views(meshes, path, views=("front", "side"), size=size, same_scale=False)
+        return Path(path)
+
 
 def transfer_sequence(pt: PoseTransfer, source_rest, frames: Sequence, target, smooth=None,
                       refine: bool = False, fps: float = 30.0, up: str = "+y", front: str = "+z",

@@ -19,7 +19,6 @@ from sfpt_warp.transfer import MESH_OUTPUTS, PoseTransfer
 __all__ = ["transfer_cli"]
 
 
-
 def _frame_files(folder: Path) -> list[Path]:
     from sfpt_warp.mesh.io import MESH_EXTENSIONS
 
@@ -62,6 +61,16 @@ def _say(msg: str) -> None:
     print(f"sfpt: {msg}", flush=True)
 
 
+def _write_preview(result, path: Path) -> None:
+    """The result's (or the sequence's) PNG preview, written atomically."""
+    from sfpt_warp.atomic import atomic_path
+
+    t0 = time.perf_counter()
+    with atomic_path(path) as tmp:
+        result.preview(tmp)
+    _say(f"wrote {path} (preview, {time.perf_counter() - t0:.1f} s)")
+
+
 def transfer_cli(args) -> int:
     """``sfpt transfer``: one pose -> OUT; several frames / a folder / an animated glTF -> animation.
 
@@ -76,6 +85,12 @@ def transfer_cli(args) -> int:
         raise InputError("the output folder does not exist: create it first", out.parent)
     if args.smooth is not None and not (np.isfinite(args.smooth) and args.smooth >= 0):
         raise InputError(f"--smooth must be a number >= 0 (Gaussian sigma in frames), got {args.smooth}")
+    preview = None if getattr(args, "preview", None) is None else Path(args.preview)
+    if preview is not None:
+        if preview.suffix.lower() != ".png":
+            raise InputError(f"--preview writes a PNG: give a .png path, got {preview.suffix or '(no extension)'!r}", preview)
+        if preview.parent and not preview.parent.exists():
+            raise InputError("the preview's folder does not exist: create it first", preview.parent)
     up, front = args.up, args.front
     axis_rotation(up, front)  # validate early
     t0 = time.perf_counter()
@@ -108,6 +123,8 @@ def transfer_cli(args) -> int:
                  f"write {time.perf_counter() - t1:.1f} s)")
             if res.cycle_error is not None:
                 _say(f"cycle check: {res.cycle_error:.2f} % of the source's height ({_verdict(res.cycle_error)})")
+            if preview is not None:
+                _write_preview(res, preview)
         else:
             from sfpt_warp.motion import transfer_sequence
 
@@ -126,5 +143,7 @@ def transfer_cli(args) -> int:
                 e = seq.cycle_errors
                 _say(f"cycle check: median {np.median(e):.2f}, worst {e.max():.2f} % of the source's height "
                      f"(frame {int(e.argmax())}; {_verdict(float(e.max()))})")
+            if preview is not None:
+                _write_preview(seq, preview)
     _say(f"done in {time.perf_counter() - t0:.1f} s")
     return 0

@@ -11,6 +11,7 @@ import pytest
 
 from _transfer_meshes import anny_characters, save_weights, seeded_model, write_obj
 from sfpt_warp.cli import main
+from sfpt_warp.errors import InputError
 from sfpt_warp.export import export_rigged_glb, load_rigged_glb, skin_glb, top_k_weights
 from sfpt_warp.mesh import load_mesh
 from sfpt_warp.motion import transfer_sequence
@@ -95,6 +96,33 @@ def test_frames_folder_and_formats(files, tmp_path, capsys):
     assert np.abs(skin_glb(rig) - seq.vertices).max() < _top4_bound(seq.weights, seq.vertices - files["tv"])
 
 
+def test_preview_png(files, tmp_path, capsys):
+    """--preview: one pose -> source | target rest | result, front and side (320 px panels); an
+    animation -> target rest + source and result for each of its (here 3) frames (240 px)."""
+    from PIL import Image
+
+    assert _run(files, "--preview", str(tmp_path / "one.png"), out=tmp_path / "one.obj") == 0
+    assert f"wrote {tmp_path / 'one.png'} (preview" in capsys.readouterr().out
+    img = np.asarray(Image.open(tmp_path / "one.png"))
+    assert img.shape == (2 * 320, 3 * 320, 3)
+    for col in range(3):  # every panel shows a mesh (not just the white background)
+        assert (img[:, col * 320:(col + 1) * 320] < 200).any(axis=-1).mean() > 0.01
+    posed = [str(files["dir"] / "frames" / f"pose_{i:02d}.obj") for i in range(3)]
+    assert _run(files, "--preview", str(tmp_path / "anim.png"), posed=posed, out=tmp_path / "anim.glb") == 0
+    img = np.asarray(Image.open(tmp_path / "anim.png"))
+    assert img.shape == (2 * 240, 7 * 240, 3)
+    # the three results differ (the frames blend rest -> pose), the three sources too
+    panels = [img[:240, c * 240:(c + 1) * 240].astype(int) for c in range(7)]
+    assert np.abs(panels[2] - panels[6]).max() > 50 and np.abs(panels[1] - panels[5]).max() > 50
+    assert not list(tmp_path.glob(".*.tmp"))  # written atomically, no temporary left
+    seq = transfer_sequence(PoseTransfer(files["model"], "cpu"), files["rest"], files["frames"],
+                            files["target"])
+    assert seq.preview(tmp_path / "last.png", n_frames=1, size=64).exists()
+    assert np.asarray(Image.open(tmp_path / "last.png")).shape == (2 * 64, 3 * 64, 3)
+    with pytest.raises(InputError, match="n_frames"):
+        seq.preview(tmp_path / "none.png", n_frames=0)
+
+
 def test_animated_gltf_source_smooth_refine(files, tmp_path, capsys):
     """An animated glTF as --source-posed: its first clip sampled at its keyframe rate; with
     --smooth and --refine."""
@@ -128,6 +156,8 @@ def test_errors_exit_2_with_one_line(files, tmp_path, capsys):
         (["--out", str(tmp_path / "x.fbx")], "cannot write '.fbx'"),
         (["--out", str(tmp_path / "nodir" / "x.obj")], "output folder does not exist"),
         (["--smooth", "-1"], "--smooth must be"),
+        (["--preview", str(tmp_path / "p.jpg")], "--preview writes a PNG"),
+        (["--preview", str(tmp_path / "nodir" / "p.png")], "preview's folder does not exist"),
         (["--up", "+q"], "axis convention"),
         (["--weights", str(tmp_path / "w.pt")], "pickled checkpoints are never loaded"),
     ]
