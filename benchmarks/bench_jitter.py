@@ -20,6 +20,8 @@ import time
 
 import numpy as np
 
+from _args import number_pair  # benchmarks/_args.py, beside this script
+
 
 def main(argv=None) -> int:
     p = argparse.ArgumentParser(description=__doc__, formatter_class=argparse.RawDescriptionHelpFormatter)
@@ -29,6 +31,7 @@ def main(argv=None) -> int:
     p.add_argument("--start", type=int, default=100)
     p.add_argument("--sigmas", type=float, nargs="*", default=[0.0, 1.0, 2.0, 4.0])
     p.add_argument("--source-fit", nargs="*", default=[None], metavar="STEPS,MU",
+                   type=number_pair(int, float, "STEPS,MU"),
                    help="SFPT.source_fit_setting values to compare (default: the weights' own)")
     a = p.parse_args(argv)
 
@@ -62,8 +65,7 @@ def main(argv=None) -> int:
         gt = np.stack([pr.tgt_posed for pr in pairs])
         for fit in a.source_fit:
             if fit is not None:
-                steps, mu = fit.split(",")
-                pt.model.source_fit_setting = (int(steps), float(mu))
+                pt.model.source_fit_setting = fit
             for sigma in a.sigmas:
                 t0 = time.time()
                 seq = transfer_sequence(pt, src, frames, tgt, smooth=sigma)

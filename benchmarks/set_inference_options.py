@@ -14,15 +14,16 @@ from __future__ import annotations
 
 import argparse
 
+from _args import number_pair  # benchmarks/_args.py, beside this script
 from safetensors import safe_open
 
 
 def main(argv=None) -> int:
     p = argparse.ArgumentParser(description=__doc__, formatter_class=argparse.RawDescriptionHelpFormatter)
     p.add_argument("weights")
-    p.add_argument("--source-fit", default=None, metavar="STEPS,MU")
-    p.add_argument("--correction", default=None, metavar="A_ROT,A_TRANS")
-    p.add_argument("--upright", default=None, metavar="START,FULL")
+    p.add_argument("--source-fit", default=None, metavar="STEPS,MU", type=number_pair(int, float, "STEPS,MU"))
+    p.add_argument("--correction", default=None, metavar="A_ROT,A_TRANS", type=number_pair(float, float, "A_ROT,A_TRANS"))
+    p.add_argument("--upright", default=None, metavar="START,FULL", type=number_pair(float, float, "START,FULL"))
     p.add_argument("--out", default=None)
     a = p.parse_args(argv)
 
@@ -33,12 +34,11 @@ def main(argv=None) -> int:
         meta = f.metadata() or {}
     model = load_model(a.weights, "cpu")  # checks keys and shapes
     if a.source_fit is not None:
-        steps, mu = a.source_fit.split(",")
-        model.source_fit_setting = (int(steps), float(mu))
+        model.source_fit_setting = a.source_fit
     if a.correction is not None:
-        model.decoder.correction = tuple(float(v) for v in a.correction.split(","))
+        model.decoder.correction = a.correction
     if a.upright is not None:
-        model.upright_setting = tuple(float(v) for v in a.upright.split(","))
+        model.upright_setting = a.upright
     save_tensors(a.out or a.weights, model.state_dict(), metadata=meta)
     print(f"{a.out or a.weights}: source fit {model.source_fit_setting}, self-correction {model.decoder.correction}, "
           f"upright {model.upright_setting}")

@@ -17,6 +17,8 @@ import time
 
 import numpy as np
 
+from _args import number_pair  # benchmarks/_args.py, beside this script
+
 
 def main(argv=None) -> int:
     p = argparse.ArgumentParser(description=__doc__, formatter_class=argparse.RawDescriptionHelpFormatter)
@@ -26,12 +28,15 @@ def main(argv=None) -> int:
     p.add_argument("--anchor", choices=["off", "on", "both"], default="both",
                    help="decoder zero-motion anchor (TransformationDecoder.anchor)")
     p.add_argument("--correction", nargs="*", default=None, metavar="A_ROT,A_TRANS",
+                   type=number_pair(float, float, "A_ROT,A_TRANS"),
                    help="decoder self-correction strengths to score (TransformationDecoder.correction); "
                         "default: the weights' own")
     p.add_argument("--source-fit", nargs="*", default=None, metavar="STEPS,MU",
+                   type=number_pair(int, float, "STEPS,MU"),
                    help="joint LBS fit of the source transforms to score (SFPT.source_fit_setting); "
                         "default: the weights' own")
     p.add_argument("--upright", nargs="*", default=None, metavar="START,FULL",
+                   type=number_pair(float, float, "START,FULL"),
                    help="undo the source's global motion from START to FULL degrees (SFPT.upright_setting; "
                         "0,0 = off); default: the weights' own")
     p.add_argument("--n-anny", type=int, default=48)
@@ -56,9 +61,7 @@ def main(argv=None) -> int:
         chars = sets["val-cyberpunk"] + sets["val-fox"]
         sets["val-chars-rest-self"] = rest_self_pairs(chars, len(chars))
     anchors = {"off": [False], "on": [True], "both": [False, True]}[a.anchor]
-    corrections = [None] if a.correction is None else [tuple(float(v) for v in c.split(",")) for c in a.correction]
-    fits = [None] if a.source_fit is None else [(int(c.split(",")[0]), float(c.split(",")[1])) for c in a.source_fit]
-    uprights = [None] if a.upright is None else [tuple(float(v) for v in c.split(",")) for c in a.upright]
+    corrections, fits, uprights = ([None] if v is None else v for v in (a.correction, a.source_fit, a.upright))
     labelled_sets = [n for n in sets if n.startswith("anny")]
     print("| weights | anchor | self-correction | source fit | upright | " + " | ".join(sets)
           + "".join(f" | {n} P→G / G→P" for n in labelled_sets) + " |")
