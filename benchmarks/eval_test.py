@@ -239,6 +239,8 @@ def main(argv=None) -> int:
                    help="self-transfer cases of anny-test and test-humanoids targets each (0 = none)")
     p.add_argument("--batch-size", type=int, default=8)
     p.add_argument("--refine", action="store_true", help="also score sfpt_refine (network + test-time refinement)")
+    p.add_argument("--mirror", action="store_true",
+                   help="also score sfpt_mirror (the network averaged with its run on the mirrored pair)")
     p.add_argument("--refine-w-edge", type=float, default=None, help="with --refine: the edge weight (default: refine's)")
     p.add_argument("--seed", type=int, default=0)
     a = p.parse_args(argv)
@@ -253,6 +255,8 @@ def main(argv=None) -> int:
         opts = {} if a.refine_w_edge is None else {"w_edge": a.refine_w_edge}
         methods.append(SFPTMethod(a.weights, device=a.device, batch_size=a.batch_size, name="sfpt_refine", refine=True,
                                   refine_options=opts))
+    if a.mirror:
+        methods.append(SFPTMethod(a.weights, device=a.device, batch_size=a.batch_size, name="sfpt_mirror", mirror=True))
     res = evaluate(methods, sets, out, batch_size=a.batch_size)
     targets = check_targets(res)
     names = [m.name for m in methods]

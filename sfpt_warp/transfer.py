@@ -308,6 +308,10 @@ class PoseTransfer:
             one source posed onto many targets runs the source's rest half once, and a repeated
             transfer onto the same target skips both (0 = no cache). The cached rest halves
             assume ``model`` does not change: call :meth:`clear_cache` after changing its weights.
+        mirror: also run the network on the pair mirrored left-right and average the two
+            predictions part by part (``sfpt_warp.mirror``: 2–5 % lower PMD on every validation
+            set, twice the network time; the result is still one set of K parts). False = the
+            network alone, as fast as it goes.
     Example:
         >>> pt = PoseTransfer.from_pretrained()
         >>> res = pt.transfer("src_rest.obj", "src_pose.obj", "target.glb")
@@ -315,7 +319,7 @@ class PoseTransfer:
     """
 
     def __init__(self, model, device=None, max_faces: int = DEFAULT_MAX_FACES,
-                 batch_size: int = 8, cache: int = 8):
+                 batch_size: int = 8, cache: int = 8, mirror: bool = True):
         from sfpt_warp.model import SFPT
 
         if not isinstance(model, SFPT):
@@ -329,6 +333,7 @@ class PoseTransfer:
         self.max_faces = int(max_faces)
         self.batch_size = int(batch_size)
         self.cache_size = int(cache)
+        self.mirror = bool(mirror)
         self._prepared: OrderedDict[str, Prepared] = OrderedDict()
         self._halves: OrderedDict[str, MeshHalf] = OrderedDict()
         self._batches: OrderedDict[str, Any] = OrderedDict()
@@ -348,9 +353,11 @@ class PoseTransfer:
         return store[key]
 
     def _remember(self, store: OrderedDict, key, value) -> None:
-        if self.cache_size and key is not None:
+        # with mirror, each mesh has two rest halves (its own and its mirror image's)
+        size = self.cache_size * (2 if store is self._halves and self.mirror else 1)
+        if size and key is not None:
             store[key] = value
-            while len(store) > self.cache_size:
+            while len(store) > size:
                 store.popitem(last=False)
 
     @classmethod
@@ -423,25 +430,33 @@ class PoseTransfer:
             self._remember(self._batches, key, batch)
         return batch
 
-    def _mesh_half(self, prep: Prepared, batch) -> MeshHalf:
+    @staticmethod
+    def _half_key(prep: Prepared, mirrored: bool):
+        """Cache key of a mesh's rest half (its mirror image's has its own); None = not cached
+        (a Prepared made elsewhere has no key)."""
+        return None if not prep.key else prep.key + ("|mirrored" if mirrored else "")
+
+    def _mesh_half(self, prep: Prepared, batch, mirrored: bool = False) -> MeshHalf:
         """One mesh's rest half, from the cache when this mesh was seen before in this role."""
-        key = prep.key or None  # a Prepared made elsewhere has no key: not cached
+        key = self._half_key(prep, mirrored)
         half = self._recall(self._halves, key)
         if half is None:
             half = mesh_half(self.model, batch)
             self._remember(self._halves, key, half)
         return half
 
-    def _rest_halves(self, src: Prepared, tgt: Prepared, src_b, tgt_b) -> RestHalves:
+    def _rest_halves(self, src: Prepared, tgt: Prepared, src_b, tgt_b, mirrored: bool = False) -> RestHalves:
         """The pair's rest halves, each mesh's half from the cache when that mesh was seen before;
-        on CUDA two new meshes run as one network batch (:func:`mesh_halves`)."""
-        if self.device.type == "cuda" and src.key and tgt.key and src.key != tgt.key and \
-                self._recall(self._halves, src.key) is None and self._recall(self._halves, tgt.key) is None:
+        on CUDA two new meshes run as one network batch (:func:`mesh_halves`). ``mirrored``: the
+        batches are the meshes' mirror images (:func:`sfpt_warp.mirror.mirror_mesh_batch`)."""
+        ks, kt = self._half_key(src, mirrored), self._half_key(tgt, mirrored)
+        if self.device.type == "cuda" and ks and kt and ks != kt and \
+                self._recall(self._halves, ks) is None and self._recall(self._halves, kt) is None:
             hs, ht = mesh_halves(self.model, [src_b, tgt_b])
-            self._remember(self._halves, src.key, hs)
-            self._remember(self._halves, tgt.key, ht)
+            self._remember(self._halves, ks, hs)
+            self._remember(self._halves, kt, ht)
             return pair_halves(hs, ht)
-        return pair_halves(self._mesh_half(src, src_b), self._mesh_half(tgt, tgt_b))
+        return pair_halves(self._mesh_half(src, src_b, mirrored), self._mesh_half(tgt, tgt_b, mirrored))
 
     def predict(self, src: Prepared, frames_net: Sequence[np.ndarray], tgt: Prepared,
                 refine: bool = False, refine_steps: int = 300, batches=None) -> Prediction:
@@ -451,16 +466,36 @@ class PoseTransfer:
         halves = self._rest_halves(src, tgt, src_b, tgt_b)
         pred = predict_transforms(self.model, src_b, list(frames_net), src.net.faces, tgt_b,
                                   self.batch_size, halves=halves)
+        if self.mirror:
+            pred = self._mirror_averaged(pred, src, list(frames_net), tgt, src_b, tgt_b)
         if refine:
             pred = self.refine(pred, tgt, refine_steps)
         return pred
+
+    def _mirror_averaged(self, pred: Prediction, src: Prepared, frames_net: list, tgt: Prepared,
+                         src_b, tgt_b) -> Prediction:
+        """``pred`` averaged part by part with the prediction for the pair mirrored left-right
+        (``sfpt_warp.mirror``); the source transforms (refinement's pseudo ground truth) stay the
+        direct run's."""
+        from sfpt_warp.mirror import average_parts, mirror_mesh_batch, mirror_points, mirror_quats
+
+        src_m, tgt_m = mirror_mesh_batch(src_b), mirror_mesh_batch(tgt_b)
+        halves = self._rest_halves(src, tgt, src_m, tgt_m, mirrored=True)
+        pm = predict_transforms(self.model, src_m, [mirror_points(f) for f in frames_net],
+                                src.net.faces[:, ::-1].copy(), tgt_m, self.batch_size, halves=halves)
+        W, C, q, t = average_parts(
+            tgt_b.verts, pred.weights[None], pred.centres[None], pred.quats[None], pred.translations[None],
+            pm.weights[None], mirror_points(pm.centres)[None], mirror_quats(pm.quats)[None],
+            mirror_points(pm.translations)[None], n_verts=tgt_b.n_verts)
+        return replace(pred, weights=W[0], centres=C[0], quats=q[0], translations=t[0])
 
     def check(self, src: Prepared, frames_net: Sequence[np.ndarray], tgt: Prepared,
               pred: Prediction, batches=None) -> np.ndarray:
         """Cycle check of ``pred`` (T frames): (T, M_s) round-trip distances on the source's
         network vertices, % of the source's height (``sfpt_warp.cycle.cycle_distances``; their
         mean per frame is the cycle error). The way back uses the two meshes' cached rest halves
-        in swapped roles: no second skinning or rest encoding. ``batches``: as in :meth:`predict`."""
+        in swapped roles: no second skinning or rest encoding; it is the network alone (no
+        mirror average, as the warning level was calibrated), whatever ``pred`` came from. ``batches``: as in :meth:`predict`."""
         from sfpt_warp.cycle import cycle_distances
 
         src_b, tgt_b = batches or (self._batch(src), self._batch(tgt))

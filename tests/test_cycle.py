@@ -85,12 +85,15 @@ def test_rest_halves_of_two_meshes_in_one_batch_equal_one_at_a_time(pt_cpu, devi
 
 def test_cycle_error_equals_the_transfer_back(pt_cpu, device):
     """cycle_errors = mean distance (% height) between the posed source and the LBS of a plain
-    PoseTransfer.predict run the other way (target posed by the forward result → source rest)."""
+    PoseTransfer.predict run the other way (target posed by the forward result → source rest),
+    the way back by the network alone (no mirror average) whatever the forward run used."""
     pt = _pt(pt_cpu, device)
+    assert pt.mirror  # the default: the forward prediction is mirror-averaged
     src, tgt, net, pred = _case(pt, (POSE, POSE2))
     dist = pt.check(src, net, tgt, pred)
     posed_t = pt.pose(tgt, pred)[1]  # (T, M_t, 3) network space
-    back = pt.predict(tgt, list(posed_t), src)
+    plain = PoseTransfer(pt.model, pt.device, mirror=False)
+    back = plain.predict(plain.prepare(TARGET), list(posed_t), plain.prepare(REST, "source rest"))
     posed_s = pt.pose(src, back)[1]
     want = 100.0 * np.linalg.norm(posed_s - np.stack(net), axis=-1)
     assert dist.shape == (2, len(src.net.vertices))

@@ -33,8 +33,9 @@ def _mixed_sizes() -> list[PairSample]:
     return pairs
 
 
-def test_batched_equals_one_by_one_and_ignores_ground_truth(device):
-    net = SFPTMethod(device=device, batch_size=3)
+@pytest.mark.parametrize("mirror", [False, True])
+def test_batched_equals_one_by_one_and_ignores_ground_truth(device, mirror):
+    net = SFPTMethod(device=device, batch_size=3, mirror=mirror)
     pairs = _mixed_sizes()
     assert len({len(p.tgt.rest) for p in pairs}) == 2
     batched = net.predict_batch(pairs)
@@ -50,6 +51,9 @@ def test_batched_equals_one_by_one_and_ignores_ground_truth(device):
         assert np.all(pb.weights >= 0)
     # the input pose matters: an unbent (frame 0) and a bent (frame 1) source give different predictions
     assert np.abs(batched[0].verts - batched[1].verts).max() > 1e-3
+    if mirror:  # the mirror average changes the prediction
+        plain = SFPTMethod(model=net.model, device=device, batch_size=3).predict_batch(pairs)
+        assert max(np.abs(p.verts - q.verts).max() for p, q in zip(plain, batched)) > 1e-4
 
 
 def test_sfpt_plugs_into_harness(tmp_path, shipped):

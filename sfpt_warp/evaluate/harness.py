@@ -320,6 +320,13 @@ def _register_builtins() -> None:
 
     register_method("sfpt_refine", sfpt_refine)
 
+    def sfpt_mirror():  # the network averaged with its run on the mirrored pair (sfpt_warp.mirror)
+        from sfpt_warp.evaluate.network import SFPTMethod
+
+        return SFPTMethod(device="auto", name="sfpt_mirror", mirror=True)
+
+    register_method("sfpt_mirror", sfpt_mirror)
+
     def characters(groups):
         def make(args):
             from sfpt_warp.evaluate.datasets import character_pairs

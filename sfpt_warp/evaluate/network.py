@@ -42,18 +42,21 @@ class SFPTMethod:
             its defaults and the source's part transforms as pseudo ground truth), batched; the
             prediction is then the refined LBS.
         refine_options: keyword arguments for ``refine_transforms`` (e.g. ``{"w_edge": 100}``).
+        mirror: also run each case mirrored left-right and average the two predictions part by
+            part (``sfpt_warp.mirror``; twice the network time), before any refinement.
     Raises:
         InputError: missing / unreadable weights, or weights that do not fit the network.
     """
 
     def __init__(self, weights=None, device="cpu", batch_size: int = 8, name: str = "sfpt", model=None,
-                 refine: bool = False, refine_options: dict | None = None):
+                 refine: bool = False, refine_options: dict | None = None, mirror: bool = False):
         from sfpt_warp.transfer import _pick_device, load_model
 
         if batch_size < 1:
             raise InputError(f"SFPTMethod: batch_size must be >= 1, got {batch_size}")
         self.name = name
         self.refine = bool(refine)
+        self.mirror = bool(mirror)
         self.refine_options = dict(refine_options or {})
         self.batch_size = int(batch_size)
         self.device = _pick_device(device)
@@ -85,9 +88,19 @@ class SFPTMethod:
         batch = collate_pairs(blind, self.device)
         with torch.no_grad():
             out = self.model(batch, cycle=False)
-        pred = self._refined(out, batch.tgt_rest, self.refine_options) if self.refine else out.tgt_pred
+            parts = out.tgt_weights, out.tgt_centres, out.tgt_quat, out.tgt_trans
+            if self.mirror:
+                parts = self._mirror_averaged(batch, parts)
+        tgt = batch.tgt_rest
+        if self.refine:
+            pred = self._refined(parts, (out.src_rot, out.src_trans), tgt, self.refine_options)
+        else:
+            from sfpt_warp.model import OPS
+
+            with torch.no_grad():
+                pred = OPS.lbs(tgt.verts, *parts, n_verts=tgt.n_verts)
         verts = pred.detach().to("cpu", torch.float64).numpy()
-        weights = out.tgt_weights.detach().to("cpu", torch.float64).numpy()
+        weights = parts[0].detach().to("cpu", torch.float64).numpy()
         preds = []
         for b, s in enumerate(samples):
             n = len(s.tgt.rest)
@@ -95,14 +108,28 @@ class SFPTMethod:
                                     weights=np.ascontiguousarray(weights[b, :n])))
         return preds
 
+    def _mirror_averaged(self, batch, parts):
+        """(weights, centres, quats, trans) of the direct run averaged with the mirrored run's
+        (``sfpt_warp.mirror``): (B, Nt, K), (B, K, 3), (B, K, 4) xyzw, (B, K, 3)."""
+        from sfpt_warp.mirror import average_parts, mirror_pair_batch, mirror_points, mirror_quats
+
+        om = self.model(mirror_pair_batch(batch), cycle=False)
+        W, C, q, t = parts
+        tgt = batch.tgt_rest
+        W, C, q, t = average_parts(tgt.verts, W, C, q[:, None], t[:, None], om.tgt_weights,
+                                   mirror_points(om.tgt_centres), mirror_quats(om.tgt_quat)[:, None],
+                                   mirror_points(om.tgt_trans)[:, None], n_verts=tgt.n_verts)
+        return W, C, q[:, 0], t[:, 0]
+
     @staticmethod
-    def _refined(out, tgt, options: dict) -> torch.Tensor:
-        """(B, Nt, 3) LBS of the refined target transforms (padded targets, counts respected)."""
+    def _refined(parts, source, tgt, options: dict) -> torch.Tensor:
+        """(B, Nt, 3) LBS of the refined target transforms (padded targets, counts respected);
+        parts = (weights, centres, quats, trans) of the target, source = its (rotations, translations)."""
         from sfpt_warp.model import OPS
         from sfpt_warp.refine import refine_transforms
 
-        q, t, _ = refine_transforms(tgt.verts, out.tgt_weights, out.tgt_centres, out.tgt_quat, out.tgt_trans,
-                                    tgt.edges, n_verts=tgt.n_verts, n_edges=tgt.n_edges,
-                                    source=(out.src_rot, out.src_trans), **options)
+        W, C, q0, t0 = parts
+        q, t, _ = refine_transforms(tgt.verts, W, C, q0, t0, tgt.edges, n_verts=tgt.n_verts,
+                                    n_edges=tgt.n_edges, source=source, **options)
         with torch.no_grad():
-            return OPS.lbs(tgt.verts, out.tgt_weights, out.tgt_centres, q, t, n_verts=tgt.n_verts)
+            return OPS.lbs(tgt.verts, W, C, q, t, n_verts=tgt.n_verts)
