@@ -1,6 +1,6 @@
 """Time one pose transfer onto a ~5k-vertex target, warm, with the stage breakdown.
 
-    python benchmarks/bench_transfer.py [--device cpu|cuda] [--reps 5] [--refine]
+    python benchmarks/bench_transfer.py [--device cpu|cuda] [--reps 5] [--refine] [--mirror]
 
 The target is a bundled demo body subdivided once (4,904 vertices, 9,816 faces), so the network
 sees it decimated to <= 5,000 faces; the source is the bundled source body (1,229 vertices).
@@ -8,7 +8,8 @@ First-use costs (Warp kernel compilation, model load) are reported separately. T
 *new* target each time (``PoseTransfer``'s caches cleared); a second row a new target with the
 same source rest as before (whose preparation and rest half are cached); a third the same source
 rest and target again with another pose, which ``PoseTransfer`` serves from its content-keyed
-caches (both preparations and rest halves). Prints a table.
+caches (both preparations and rest halves). ``--mirror``: with the test-time mirror average
+(``PoseTransfer(..., mirror=True)``, a second network run on the mirrored pair). Prints a table.
 """
 
 from __future__ import annotations
@@ -36,6 +37,7 @@ def main(argv=None) -> int:
     ap.add_argument("--device", default="cuda" if torch.cuda.is_available() else "cpu")
     ap.add_argument("--reps", type=int, default=5)
     ap.add_argument("--refine", action="store_true")
+    ap.add_argument("--mirror", action="store_true", help="with the mirror average (PoseTransfer mirror=True)")
     ap.add_argument("--weights", default=None, help="weights file (default: the shipped ones)")
     ap.add_argument("--refine-steps", type=int, default=300, help="with --refine: also time this many steps, no early stop")
     ap.add_argument("--profile", type=int, default=0, metavar="ROWS",
@@ -50,7 +52,8 @@ def main(argv=None) -> int:
     src_other = trimesh.load(ASSETS_DIR / "source_wave.ply", process=False)
     tgt = trimesh.load(ASSETS_DIR / "target_heavy.ply", process=False).subdivide()
     t0 = time.perf_counter()
-    pt = PoseTransfer.from_pretrained(weights=a.weights, device=a.device)
+    kw = {"mirror": True} if a.mirror else {}  # (an older PoseTransfer, benchmarked side by side, has no mirror)
+    pt = PoseTransfer.from_pretrained(weights=a.weights, device=a.device, **kw)
     t_load = time.perf_counter() - t0
     t0 = time.perf_counter()
     pt.transfer(src_rest, src_pose, tgt, refine=a.refine)
@@ -90,7 +93,8 @@ def main(argv=None) -> int:
     med = statistics.median(warm)
     stages["network + LBS + map back"] = [w - p for w, p in zip(warm, stages["prepare target"])]
     dev = torch.cuda.get_device_name() if a.device.startswith("cuda") else f"{platform.machine()} CPU ({torch.get_num_threads()} threads)"
-    print(f"## One transfer, {len(tgt.vertices)}-vertex target, on {dev}{' with refinement' if a.refine else ''}\n")
+    how = ("mirror average" if getattr(pt, "mirror", False) else "network alone") + (", refinement" if a.refine else "")
+    print(f"## One transfer, {len(tgt.vertices)}-vertex target, on {dev} ({how})\n")
     print("| what | ms |\n|---|---:|")
     print(f"| model load (first use) | {1e3 * t_load:.0f} |")
     print(f"| first transfer (kernel load included) | {1e3 * t_first:.0f} |")

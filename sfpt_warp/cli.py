@@ -73,10 +73,9 @@ frames are given: name_0000.obj, ...) or .glb (a skinned, animated glTF 2.0 asse
     p.add_argument("--target", required=True, help="target character at rest (mesh file)")
     p.add_argument("--out", required=True, help="output file (.obj, .ply, .glb)")
     p.add_argument("--refine", action="store_true", help="test-time refinement of the part transforms")
-    p.add_argument("--no-mirror", action="store_true",
-                   help="the network alone: skip the run on the pair mirrored left-right whose prediction "
-                        "is averaged in by default (2-5 %% more accurate on the validation sets, twice the "
-                        "network time)")
+    p.add_argument("--mirror", action="store_true",
+                   help="also run the network on the pair mirrored left-right and average the two predictions "
+                        "(a little more accurate on human bodies, less stretching; ~1.8x the time)")
     p.add_argument("--device", default=None, help="cpu or cuda (default: cuda if available)")
     p.add_argument("--weights", default=None, help="model weights (.safetensors); default: bundled")
     p.add_argument("--smooth", type=float, default=None, help="animations: Gaussian sigma, in frames, of the temporal smoothing of the part "

@@ -309,9 +309,10 @@ class PoseTransfer:
             transfer onto the same target skips both (0 = no cache). The cached rest halves
             assume ``model`` does not change: call :meth:`clear_cache` after changing its weights.
         mirror: also run the network on the pair mirrored left-right and average the two
-            predictions part by part (``sfpt_warp.mirror``: 2–5 % lower PMD on every validation
-            set, twice the network time; the result is still one set of K parts). False = the
-            network alone, as fast as it goes.
+            predictions part by part (``sfpt_warp.mirror``; the result is still one set of K
+            parts). 1.5–1.7 % lower PMD on the anny test sets, 0.6–0.8 % higher on the rigged
+            test characters, less edge distortion on all, ~1.8× the time of a transfer
+            (docs/results.md, docs/benchmarks.md). Off by default.
     Example:
         >>> pt = PoseTransfer.from_pretrained()
         >>> res = pt.transfer("src_rest.obj", "src_pose.obj", "target.glb")
@@ -319,7 +320,7 @@ class PoseTransfer:
     """
 
     def __init__(self, model, device=None, max_faces: int = DEFAULT_MAX_FACES,
-                 batch_size: int = 8, cache: int = 8, mirror: bool = True):
+                 batch_size: int = 8, cache: int = 8, mirror: bool = False):
         from sfpt_warp.model import SFPT
 
         if not isinstance(model, SFPT):

@@ -64,11 +64,11 @@ def test_one_pose_obj_and_glb(files, tmp_path, capsys):
     api = PoseTransfer(files["model"], "cpu").transfer(files["rest"], files["pose"], files["target"])
     assert np.array_equal(out.faces, files["tf"]) and out.vertices.shape == files["tv"].shape
     assert np.allclose(out.vertices, api.vertices, atol=1e-9)
-    # --no-mirror: the network alone, as the API's mirror=False
-    assert _run(files, "--no-mirror", out=tmp_path / "plain.obj") == 0
-    plain = PoseTransfer(files["model"], "cpu", mirror=False).transfer(files["rest"], files["pose"], files["target"])
-    assert np.allclose(load_mesh(tmp_path / "plain.obj").vertices, plain.vertices, atol=1e-9)
-    assert not np.allclose(plain.vertices, api.vertices, atol=1e-6)
+    # --mirror: averaged with the mirrored pair's prediction, as the API's mirror=True
+    assert _run(files, "--mirror", out=tmp_path / "mirror.obj") == 0
+    mir = PoseTransfer(files["model"], "cpu", mirror=True).transfer(files["rest"], files["pose"], files["target"])
+    assert np.allclose(load_mesh(tmp_path / "mirror.obj").vertices, mir.vertices, atol=1e-9)
+    assert not np.allclose(mir.vertices, api.vertices, atol=1e-6)
 
     assert _run(files, out=tmp_path / "posed.glb") == 0
     tm = trimesh.load(tmp_path / "posed.glb", force="mesh", process=False)

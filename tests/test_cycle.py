@@ -87,8 +87,7 @@ def test_cycle_error_equals_the_transfer_back(pt_cpu, device):
     """cycle_errors = mean distance (% height) between the posed source and the LBS of a plain
     PoseTransfer.predict run the other way (target posed by the forward result → source rest),
     the way back by the network alone (no mirror average) whatever the forward run used."""
-    pt = _pt(pt_cpu, device)
-    assert pt.mirror  # the default: the forward prediction is mirror-averaged
+    pt = PoseTransfer(_pt(pt_cpu, device).model, device, mirror=True)  # a mirror-averaged forward run
     src, tgt, net, pred = _case(pt, (POSE, POSE2))
     dist = pt.check(src, net, tgt, pred)
     posed_t = pt.pose(tgt, pred)[1]  # (T, M_t, 3) network space

@@ -129,7 +129,7 @@ def test_mirror_averaged_transfer_is_left_right_equivariant(device):
     R, P, T = ((m.vertices, m.faces) for m in (rest, pose, tgt))
     with warnings.catch_warnings():
         warnings.simplefilter("ignore")
-        pt = PoseTransfer.from_pretrained(device=device, cache=0)
+        pt = PoseTransfer.from_pretrained(device=device, cache=0, mirror=True)
         a = pt.transfer(R, P, T)
         b = pt.transfer(_mirrored(R), _mirrored(P), _mirrored(T))
         pt.mirror = False
@@ -144,3 +144,27 @@ def test_mirror_averaged_transfer_is_left_right_equivariant(device):
                     np.einsum("kij,nkj->nki", a.rotations, a.network_vertices[:, None] - a.centres)
                     + a.centres + a.translations)
     np.testing.assert_allclose(lbs, a.network_posed, atol=1e-5)
+
+
+def test_mirror_rest_halves_are_cached_too():
+    """With mirror=True each mesh keeps two rest halves (its own and its mirror image's): a
+    repeated transfer runs no skinning and equals an uncached one exactly."""
+    rest, pose, tgt = (load_mesh(ASSETS_DIR / n) for n in ("source_rest.ply", "source_wave.ply", "target_child.ply"))
+    lunge = load_mesh(ASSETS_DIR / "source_lunge.ply")
+    R, T = (rest.vertices, rest.faces), (tgt.vertices, tgt.faces)
+    with warnings.catch_warnings():
+        warnings.simplefilter("ignore")
+        pt = PoseTransfer.from_pretrained(device="cpu", mirror=True, cache=2)
+        pt.transfer(R, (pose.vertices, pose.faces), T)
+        assert len(pt._halves) == 4  # 2 meshes x (direct, mirrored), within 2 x cache
+        calls = []
+        skin = type(pt.model.skinning)
+        real = skin.forward
+        try:
+            skin.forward = lambda self, *a, **k: calls.append(1) or real(self, *a, **k)
+            again = pt.transfer(R, (lunge.vertices, lunge.faces), T)
+        finally:
+            skin.forward = real
+        fresh = PoseTransfer(pt.model, "cpu", mirror=True, cache=0).transfer(R, (lunge.vertices, lunge.faces), T)
+    assert calls == []
+    np.testing.assert_array_equal(again.vertices, fresh.vertices)

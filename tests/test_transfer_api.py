@@ -252,8 +252,7 @@ def test_repeated_transfer_reuses_preparation_and_rest_halves(chars, model):
     pt = PoseTransfer(model, "cpu")
     pose2 = 0.5 * (sv + sp)
     first = pt.transfer((sv, sf), (sp, sf), (tv, tf))
-    # one rest half per mesh and one per mirror image (mirror=True, the default)
-    assert len(pt._prepared) == 2 and len(pt._halves) == 4
+    assert len(pt._prepared) == 2 and len(pt._halves) == 2  # one rest half per mesh
     assert len(pt._batches) == 2  # and one collated batch per mesh
     batches = dict(pt._batches)
     calls = []
@@ -263,7 +262,7 @@ def test_repeated_transfer_reuses_preparation_and_rest_halves(chars, model):
         again = pt.transfer((sv, sf), (pose2, sf), (tv, tf))
     finally:
         type(model.skinning).forward = real
-    assert calls == [] and len(pt._halves) == 4
+    assert calls == [] and len(pt._halves) == 2
     assert all(pt._batches[k] is b for k, b in batches.items())  # the same batches, not collated again
     fresh = PoseTransfer(model, "cpu", cache=0)
     ref = fresh.transfer((sv, sf), (pose2, sf), (tv, tf))
@@ -274,12 +273,12 @@ def test_repeated_transfer_reuses_preparation_and_rest_halves(chars, model):
     moved = tv.copy()
     moved[:, 0] *= 1.1  # an edited target: new preparation, new rest halves
     calls.clear()
-    try:  # a new target from the same source rest: only the target's rest halves run (+ mirror image)
+    try:  # a new target from the same source rest: only the target's rest half runs
         type(model.skinning).forward = lambda self, *a, **k: calls.append(1) or real(self, *a, **k)
         wide = pt.transfer((sv, sf), (sp, sf), (moved, tf))
     finally:
         type(model.skinning).forward = real
-    assert calls == [1, 1] and len(pt._prepared) == 3 and len(pt._halves) == 6
+    assert calls == [1] and len(pt._prepared) == 3 and len(pt._halves) == 3
     np.testing.assert_array_equal(wide.vertices, fresh.transfer((sv, sf), (sp, sf), (moved, tf)).vertices)
     big = tv * 1e6  # a huge scale warns; the cached second preparation warns the same
     with W.catch_warnings(record=True) as rec:
