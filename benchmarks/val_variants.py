@@ -6,7 +6,7 @@ sets (Pred→GT / GT→Pred over the distinct val bodies, as the evaluation harn
 Used to choose between inference / architecture variants before anything touches the test split.
 
     python benchmarks/val_variants.py --shared-dir ../shared [--weights W ...] [--anchor both]
-        [--correction 0,0 1,1 0.5,1] [--source-fit 0,0 3,0 3,1] [--upright 0,0 40,80]
+        [--correction 0,0 1,1 0.5,1] [--source-fit 0,0 3,0 3,1] [--upright 0,0 40,80] [--mirror both]
 """
 
 from __future__ import annotations
@@ -39,6 +39,8 @@ def main(argv=None) -> int:
                    type=number_pair(float, float, "START,FULL"),
                    help="undo the source's global motion from START to FULL degrees (SFPT.upright_setting; "
                         "0,0 = off); default: the weights' own")
+    p.add_argument("--mirror", choices=["off", "on", "both"], default="off",
+                   help="test-time mirror average (sfpt_warp.mirror; SFPTMethod(mirror=True))")
     p.add_argument("--n-anny", type=int, default=48)
     p.add_argument("--n-char", type=int, default=24)
     p.add_argument("--rest-self", action="store_true", help="also score each val character at rest onto itself")
@@ -63,12 +65,14 @@ def main(argv=None) -> int:
     anchors = {"off": [False], "on": [True], "both": [False, True]}[a.anchor]
     corrections, fits, uprights = ([None] if v is None else v for v in (a.correction, a.source_fit, a.upright))
     labelled_sets = [n for n in sets if n.startswith("anny")]
-    print("| weights | anchor | self-correction | source fit | upright | " + " | ".join(sets)
+    mirrors = {"off": [False], "on": [True], "both": [False, True]}[a.mirror]
+    print("| weights | anchor | self-correction | source fit | upright | mirror | " + " | ".join(sets)
           + "".join(f" | {n} P→G / G→P" for n in labelled_sets) + " |")
-    print("|---|---|---|---|---|" + "---|" * (len(sets) + len(labelled_sets)))
+    print("|---|---|---|---|---|---|" + "---|" * (len(sets) + len(labelled_sets)))
     for w in a.weights:
         m = SFPTMethod(weights=w, device="cpu")
-        for anchor, corr, fit, up in itertools.product(anchors, corrections, fits, uprights):
+        for anchor, corr, fit, up, mirror in itertools.product(anchors, corrections, fits, uprights, mirrors):
+            m.mirror = mirror
             m.model.decoder.anchor = anchor
             if corr is not None:
                 m.model.decoder.correction = corr
@@ -87,7 +91,8 @@ def main(argv=None) -> int:
                         note_labels(first, s, pr.weights)
                     c = labelled_consistency(first)
                     sem.append(f"{c['pred_to_gt']:.3f} / {c['gt_to_pred']:.3f}")
-            print(f"| {w or 'shipped'} | {anchor} | {m.model.decoder.correction} | {m.model.source_fit_setting} | {m.model.upright_setting} | "
+            print(f"| {w or 'shipped'} | {anchor} | {m.model.decoder.correction} | {m.model.source_fit_setting} | "
+                  f"{m.model.upright_setting} | {'on' if mirror else 'off'} | "
                   + " | ".join(row + sem) + f" |  ({time.time() - t0:.0f} s)")
     return 0
 

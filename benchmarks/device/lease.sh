@@ -19,7 +19,7 @@ mkdir -p "$out"
 nvidia-smi --query-gpu=name,memory.total,driver_version --format=csv,noheader
 if [ "${CUDA_TESTS:-1}" = 1 ]; then  # CUDA_TESTS=0: skip the CUDA tests and the graph check (a short lease)
 timeout 100 python3 -m pytest -q -p no:cacheprovider tests/test_bridge.py tests/test_batch.py tests/test_kernels_centroids.py \
-  tests/test_kernels_skinning.py tests/test_kernels_edges.py tests/test_kernels_procrustes.py tests/test_mesh_closest.py tests/test_refine.py tests/test_source_fit.py tests/test_cycle.py tests/test_upright.py tests/test_model.py tests/test_model_inference.py \
+  tests/test_kernels_skinning.py tests/test_kernels_edges.py tests/test_kernels_procrustes.py tests/test_mesh_closest.py tests/test_refine.py tests/test_source_fit.py tests/test_cycle.py tests/test_upright.py tests/test_model.py tests/test_model_inference.py tests/test_mirror.py \
   -k cuda --tb=short 2>&1 | grep -v '^Module' > "$out/cuda_tests_full.txt"
 grep -E "^E |FAILED|passed|failed" "$out/cuda_tests_full.txt" | cut -c1-300 | tail -40 | tee "$out/cuda_tests.txt"
 timeout 120 python3 benchmarks/device/refine_graph_check.py 2>&1 | grep -v "^Module" | tail -14 | tee "$out/refine_graph.txt"
@@ -27,6 +27,8 @@ fi
 if [ "${BENCH_TRANSFER:-1}" = 1 ]; then  # one transfer on CUDA, then with refinement (+ 300 steps): docs/benchmarks.md
   timeout 100 python3 benchmarks/bench_transfer.py --device cuda --reps 5 --profile 15 --pyprofile 30 2>&1 \
     | grep -v "^Module" | tee "$out/transfer_cuda.txt"
+  timeout 60 python3 benchmarks/bench_transfer.py --device cuda --reps 5 --mirror 2>&1 \
+    | grep -v "^Module" | grep -E "^## |median|prepare" | tee "$out/transfer_cuda_mirror.txt"
   if [ "${BENCH_REFINE:-1}" = 1 ]; then  # BENCH_REFINE=0: not the run with refinement
   timeout 100 python3 benchmarks/bench_transfer.py --device cuda --reps 3 --refine --refine-steps 300 2>&1 \
     | grep -v "^Module" | tee "$out/transfer_cuda_refine.txt"
