@@ -23,7 +23,7 @@ from dataclasses import replace
 import numpy as np
 import torch
 
-__all__ = ["average_parts", "match_parts", "mirror_mesh_batch", "mirror_pair_batch", "mirror_points",
+__all__ = ["average_mirrored_run", "average_parts", "match_parts", "mirror_mesh_batch", "mirror_pair_batch", "mirror_points",
            "mirror_quats"]
 
 
@@ -116,3 +116,20 @@ def average_parts(verts, weights, centres, quats, trans, weights_m, centres_m, q
     q = quats + q_m
     q = q / q.norm(dim=-1, keepdim=True).clamp_min(1e-12)
     return w, c, q, 0.5 * (t_a + t_b)
+
+
+def average_mirrored_run(verts, direct, mirrored, n_verts=None):
+    """:func:`average_parts` of a direct run and a run on the mirrored pair, the latter given as
+    it came out (in mirrored space): its centres, rotations and translations are mirrored back here.
+
+    Args:
+        verts: (B, N, 3) the target rest (network space, un-mirrored), padded.
+        direct, mirrored: (weights (B, N, K), centres (B, K, 3), quats (B, T, K, 4) xyzw,
+            translations (B, T, K, 3)) of the two runs (per-vertex weights need no mirroring).
+        n_verts: (B,) valid vertex counts, or None.
+    Returns:
+        (weights, centres, quats, translations) as :func:`average_parts`.
+    """
+    Wm, Cm, qm, tm = mirrored
+    return average_parts(verts, *direct, Wm, mirror_points(Cm), mirror_quats(qm), mirror_points(tm),
+                         n_verts=n_verts)

@@ -478,16 +478,14 @@ class PoseTransfer:
         """``pred`` averaged part by part with the prediction for the pair mirrored left-right
         (``sfpt_warp.mirror``); the source transforms (refinement's pseudo ground truth) stay the
         direct run's."""
-        from sfpt_warp.mirror import average_parts, mirror_mesh_batch, mirror_points, mirror_quats
+        from sfpt_warp.mirror import average_mirrored_run, mirror_mesh_batch, mirror_points
 
         src_m, tgt_m = mirror_mesh_batch(src_b), mirror_mesh_batch(tgt_b)
         halves = self._rest_halves(src, tgt, src_m, tgt_m, mirrored=True)
         pm = predict_transforms(self.model, src_m, [mirror_points(f) for f in frames_net],
                                 src.net.faces[:, ::-1].copy(), tgt_m, self.batch_size, halves=halves)
-        W, C, q, t = average_parts(
-            tgt_b.verts, pred.weights[None], pred.centres[None], pred.quats[None], pred.translations[None],
-            pm.weights[None], mirror_points(pm.centres)[None], mirror_quats(pm.quats)[None],
-            mirror_points(pm.translations)[None], n_verts=tgt_b.n_verts)
+        one = lambda p: (p.weights[None], p.centres[None], p.quats[None], p.translations[None])  # noqa: E731
+        W, C, q, t = average_mirrored_run(tgt_b.verts, one(pred), one(pm), n_verts=tgt_b.n_verts)
         return replace(pred, weights=W[0], centres=C[0], quats=q[0], translations=t[0])
 
     def check(self, src: Prepared, frames_net: Sequence[np.ndarray], tgt: Prepared,

@@ -111,14 +111,13 @@ class SFPTMethod:
     def _mirror_averaged(self, batch, parts):
         """(weights, centres, quats, trans) of the direct run averaged with the mirrored run's
         (``sfpt_warp.mirror``): (B, Nt, K), (B, K, 3), (B, K, 4) xyzw, (B, K, 3)."""
-        from sfpt_warp.mirror import average_parts, mirror_pair_batch, mirror_points, mirror_quats
+        from sfpt_warp.mirror import average_mirrored_run, mirror_pair_batch
 
         om = self.model(mirror_pair_batch(batch), cycle=False)
         W, C, q, t = parts
-        tgt = batch.tgt_rest
-        W, C, q, t = average_parts(tgt.verts, W, C, q[:, None], t[:, None], om.tgt_weights,
-                                   mirror_points(om.tgt_centres), mirror_quats(om.tgt_quat)[:, None],
-                                   mirror_points(om.tgt_trans)[:, None], n_verts=tgt.n_verts)
+        mirrored = om.tgt_weights, om.tgt_centres, om.tgt_quat[:, None], om.tgt_trans[:, None]
+        W, C, q, t = average_mirrored_run(batch.tgt_rest.verts, (W, C, q[:, None], t[:, None]), mirrored,
+                                          n_verts=batch.tgt_rest.n_verts)
         return W, C, q[:, 0], t[:, 0]
 
     @staticmethod
