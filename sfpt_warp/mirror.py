@@ -3,8 +3,9 @@ direct run part by part.
 
 Network space is +Y up, +Z front, so the left-right mirror is ``x → −x`` (faces reversed to keep
 them outward). SFPT is not exactly mirror-symmetric, and the errors of the direct and the mirrored
-prediction are partly independent: their average is closer to the truth than either (validation
-split: 2–5 % lower PMD on every set; docs/results.md). The mirrored run's parts are its own — the
+prediction are partly independent, so their average can be closer to the truth than either
+(validation split: 2–5 % lower PMD on every set; test split: 1.5–1.7 % lower on the anny bodies,
+0.6–0.8 % higher on the rigged characters; docs/results.md). The mirrored run's parts are its own — the
 part on its left arm lies on the target's right arm once mirrored back — so they are matched to
 the direct run's parts by weight overlap (an optimal assignment on the K × K overlap matrix) and
 averaged part by part: weights, rotations (the normalised sum of the two sign-aligned unit
@@ -23,8 +24,8 @@ from dataclasses import replace
 import numpy as np
 import torch
 
-__all__ = ["average_mirrored_run", "average_parts", "match_parts", "mirror_mesh_batch", "mirror_pair_batch", "mirror_points",
-           "mirror_quats"]
+__all__ = ["average_mirrored_run", "average_parts", "match_parts", "mirror_mesh_batch", "mirror_pair_batch",
+           "mirror_points", "mirror_quats"]
 
 
 def mirror_points(x):
