@@ -75,7 +75,8 @@ frames are given: name_0000.obj, ...) or .glb (a skinned, animated glTF 2.0 asse
     p.add_argument("--refine", action="store_true", help="test-time refinement of the part transforms")
     p.add_argument("--mirror", action="store_true",
                    help="also run the network on the pair mirrored left-right and average the two predictions "
-                        "(a little more accurate on human bodies, less stretching; ~1.8x the time)")
+                        "(on human bodies a little more accurate, on rigged characters a little less; less "
+                        "stretching on both; ~1.8x the time)")
     p.add_argument("--device", default=None, help="cpu or cuda (default: cuda if available)")
     p.add_argument("--weights", default=None, help="model weights (.safetensors); default: bundled")
     p.add_argument("--smooth", type=float, default=None, help="animations: Gaussian sigma, in frames, of the temporal smoothing of the part "
