@@ -168,3 +168,21 @@ def test_mirror_rest_halves_are_cached_too():
         fresh = PoseTransfer(pt.model, "cpu", mirror=True, cache=0).transfer(R, (lunge.vertices, lunge.faces), T)
     assert calls == []
     np.testing.assert_array_equal(again.vertices, fresh.vertices)
+
+
+def test_mirror_average_of_a_sequence_equals_its_frames_one_by_one():
+    """T frames share the target's weights and part matching; each frame's transforms are
+    averaged on their own: a 2-frame sequence equals the two single transfers."""
+    from sfpt_warp.motion import transfer_sequence
+
+    rest, tgt = (load_mesh(ASSETS_DIR / n) for n in ("source_rest.ply", "target_child.ply"))
+    poses = [load_mesh(ASSETS_DIR / n).vertices for n in ("source_wave.ply", "source_lunge.ply")]
+    R, T = (rest.vertices, rest.faces), (tgt.vertices, tgt.faces)
+    with warnings.catch_warnings():
+        warnings.simplefilter("ignore")
+        pt = PoseTransfer.from_pretrained(device="cpu", mirror=True)
+        seq = transfer_sequence(pt, R, poses, T)
+        singles = [pt.transfer(R, p, T) for p in poses]
+    for i, s in enumerate(singles):
+        np.testing.assert_allclose(seq.vertices[i], s.vertices, atol=1e-5)
+    np.testing.assert_allclose(seq.weights, singles[0].weights, atol=1e-6)
