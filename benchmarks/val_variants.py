@@ -62,10 +62,10 @@ def main(argv=None) -> int:
     if a.rest_self:
         chars = sets["val-cyberpunk"] + sets["val-fox"]
         sets["val-chars-rest-self"] = rest_self_pairs(chars, len(chars))
-    anchors = {"off": [False], "on": [True], "both": [False, True]}[a.anchor]
+    switch = {"off": [False], "on": [True], "both": [False, True]}  # --anchor / --mirror values
+    anchors, mirrors = switch[a.anchor], switch[a.mirror]
     corrections, fits, uprights = ([None] if v is None else v for v in (a.correction, a.source_fit, a.upright))
     labelled_sets = [n for n in sets if n.startswith("anny")]
-    mirrors = {"off": [False], "on": [True], "both": [False, True]}[a.mirror]
     print("| weights | anchor | self-correction | source fit | upright | mirror | " + " | ".join(sets)
           + "".join(f" | {n} P→G / G→P" for n in labelled_sets) + " |")
     print("|---|---|---|---|---|---|" + "---|" * (len(sets) + len(labelled_sets)))

@@ -259,8 +259,8 @@ class SequenceResult:
 
     def preview(self, path, n_frames: int = 4, size: int = 240) -> Path:
         """PNG: the target at rest, then ``n_frames`` evenly spaced frames (the first, and from
-        2 on the last, included), each as the posed source beside the transferred target; front and side views,
-        the target coloured by part (``sfpt_warp.render``, no display needed)."""
+        2 on the last, included), each as the posed source beside the transferred target; front
+        and side views, the target coloured by part (``sfpt_warp.render``, no display needed)."""
         from sfpt_warp.render import part_colors, render_views
 
         if int(n_frames) < 1:
