@@ -9,10 +9,13 @@ state gives the same samples, which makes resumed training reproduce its data st
   Mixamo role), ``paired`` (False: no target ground truth, cycle-loss data), ``rest_variation``,
   ``clip_prefixes`` (keep only clips whose name starts with one of these, e.g. ``["cmu/"]`` for
   freely licensed motion only), ``remesh`` (probability that a body gets a new topology:
-  ``sfpt_warp.data.remesh``; or a dict of ``RemeshConfig`` fields).
+  ``sfpt_warp.data.remesh``; or a dict of ``RemeshConfig`` fields), ``mirror`` (probability
+  that the whole pair is mirrored left-right) and ``heading`` (the pair turned about +Y by up to
+  this many degrees): ``sfpt_warp.data.augment``, off by default.
 - ``rest_only``: a posed anny source and an *unpaired* rest-only target (the RigNet role): the
   split's rigged characters (``characters_pack`` file, or read from the shared folder) and
-  stylized anny bodies, half and half (``character_fraction``).
+  stylized anny bodies, half and half (``character_fraction``); ``remesh``, ``mirror`` and
+  ``heading`` as for ``anny``.
 - ``toy``: procedural capsule characters (sfpt_warp.data.toy), for tests and smoke runs.
 
 Where the files come from: ``bank`` (the retargeted motion bank, ``benchmarks/build_motion_bank.py``;
@@ -56,8 +59,10 @@ class AnnySource:
 
     def __init__(self, split: str, seed: int, device: str, bank: str | None = None, stylize: float = 0.0,
                  stylized_fraction: float = 0.0, paired: bool = True, rest_variation: bool = True,
-                 clip_prefixes: list[str] | None = None, remesh: float | dict = 0.0):
+                 clip_prefixes: list[str] | None = None, remesh: float | dict = 0.0,
+                 mirror: float = 0.0, heading: float = 0.0):
         from .anny_pairs import AnnyPairSampler
+        from .augment import PairAugment
         from .remesh import RemeshConfig
         from .splits import get_split
 
@@ -76,6 +81,7 @@ class AnnySource:
         self.remesh = RemeshConfig(**remesh) if isinstance(remesh, dict) else RemeshConfig(probability=float(remesh))
         self._templates = None
         self._seed = seed
+        self.augment = PairAugment(mirror, heading)
 
     def remesh_templates(self) -> list:
         """The re-meshing templates (``remesh.templates`` > 0), built once on a fixed reference
@@ -92,12 +98,13 @@ class AnnySource:
         return self._templates
 
     def _remeshed(self, samples: list[PairSample], rngs) -> list[PairSample]:
-        if self.remesh.probability <= 0:
-            return samples
-        from .remesh import remesh_sample
+        """Re-meshed (``remesh``), then mirrored / turned (``mirror``, ``heading``)."""
+        if self.remesh.probability > 0:
+            from .remesh import remesh_sample
 
-        templates = self.remesh_templates() if self.remesh.templates > 0 else None
-        return [remesh_sample(s, r, self.remesh, templates) for s, r in zip(samples, rngs)]
+            templates = self.remesh_templates() if self.remesh.templates > 0 else None
+            samples = [remesh_sample(s, r, self.remesh, templates) for s, r in zip(samples, rngs)]
+        return self.augment(samples, rngs)
 
     def sample(self, n: int, rng: np.random.Generator) -> list[PairSample]:
         self.sampler.rng = rng
@@ -155,9 +162,12 @@ class RestOnlySource:
     def __init__(self, split: str, seed: int, device: str, bank: str | None = None,
                  characters_pack: str | None = None, character_fraction: float = 0.5,
                  shared_dir: str | None = None, clip_prefixes: list[str] | None = None,
-                 remesh: float | dict = 0.0):
+                 remesh: float | dict = 0.0, mirror: float = 0.0, heading: float = 0.0):
+        from .augment import PairAugment
+
         self.anny = AnnySource(split, seed, device, bank=bank, stylize=0.3, stylized_fraction=0.5, paired=False,
                                clip_prefixes=clip_prefixes, remesh=remesh)
+        self.augment = PairAugment(mirror, heading)  # after the target swap: characters too
         pack = characters_pack or os.environ.get("SFPT_CHARACTERS_PACK")
         if pack:
             self.characters = load_character_pack(pack)
@@ -170,10 +180,10 @@ class RestOnlySource:
         self.character_fraction = character_fraction if self.characters else 0.0
 
     def sample(self, n: int, rng: np.random.Generator) -> list[PairSample]:
-        return self._swap_targets(self.anny.sample(n, rng), [rng] * n)
+        return self.augment(self._swap_targets(self.anny.sample(n, rng), [rng] * n), [rng] * n)
 
     def sample_each(self, rngs: list[np.random.Generator]) -> list[PairSample]:
-        return self._swap_targets(self.anny.sample_each(rngs), rngs)
+        return self.augment(self._swap_targets(self.anny.sample_each(rngs), rngs), rngs)
 
     def _swap_targets(self, samples: list[PairSample], rngs) -> list[PairSample]:
         """Replace each target by a rigged rest-only character with probability character_fraction."""
