@@ -97,7 +97,7 @@ class AnnySource:
                                               self.remesh.templates, self._seed, self.remesh)
         return self._templates
 
-    def _remeshed(self, samples: list[PairSample], rngs) -> list[PairSample]:
+    def _augmented(self, samples: list[PairSample], rngs) -> list[PairSample]:
         """Re-meshed (``remesh``), then mirrored / turned (``mirror``, ``heading``)."""
         if self.remesh.probability > 0:
             from .remesh import remesh_sample
@@ -108,7 +108,7 @@ class AnnySource:
 
     def sample(self, n: int, rng: np.random.Generator) -> list[PairSample]:
         self.sampler.rng = rng
-        return self._remeshed(self.sampler.sample(n), [rng] * n)
+        return self._augmented(self.sampler.sample(n), [rng] * n)
 
     def sample_each(self, rngs: list[np.random.Generator]) -> list[PairSample]:
         """One sample per generator (each drawn from its own rng), generated in one batch."""
@@ -119,7 +119,7 @@ class AnnySource:
             src += s
             tgt += t
             poses += p
-        return self._remeshed(self.sampler.generate(src, tgt, poses), rngs)
+        return self._augmented(self.sampler.generate(src, tgt, poses), rngs)
 
 
 def pack_characters(path: str | os.PathLike, split: str, shared_dir: str | None = None) -> int:
