@@ -197,7 +197,7 @@ def render_views(
     Args:
         meshes: list of ``(verts (N, 3), faces (F, 3), colors (N, 3) | None, title)``; colours
             float in [0, 1] or uint8 (e.g. :func:`part_colors`), None = light grey.
-        path: PNG file to write (parent folders created); None = only return the image.
+        path: PNG file to write (atomically, parent folders created); None = only return the image.
         views: keys of :data:`VIEWS`, one row each ("front": +Z towards the camera, +Y up;
             "side": seen from the character's right, facing right).
         size: panel size in pixels, W = H = size, or (W, H). The image is
@@ -241,9 +241,10 @@ def render_views(
     if path is not None:
         from PIL import Image
 
-        path = Path(path)
-        path.parent.mkdir(parents=True, exist_ok=True)
-        Image.fromarray(out).save(path, format="PNG")
+        from sfpt_warp.atomic import atomic_path
+
+        with atomic_path(Path(path)) as tmp:  # parent folders created; no half-written PNG
+            Image.fromarray(out).save(tmp, format="PNG")
     return out
 
 

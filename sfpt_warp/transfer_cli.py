@@ -62,12 +62,9 @@ def _say(msg: str) -> None:
 
 
 def _write_preview(result, path: Path) -> None:
-    """The result's (or the sequence's) PNG preview, written atomically."""
-    from sfpt_warp.atomic import atomic_path
-
+    """The result's (or the sequence's) PNG preview (``render_views`` writes it atomically)."""
     t0 = time.perf_counter()
-    with atomic_path(path) as tmp:
-        result.preview(tmp)
+    result.preview(path)
     _say(f"wrote {path} (preview, {time.perf_counter() - t0:.1f} s)")
 
 
