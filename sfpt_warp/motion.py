@@ -260,7 +260,9 @@ class SequenceResult:
     def preview(self, path, n_frames: int = 4, size: int = 240) -> Path:
         """PNG: the target at rest, then ``n_frames`` evenly spaced frames (the first, and from
         2 on the last, included), each as the posed source beside the transferred target; front
-        and side views, the target coloured by part (``sfpt_warp.render``, no display needed)."""
+        and side views, the target coloured by part (``sfpt_warp.render``, no display needed);
+        after the cycle check each source frame is coloured by its round trip, as in
+        ``TransferResult.preview``."""
         from sfpt_warp.render import part_colors, render_views
 
         if int(n_frames) < 1:
@@ -271,7 +273,7 @@ class SequenceResult:
         for i in picks:
             fr = self.frame(int(i))
             if fr.source_posed is not None:
-                meshes.append((fr.source_posed, fr.source_faces, None, f"source, frame {i}"))
+                meshes.append(fr.source_view(f"source, frame {i}"))
             meshes.append((fr.project_vertices(), self.faces, col, f"result, frame {i}"))
         render_views(meshes, path, views=("front", "side"), size=size, same_scale=False)
         return Path(path)

@@ -191,23 +191,27 @@ class TransferResult:
                              ".glb", path)
         return path
 
+    def source_view(self, label: str):
+        """The posed source as one ``render_views`` entry (vertices, faces, colours, title): grey,
+        or after the cycle check coloured by its round-trip distance (light grey at 0, red at
+        twice ``sfpt_warp.cycle.UNRELIABLE_ABOVE`` and above), the error in the title."""
+        from sfpt_warp.cycle import UNRELIABLE_ABOVE
+
+        if self.cycle_source is None:
+            return (self.source_posed, self.source_faces, None, label)
+        heat = np.clip(self.cycle_source / (2.0 * UNRELIABLE_ABOVE), 0.0, 1.0)[:, None]
+        shade = (1.0 - heat) * np.array([0.85, 0.85, 0.85]) + heat * np.array([0.85, 0.1, 0.1])
+        return (self.source_posed, self.source_faces, shade, f"{label}: round trip {self.cycle_error:.1f} %")
+
     def preview(self, path, size: int = 320) -> Path:
         """PNG: (posed source,) target at rest and transferred, front and side views, part colours;
         after the cycle check the source is coloured by its round-trip distance (light grey at 0,
         red at twice the warning level and above)."""
-        from sfpt_warp.cycle import UNRELIABLE_ABOVE
         from sfpt_warp.render import part_colors, render_views
 
         col = part_colors(self.weights)
         rest = to_project_frame(self.rest_vertices, self.up, self.front)
-        meshes = []
-        if self.source_posed is not None and self.cycle_source is not None:
-            heat = np.clip(self.cycle_source / (2.0 * UNRELIABLE_ABOVE), 0.0, 1.0)[:, None]
-            shade = (1.0 - heat) * np.array([0.85, 0.85, 0.85]) + heat * np.array([0.85, 0.1, 0.1])
-            meshes.append((self.source_posed, self.source_faces, shade,
-                           f"source: round trip {self.cycle_error:.1f} %"))
-        elif self.source_posed is not None:
-            meshes.append((self.source_posed, self.source_faces, None, "source"))
+        meshes = [] if self.source_posed is None else [self.source_view("source")]
         meshes += [(rest, self.faces, col, "target rest"),
                    (self.project_vertices(), self.faces, col, "transferred")]
         render_views(meshes, path, views=("front", "side"), size=size, same_scale=False)

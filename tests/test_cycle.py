@@ -162,6 +162,28 @@ def test_preview_colours_the_source_by_round_trip(pt_cpu, tmp_path):
     assert red_fraction(np.full(n, 10.0)) > 0.02
 
 
+def test_sequence_preview_colours_each_source_frame(pt_cpu, tmp_path, monkeypatch):
+    """An animation's preview after the check shades every source frame by its own round trip
+    (the same colours and title as that frame's one-pose preview), and leaves them grey without it."""
+    import sfpt_warp.render as render
+    from sfpt_warp.motion import transfer_sequence
+
+    drawn = []
+    monkeypatch.setattr(render, "render_views", lambda meshes, path, **kw: drawn.append(meshes))
+    seq = transfer_sequence(pt_cpu, REST, [POSE, POSE2], TARGET, check=True)
+    seq.preview(tmp_path / "s.png", n_frames=2, size=64)
+    sources = [m for m in drawn[0] if m[3].startswith("source")]
+    assert len(sources) == 2
+    for i, (_, _, shade, title) in enumerate(sources):
+        fr = seq.frame(i)
+        assert f"round trip {fr.cycle_error:.1f} %" in title
+        np.testing.assert_array_equal(shade, fr.source_view("source")[2])
+        assert shade.shape == (len(fr.cycle_source), 3)
+    drawn.clear()
+    transfer_sequence(pt_cpu, REST, [POSE, POSE2], TARGET).preview(tmp_path / "t.png", n_frames=2, size=64)
+    assert [m[2] for m in drawn[0] if m[3].startswith("source")] == [None, None]
+
+
 def test_warning_names_the_file_and_the_frames(pt_cpu):
     tgt = pt_cpu.prepare(TARGET)
     with warnings.catch_warnings(record=True) as got:
