@@ -469,14 +469,16 @@ def train(cfg: TrainConfig, sources: dict | None = None, val_sets: dict | None =
     elapsed0 = state["elapsed_s"]
     bar = tqdm(total=cfg.steps, initial=state["step"], disable=rank != 0, desc="train", unit="step",
                dynamic_ncols=True)
-    window_t, window_n = time.time(), 0
+    window_t, window_n, window_wait = time.time(), 0, 0.0
     stop_reason = "steps"
     train_mode(model, cfg.freeze, cfg.norm_eval)
     batches = _batch_stream(cfg, sources, rank, per_rank, state["step"], device)
     while state["step"] < cfg.steps:
         step = state["step"]
         gen.manual_seed(int(np.random.default_rng([cfg.seed, rank, step, 7]).integers(2**62)))  # loss sampling
-        batch = next(batches)
+        t_wait = time.perf_counter()
+        batch = next(batches)  # blocks only when the data workers fall behind the step
+        window_wait += time.perf_counter() - t_wait
         for group in opt.param_groups:
             group["lr"] = lr_at(cfg, step)
         with torch.autocast(device_type="cuda", dtype=torch.bfloat16, enabled=amp):
@@ -502,9 +504,10 @@ def train(cfg: TrainConfig, sources: dict | None = None, val_sets: dict | None =
         if rank == 0 and log_now:
             now = time.time()
             sps = window_n / max(now - window_t, 1e-9)
-            window_t, window_n = now, 0
+            wait = window_wait / max(now - window_t, 1e-9)
+            window_t, window_n, window_wait = now, 0, 0.0
             row = {"kind": "train", "step": state["step"], "samples": state["samples"], "lr": lr_at(cfg, step),
-                   "time_s": elapsed0 + now - t0, "samples_per_s": sps,
+                   "time_s": elapsed0 + now - t0, "samples_per_s": sps, "data_wait": wait,
                    "loss": {k: float(v) for k, v in terms.items()}}
             log.write(json.dumps(row) + "\n")
             log.flush()

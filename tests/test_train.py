@@ -61,6 +61,9 @@ def test_short_run_loss_falls_and_checkpoints(tmp_path):
     losses = _losses(run)
     assert len(losses) == 25
     assert np.mean(losses[-5:]) < 0.8 * np.mean(losses[:5]), losses
+    rows = [json.loads(x) for x in (run / "metrics.jsonl").read_text().splitlines()]
+    waits = [r["data_wait"] for r in rows if r["kind"] == "train"]
+    assert all(0.0 < w < 1.0 for w in waits), waits  # batches built in this process: some waiting, not all
     for f in ("last.safetensors", "last.json", "best.safetensors", "metrics.jsonl", "curves.png", "config.json"):
         assert (run / f).is_file(), f
     meta = json.loads((run / "last.json").read_text())

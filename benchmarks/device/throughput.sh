@@ -23,8 +23,10 @@ rows = [json.loads(l) for l in open(sys.argv[1]) if '"train"' in l]
 rows = [r for r in rows if r.get("kind") == "train"][2:]  # skip the windows of the workers' start-up
 if rows:
     sps = [r["samples_per_s"] for r in rows]
+    wait = statistics.median(r.get("data_wait", float("nan")) for r in rows)
     print(f"full training, {len(rows)} windows after start-up: median {statistics.median(sps):.1f} samples/s "
-          f"(min {min(sps):.1f}, max {max(sps):.1f}), last step {rows[-1]['step']}")
+          f"(min {min(sps):.1f}, max {max(sps):.1f}), waiting for data {100 * wait:.0f} % of the time, "
+          f"last step {rows[-1]['step']}")
 PY
 [ "${STEP_BENCH:-1}" = 0 ] && exit 0
 timeout 240 python3 benchmarks/bench_train_step.py --config "$config" --batch-sizes "${BATCHES:-32,64}" \

@@ -22,7 +22,9 @@ tr = [r for r in rows if r["kind"] == "train"]
 va = [r for r in rows if r["kind"] == "val"]
 if tr:
     sps = sorted(r["samples_per_s"] for r in tr[-20:])
-    print("steps", tr[-1]["step"], "samples", tr[-1]["samples"], "median samples/s (last 20 logs)", sps[len(sps) // 2])
+    waits = sorted(r.get("data_wait", float("nan")) for r in tr[-20:])
+    print("steps", tr[-1]["step"], "samples", tr[-1]["samples"], "median samples/s (last 20 logs)", sps[len(sps) // 2],
+          "median data wait", waits[len(waits) // 2])
 for r in va[-5:]:
     print("val", r["step"], r["pmd"])
 PY
