@@ -1,7 +1,7 @@
 """Where does the network's error sit: skinning weights, part rotations or part translations?
 
     python benchmarks/diagnose_transforms.py --shared-dir ../shared --bank .gpu/motion_bank.safetensors \
-        [--split val] [--n 32] [--weights W.safetensors]
+        [--split val] [--n 32] [--weights W.safetensors] [--group quaternius/cyberpunk]
 
 On anny pairs with ground truth, the network predicts target weights W and part transforms
 (R, t). The best transforms *for those weights* are the weighted Procrustes fit of the target rest
@@ -9,7 +9,10 @@ onto its ground-truth pose (R*, t*: t is the displacement of each part's weighte
 same centres the LBS turns about). Scoring LBS with every mix of predicted and best-fit rotations
 and translations says which of the three limits the result. Also printed: the pseudo ground truth
 (the source's transforms applied to the target) and the mean rotation / translation errors.
-PMD in % of the target's height, mean over the pairs (network space).
+PMD in % of the target's height, mean over the pairs (network space). ``--group G`` diagnoses
+the rigged characters of group G (``sfpt_warp.data.characters.GROUPS``; ground truth = the same
+clip on both rigs) instead of anny pairs; use the validation groups (quaternius/cyberpunk,
+mesh2motion/fox), not the test ones, to choose anything.
 """
 
 from __future__ import annotations
@@ -21,7 +24,7 @@ from dataclasses import replace
 import torch
 
 from sfpt_warp.batch import collate_pairs
-from sfpt_warp.evaluate.datasets import anny_split_pairs
+from sfpt_warp.evaluate.datasets import anny_split_pairs, character_pairs
 from sfpt_warp.model import OPS, quaternion_to_matrix
 from sfpt_warp.transfer import load_model
 from sfpt_warp.weights import DEFAULT_WEIGHTS
@@ -64,8 +67,12 @@ def main(argv=None) -> int:
     p.add_argument("--n", type=int, default=32)
     p.add_argument("--weights", default=str(DEFAULT_WEIGHTS))
     p.add_argument("--seed", type=int, default=0)
+    p.add_argument("--group", default=None, help="a character group instead of anny pairs (--split ignored)")
     a = p.parse_args(argv)
-    pairs = anny_split_pairs(a.n, a.split, "ordinary", shared_dir=a.shared_dir, bank=a.bank, seed=a.seed)
+    if a.group:
+        pairs = character_pairs((a.group,), a.n, a.shared_dir, seed=a.seed)
+    else:
+        pairs = anny_split_pairs(a.n, a.split, "ordinary", shared_dir=a.shared_dir, bank=a.bank, seed=a.seed)
     net = load_model(a.weights)
     batch = collate_pairs([replace(s, tgt_posed=None) for s in pairs], "cpu")  # the network never sees the GT
     gt = collate_pairs(pairs, "cpu").tgt_posed
@@ -112,7 +119,8 @@ def main(argv=None) -> int:
         cos = ((torch.einsum("bkij,bkij->bk", R_net, R_fit) - 1) / 2).clamp(-1, 1)
         ang = torch.rad2deg(torch.arccos(cos))
         terr = (t_net - t_fit).norm(dim=-1) * 100
-    print(f"{len(pairs)} anny {a.split} pairs, weights {os.path.basename(a.weights)}\n")
+    what = f"{a.group} character" if a.group else f"anny {a.split}"
+    print(f"{len(pairs)} {what} pairs, weights {os.path.basename(a.weights)}\n")
     print("| transforms used in the LBS | PMD |\n|---|---:|")
     for name, v in rows:
         print(f"| {name} | {v:.2f} |")
