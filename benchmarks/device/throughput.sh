@@ -4,10 +4,10 @@
 # 1. a real training run of the full network (data workers included) for MINUTES in a scratch folder,
 #    median samples/s over the logged windows after the workers' start-up;
 # 2. the training step alone on pre-built batches (bench_train_step.py), fp32 + TF32 and bf16.
-# Usage: [STEP_BENCH=0] bash benchmarks/device/throughput.sh [MINUTES]   (STEP_BENCH=0: part 1 only)
+# Usage: [STEP_BENCH=0] [CONFIG=...] bash benchmarks/device/throughput.sh [MINUTES]   (STEP_BENCH=0: part 1 only)
 set -uo pipefail
 minutes=${1:-3}
-config=configs/throughput_2k5.json
+config=${CONFIG:-configs/throughput_2k5.json}  # CONFIG=configs/throughput_2k5_bf16.json: the same in bf16
 source benchmarks/device/paths.sh || exit 1
 sfpt_data_env
 out=${OUT:-device_out}
@@ -16,8 +16,9 @@ run="$(python3 -c 'import tempfile; print(tempfile.gettempdir())')/sfpt_throughp
 rm -rf "$run"
 timeout $((minutes * 60 + 120)) python3 -m sfpt_warp.train --config "$config" --out "$run" --max-minutes "$minutes" 2>&1 \
   | tr '\r' '\n' | grep -E "sfpt|Error|error|Traceback" | tail -8
-cp "$run"/metrics.jsonl "$out"/throughput_metrics.jsonl 2>/dev/null
-python3 - "$run/metrics.jsonl" <<'PY' | tee "$out/throughput.txt"
+tag=$(basename "$config" .json)  # throughput_2k5 / throughput_2k5_bf16: one pair of files per config
+cp "$run"/metrics.jsonl "$out/${tag}_metrics.jsonl" 2>/dev/null
+python3 - "$run/metrics.jsonl" <<'PY' | tee "$out/${tag}.txt"
 import json, statistics, sys
 rows = [json.loads(l) for l in open(sys.argv[1]) if '"train"' in l]
 rows = [r for r in rows if r.get("kind") == "train"][2:]  # skip the windows of the workers' start-up
