@@ -34,6 +34,7 @@ from scipy.spatial.transform import Rotation
 from sfpt_warp.atomic import write_atomic
 from sfpt_warp.errors import InputError
 from sfpt_warp.mesh.topology import unique_edges, vertex_normals
+from sfpt_warp.quaternions import align_quaternion_signs, slerp
 
 __all__ = [
     "RigSummary",
@@ -257,10 +258,7 @@ def _continuous_quats(rot: np.ndarray) -> np.ndarray:
     """(T, J, 4) unit xyzw quaternions from (T, J, 3, 3), signs flipped so consecutive frames
     have a non-negative dot product (the short way for LINEAR / slerp interpolation)."""
     t, j = rot.shape[:2]
-    q = Rotation.from_matrix(rot.reshape(-1, 3, 3)).as_quat().reshape(t, j, 4)
-    for f in range(1, t):
-        flip = np.sum(q[f] * q[f - 1], axis=-1) < 0
-        q[f, flip] *= -1.0
+    q = align_quaternion_signs(Rotation.from_matrix(rot.reshape(-1, 3, 3)).as_quat().reshape(t, j, 4))
     return q / np.linalg.norm(q, axis=-1, keepdims=True)
 
 
@@ -612,17 +610,7 @@ def _sample(times: np.ndarray, values: np.ndarray, t: float, is_rotation: bool) 
     i = int(np.searchsorted(times, t, side="right") - 1)
     a = (t - times[i]) / (times[i + 1] - times[i])
     v0, v1 = values[i], values[i + 1]
-    if not is_rotation:
-        return (1 - a) * v0 + a * v1
-    d = float(np.dot(v0, v1))
-    if d < 0:
-        v1, d = -v1, -d
-    if d > 0.9995:
-        q = (1 - a) * v0 + a * v1
-    else:
-        th = np.arccos(d)
-        q = (np.sin((1 - a) * th) * v0 + np.sin(a * th) * v1) / np.sin(th)
-    return q / np.linalg.norm(q)
+    return slerp(v0, v1, a) if is_rotation else (1 - a) * v0 + a * v1
 
 
 def glb_joint_world_matrices(rig: GlbRig, time: float | None) -> np.ndarray:

@@ -25,6 +25,7 @@ import torch.nn.functional as F
 
 from sfpt_warp import NUM_PARTS
 from sfpt_warp.batch import MeshBatch, PairBatch
+from sfpt_warp.reference.rotations import quat_to_matrix
 
 __all__ = [
     "OPS",
@@ -191,12 +192,7 @@ def correct_by_error(t: torch.Tensor, q: torch.Tensor, t_true: torch.Tensor, q_t
 
 def quaternion_to_matrix(q: torch.Tensor) -> torch.Tensor:
     """Quaternions xyzw (normalised here) → (..., 3, 3) rotation matrices acting on column vectors."""
-    x, y, z, w = F.normalize(q, dim=-1).unbind(-1)
-    return torch.stack([
-        1 - 2 * (y * y + z * z), 2 * (x * y - z * w), 2 * (x * z + y * w),
-        2 * (x * y + z * w), 1 - 2 * (x * x + z * z), 2 * (y * z - x * w),
-        2 * (x * z - y * w), 2 * (y * z + x * w), 1 - 2 * (x * x + y * y),
-    ], -1).reshape(q.shape[:-1] + (3, 3))
+    return quat_to_matrix(F.normalize(q, dim=-1))
 
 
 # ----------------------------------------------------------------------------------------------

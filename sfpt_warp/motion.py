@@ -32,13 +32,9 @@ import torch
 from sfpt_warp.errors import InputError
 from sfpt_warp.transfer import (MESH_OUTPUTS, PoseTransfer, TransferResult, _np, _save_rigged)
 from sfpt_warp.mesh import save_mesh, to_project_frame
+from sfpt_warp.quaternions import align_quaternion_signs, quat_conj, quat_exp, quat_log, quat_mul
 
 __all__ = [
-    "quat_mul",
-    "quat_conj",
-    "quat_log",
-    "quat_exp",
-    "align_quaternion_signs",
     "gaussian_kernel",
     "smooth_rotations",
     "smooth_translations",
@@ -46,57 +42,6 @@ __all__ = [
     "SequenceResult",
     "transfer_sequence",
 ]
-
-
-# ----------------------------------------------------------------------------------------------
-# Quaternion helpers (numpy float64, xyzw)
-
-
-def quat_mul(a: np.ndarray, b: np.ndarray) -> np.ndarray:
-    """Hamilton product a ⊗ b (rotate by b, then a) of (..., 4) xyzw quaternions."""
-    ax, ay, az, aw = np.moveaxis(a, -1, 0)
-    bx, by, bz, bw = np.moveaxis(b, -1, 0)
-    return np.stack([aw * bx + ax * bw + ay * bz - az * by,
-                     aw * by - ax * bz + ay * bw + az * bx,
-                     aw * bz + ax * by - ay * bx + az * bw,
-                     aw * bw - ax * bx - ay * by - az * bz], -1)
-
-
-def quat_conj(q: np.ndarray) -> np.ndarray:
-    """Conjugate (= inverse for unit quaternions) of (..., 4) xyzw."""
-    return q * np.array([-1.0, -1.0, -1.0, 1.0])
-
-
-def quat_log(q: np.ndarray) -> np.ndarray:
-    """Rotation vectors (..., 3) (axis × angle, radians, angle ≤ π) of unit quaternions (..., 4)."""
-    q = np.where(q[..., 3:4] < 0, -q, q)  # shortest arc
-    v, w = q[..., :3], np.clip(q[..., 3], -1.0, 1.0)
-    s = np.linalg.norm(v, axis=-1)
-    angle = 2.0 * np.arctan2(s, w)
-    # angle / s -> 2 / w as s -> 0 (series of 2 atan2(s, w) / s)
-    scale = np.where(s > 1e-12, angle / np.maximum(s, 1e-300), 2.0 / np.maximum(w, 1e-12))
-    return v * scale[..., None]
-
-
-def quat_exp(r: np.ndarray) -> np.ndarray:
-    """Unit quaternions (..., 4) xyzw of rotation vectors (..., 3)."""
-    a = np.linalg.norm(r, axis=-1)
-    half = 0.5 * a
-    # sin(a/2) / a -> 1/2 as a -> 0
-    k = np.where(a > 1e-12, np.sin(half) / np.maximum(a, 1e-300), 0.5 - a * a / 48.0)
-    return np.concatenate([r * k[..., None], np.cos(half)[..., None]], -1)
-
-
-def align_quaternion_signs(q: np.ndarray) -> np.ndarray:
-    """(T, ..., 4): flip frames so that consecutive quaternions have a non-negative dot product.
-
-    The rotations are unchanged (q ≡ -q); the sequence becomes continuous in R⁴.
-    """
-    q = np.array(q, dtype=np.float64, copy=True)
-    for t in range(1, len(q)):
-        flip = np.sum(q[t] * q[t - 1], axis=-1) < 0
-        q[t][flip] *= -1.0
-    return q
 
 
 def gaussian_kernel(sigma: float) -> np.ndarray:

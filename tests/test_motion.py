@@ -11,9 +11,9 @@ from scipy.spatial.transform import Rotation
 from _transfer_meshes import anny_characters, low_res, seeded_model
 from sfpt_warp.errors import InputError
 from sfpt_warp.evaluate.metrics import jitter
-from sfpt_warp.motion import (align_quaternion_signs, gaussian_kernel, quat_exp, quat_log,
-                              smooth_rotations, smooth_transforms, smooth_translations,
+from sfpt_warp.motion import (gaussian_kernel, smooth_rotations, smooth_transforms, smooth_translations,
                               transfer_sequence)
+from sfpt_warp.quaternions import align_quaternion_signs, quat_exp, quat_log
 from sfpt_warp.transfer import PoseTransfer
 
 pytestmark = pytest.mark.filterwarnings("ignore::sfpt_warp.transfer.TransferWarning")

@@ -12,15 +12,13 @@ import pytest
 
 from sfpt_warp.errors import InputError
 from sfpt_warp.mesh.topology import unique_edges
+from sfpt_warp.quaternions import matrix_to_quat, quat_to_matrix, slerp
 from sfpt_warp.rig.gltf import (
     Channel,
     Clip,
     decompose,
     load_rigged,
-    matrix_to_quat,
-    quat_to_matrix,
     retarget_clip,
-    slerp,
     trs_matrix,
 )
 

@@ -36,6 +36,7 @@ from pathlib import Path
 import numpy as np
 
 from sfpt_warp.errors import InputError
+from sfpt_warp.quaternions import matrix_to_quat, quat_mul, quat_to_matrix, slerp
 
 _COMPONENT = {
     5120: np.int8,
@@ -190,29 +191,6 @@ class _Accessors:
 # ----------------------------------------------------------------------------- math helpers
 
 
-def quat_to_matrix(q: np.ndarray) -> np.ndarray:
-    """Rotation matrices of quaternions.
-
-    Args:
-        q: (..., 4) xyzw quaternions (normalised here; zero quaternions give identity).
-    Returns:
-        (..., 3, 3) float64 rotation matrices acting on column vectors.
-    """
-    q = np.asarray(q, dtype=np.float64)
-    n = np.linalg.norm(q, axis=-1, keepdims=True)
-    q = np.where(n > 1e-12, q / np.where(n > 1e-12, n, 1.0), np.array([0.0, 0.0, 0.0, 1.0]))
-    x, y, z, w = q[..., 0], q[..., 1], q[..., 2], q[..., 3]
-    m = np.stack(
-        [
-            1 - 2 * (y * y + z * z), 2 * (x * y - z * w), 2 * (x * z + y * w),
-            2 * (x * y + z * w), 1 - 2 * (x * x + z * z), 2 * (y * z - x * w),
-            2 * (x * z - y * w), 2 * (y * z + x * w), 1 - 2 * (x * x + y * y),
-        ],
-        axis=-1,
-    )
-    return m.reshape(q.shape[:-1] + (3, 3))
-
-
 def trs_matrix(t: np.ndarray, q: np.ndarray, s: np.ndarray) -> np.ndarray:
     """Local node matrices ``T R S``.
 
@@ -228,21 +206,6 @@ def trs_matrix(t: np.ndarray, q: np.ndarray, s: np.ndarray) -> np.ndarray:
     m[..., :3, 3] = t
     m[..., 3, 3] = 1.0
     return m
-
-
-def slerp(q0: np.ndarray, q1: np.ndarray, a: float) -> np.ndarray:
-    """Shortest-path spherical interpolation of two xyzw quaternions, ``a`` in [0, 1]; unit result."""
-    q0 = q0 / np.linalg.norm(q0)
-    q1 = q1 / np.linalg.norm(q1)
-    d = float(np.dot(q0, q1))
-    if d < 0.0:
-        q1, d = -q1, -d
-    if d > 0.9995:  # nearly parallel: normalised lerp is exact to float precision
-        q = q0 + a * (q1 - q0)
-        return q / np.linalg.norm(q)
-    theta = np.arccos(min(d, 1.0))
-    s = np.sin(theta)
-    return (np.sin((1 - a) * theta) * q0 + np.sin(a * theta) * q1) / s
 
 
 # ----------------------------------------------------------------------------- animation
@@ -845,27 +808,6 @@ def _read_clips(gltf: dict, acc: _Accessors, path: Path) -> list[Clip]:
 # ----------------------------------------------------------------------------- retargeting
 
 
-def matrix_to_quat(r: np.ndarray) -> np.ndarray:
-    """xyzw unit quaternion of a (3, 3) rotation matrix (Shepperd's method), w >= 0."""
-    r = np.asarray(r, dtype=np.float64)
-    tr = np.trace(r)
-    if tr > 0:
-        s = 2.0 * np.sqrt(1.0 + tr)
-        q = [(r[2, 1] - r[1, 2]) / s, (r[0, 2] - r[2, 0]) / s, (r[1, 0] - r[0, 1]) / s, 0.25 * s]
-    elif r[0, 0] > r[1, 1] and r[0, 0] > r[2, 2]:
-        s = 2.0 * np.sqrt(1.0 + r[0, 0] - r[1, 1] - r[2, 2])
-        q = [0.25 * s, (r[0, 1] + r[1, 0]) / s, (r[0, 2] + r[2, 0]) / s, (r[2, 1] - r[1, 2]) / s]
-    elif r[1, 1] > r[2, 2]:
-        s = 2.0 * np.sqrt(1.0 + r[1, 1] - r[0, 0] - r[2, 2])
-        q = [(r[0, 1] + r[1, 0]) / s, 0.25 * s, (r[1, 2] + r[2, 1]) / s, (r[0, 2] - r[2, 0]) / s]
-    else:
-        s = 2.0 * np.sqrt(1.0 + r[2, 2] - r[0, 0] - r[1, 1])
-        q = [(r[0, 2] + r[2, 0]) / s, (r[1, 2] + r[2, 1]) / s, 0.25 * s, (r[1, 0] - r[0, 1]) / s]
-    q = np.asarray(q)
-    q /= np.linalg.norm(q)
-    return q if q[3] >= 0 else -q
-
-
 def decompose(m: np.ndarray) -> tuple[np.ndarray, np.ndarray, np.ndarray]:
     """(4, 4) affine ``T R S`` (no shear) -> translation (3,), xyzw rotation (4,), scale (3,)."""
     s = np.linalg.norm(m[:3, :3], axis=0)
@@ -873,16 +815,6 @@ def decompose(m: np.ndarray) -> tuple[np.ndarray, np.ndarray, np.ndarray]:
     if np.linalg.det(r) < 0:  # a mirror: put it in the scale
         s[0], r[:, 0] = -s[0], -r[:, 0]
     return m[:3, 3].copy(), matrix_to_quat(r), s
-
-
-def quat_mul(a: np.ndarray, b: np.ndarray) -> np.ndarray:
-    """Hamilton product ``a b`` of xyzw quaternions, broadcasting over leading axes."""
-    ax, ay, az, aw = np.moveaxis(np.asarray(a, dtype=np.float64), -1, 0)
-    bx, by, bz, bw = np.moveaxis(np.asarray(b, dtype=np.float64), -1, 0)
-    return np.stack([aw * bx + ax * bw + ay * bz - az * by,
-                     aw * by - ax * bz + ay * bw + az * bx,
-                     aw * bz + ax * by - ay * bx + az * bw,
-                     aw * bw - ax * bx - ay * by - az * bz], axis=-1)
 
 
 def retarget_clip(clip: Clip, src: RiggedCharacter, dst: RiggedCharacter,
