@@ -33,6 +33,7 @@ from scipy.spatial.transform import Rotation
 
 from sfpt_warp.atomic import write_atomic
 from sfpt_warp.errors import InputError
+from sfpt_warp.mesh.gltf_file import read_gltf
 from sfpt_warp.mesh.topology import unique_edges, vertex_normals
 from sfpt_warp.quaternions import align_quaternion_signs, slerp
 
@@ -52,7 +53,6 @@ _CHUNK_JSON = 0x4E4F534A
 _CHUNK_BIN = 0x004E4942
 _FLOAT, _USHORT, _UINT = 5126, 5123, 5125
 _ARRAY_BUFFER, _ELEMENT_ARRAY_BUFFER = 34962, 34963
-_N_COMPONENTS = {"SCALAR": 1, "VEC2": 2, "VEC3": 3, "VEC4": 4, "MAT4": 16}
 _DTYPES = {_FLOAT: np.float32, _USHORT: np.uint16, _UINT: np.uint32, 5121: np.uint8}
 
 
@@ -521,44 +521,6 @@ def _normalised_float32(w: np.ndarray) -> np.ndarray:
 # ----------------------------------------------------------------------------- GLB reading
 
 
-def _read_glb(path: Path) -> tuple[dict, bytes]:
-    """The JSON document and BIN chunk of a GLB file."""
-    try:
-        data = path.read_bytes()
-    except OSError as e:
-        raise InputError(f"cannot read the file ({e.strerror})", path) from e
-    if len(data) < 20:
-        raise InputError("not a GLB file (too short)", path)
-    magic, version, length = struct.unpack_from("<III", data, 0)
-    if magic != _GLB_MAGIC or version != 2:
-        raise InputError("not a glTF 2.0 binary (bad GLB header)", path)
-    pos, doc, binary = 12, None, b""
-    while pos + 8 <= min(length, len(data)):
-        clen, ctype = struct.unpack_from("<II", data, pos)
-        chunk = data[pos + 8: pos + 8 + clen]
-        if ctype == _CHUNK_JSON:
-            doc = json.loads(chunk.decode("utf-8"))
-        elif ctype == _CHUNK_BIN:
-            binary = chunk
-        pos += 8 + clen
-    if doc is None:
-        raise InputError("GLB has no JSON chunk", path)
-    return doc, binary
-
-
-def _accessor(doc: dict, binary: bytes, i: int, path: Path) -> np.ndarray:
-    """Accessor i as a (count, n) or (count,) array (tightly packed, non-sparse views only)."""
-    acc = doc["accessors"][i]
-    view = doc["bufferViews"][acc["bufferView"]]
-    if "sparse" in acc or view.get("byteStride") or view.get("buffer", 0) != 0:
-        raise InputError("only tightly packed, non-sparse accessors of the GLB buffer are read", path)
-    nc = _N_COMPONENTS[acc["type"]]
-    dt = np.dtype(_DTYPES[acc["componentType"]])
-    start = view.get("byteOffset", 0) + acc.get("byteOffset", 0)
-    arr = np.frombuffer(binary, dtype=dt, count=acc["count"] * nc, offset=start)
-    return arr.reshape(acc["count"], nc) if nc > 1 else arr.copy()
-
-
 def load_rigged_glb(path) -> GlbRig:
     """Parse a single-mesh, single-skin GLB (as written by :func:`export_rigged_glb`).
 
@@ -567,20 +529,19 @@ def load_rigged_glb(path) -> GlbRig:
         rest TRS, and the first animation's tracks.
     """
     path = Path(path)
-    doc, binary = _read_glb(path)
+    gltf = read_gltf(path)
+    doc = gltf.json
     try:
         prim = doc["meshes"][0]["primitives"][0]
         attrs = prim["attributes"]
-        verts = _accessor(doc, binary, attrs["POSITION"], path).astype(np.float32)
-        faces = (_accessor(doc, binary, prim["indices"], path).astype(np.int64).reshape(-1, 3)
-                 if "indices" in prim else np.zeros((0, 3), np.int64))
+        verts = gltf.accessor(attrs["POSITION"]).astype(np.float32)
+        faces = (gltf.accessor(prim["indices"]).reshape(-1, 3) if "indices" in prim
+                 else np.zeros((0, 3), np.int64))
         sets = [s for s in range(8) if f"JOINTS_{s}" in attrs and f"WEIGHTS_{s}" in attrs]
-        joints = np.concatenate([_accessor(doc, binary, attrs[f"JOINTS_{s}"], path) for s in sets], 1)
-        weights = np.concatenate([_accessor(doc, binary, attrs[f"WEIGHTS_{s}"], path) for s in sets], 1)
-        joints, weights = joints.astype(np.int64), weights.astype(np.float32)
+        joints = np.concatenate([gltf.accessor(attrs[f"JOINTS_{s}"]) for s in sets], 1)
+        weights = np.concatenate([gltf.accessor(attrs[f"WEIGHTS_{s}"]) for s in sets], 1).astype(np.float32)
         skin = doc["skins"][0]
-        ibm = _accessor(doc, binary, skin["inverseBindMatrices"], path).astype(np.float64)
-        ibm = np.transpose(ibm.reshape(-1, 4, 4), (0, 2, 1))  # column-major → row-major
+        ibm = np.transpose(gltf.accessor(skin["inverseBindMatrices"]).reshape(-1, 4, 4), (0, 2, 1))  # column-major → row-major
         nodes = doc["nodes"]
         parent = np.full(len(nodes), -1, dtype=np.int64)
         for i, node in enumerate(nodes):
@@ -593,8 +554,7 @@ def load_rigged_glb(path) -> GlbRig:
             for ch in anim["channels"]:
                 s = anim["samplers"][ch["sampler"]]
                 key = (ch["target"]["node"], ch["target"]["path"])
-                tracks[key] = (_accessor(doc, binary, s["input"], path).astype(np.float64),
-                               _accessor(doc, binary, s["output"], path).astype(np.float64))
+                tracks[key] = (gltf.accessor(s["input"])[:, 0], gltf.accessor(s["output"]))
     except (KeyError, IndexError, TypeError, ValueError) as e:
         raise InputError(f"not a skinned single-mesh glTF this reader understands ({e!r})", path) from e
     return GlbRig(verts, faces, joints, weights, ibm, np.asarray(skin["joints"], np.int64), parent,

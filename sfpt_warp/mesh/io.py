@@ -24,7 +24,6 @@ save. Units are untouched.
 
 from __future__ import annotations
 
-import base64
 import json
 import os
 import struct
@@ -35,6 +34,7 @@ import numpy as np
 
 from sfpt_warp.atomic import atomic_path
 from sfpt_warp.errors import InputError
+from sfpt_warp.mesh.gltf_file import GltfDocument, read_gltf
 
 MESH_EXTENSIONS = (".obj", ".off", ".ply", ".stl", ".gltf", ".glb")
 
@@ -256,24 +256,6 @@ def _read_trimesh(path: Path) -> tuple[np.ndarray, np.ndarray]:
 
 
 # ----------------------------------------------------------------------------- glTF
-_COMPONENT = {5120: np.int8, 5121: np.uint8, 5122: np.int16, 5123: np.uint16,
-              5125: np.uint32, 5126: np.float32}
-_NCOMP = {"SCALAR": 1, "VEC2": 2, "VEC3": 3, "VEC4": 4, "MAT2": 4, "MAT3": 9, "MAT4": 16}
-
-
-@dataclass
-class GltfDocument:
-    """A parsed glTF 2.0 file: its JSON and its buffers' bytes.
-
-    Attributes:
-        path: the file.
-        json: the glTF JSON object (dict).
-        buffers: the bytes of each buffer (GLB BIN chunk, data URIs, external .bin files).
-    """
-
-    path: str
-    json: dict
-    buffers: list[bytes]
 
 
 @dataclass
@@ -288,7 +270,7 @@ class GltfPrimitive:
             for skinned nodes as ``load_gltf_primitives``'s ``skinned`` says).
         faces: (f, 3) int64 local triangle indices (strips and fans converted).
         position_accessor: index of the POSITION accessor (to fetch matching attributes,
-            e.g. JOINTS_0 / WEIGHTS_0, with ``gltf_accessor``).
+            e.g. JOINTS_0 / WEIGHTS_0, with ``GltfDocument.accessor``).
     """
 
     node: int
@@ -300,115 +282,6 @@ class GltfPrimitive:
     positions: np.ndarray
     faces: np.ndarray
     position_accessor: int
-
-
-def read_gltf(path: str | os.PathLike) -> GltfDocument:
-    """Parse a .gltf (JSON + buffers) or .glb file; raises InputError for broken files."""
-    path = Path(path)
-    try:
-        raw = path.read_bytes()
-    except OSError as e:
-        raise InputError(f"cannot read the file ({e.strerror})", path) from None
-    bin_chunk = None
-    try:
-        if raw[:4] == b"glTF":
-            _, version, length = struct.unpack_from("<4sII", raw, 0)
-            if version != 2:
-                raise ValueError(f"glTF version {version}, only 2 is supported")
-            off, doc = 12, None
-            while off + 8 <= min(length, len(raw)):
-                clen, ctype = struct.unpack_from("<II", raw, off)
-                chunk = raw[off + 8: off + 8 + clen]
-                if ctype == 0x4E4F534A:  # JSON
-                    doc = json.loads(chunk.decode("utf-8"))
-                elif ctype == 0x004E4942:  # BIN
-                    bin_chunk = chunk
-                off += 8 + clen + (-clen % 4)
-            if doc is None:
-                raise ValueError("GLB without a JSON chunk")
-        else:
-            doc = json.loads(raw.decode("utf-8"))
-        if not isinstance(doc, dict) or "asset" not in doc:
-            raise ValueError("no 'asset' object: not glTF")
-        buffers = []
-        for i, b in enumerate(doc.get("buffers", [])):
-            uri = b.get("uri")
-            if uri is None:
-                if bin_chunk is None:
-                    raise ValueError(f"buffer {i} has no uri and there is no GLB BIN chunk")
-                buffers.append(bin_chunk)
-            elif uri.startswith("data:"):
-                buffers.append(base64.b64decode(uri.split(",", 1)[1]))
-            else:
-                from urllib.parse import unquote
-
-                buffers.append((path.parent / unquote(uri)).read_bytes())
-    except InputError:
-        raise
-    except (ValueError, UnicodeDecodeError, struct.error, OSError, KeyError, IndexError) as e:
-        raise InputError(f"not a readable glTF 2.0 file ({e}); re-export it as glTF 2.0", path) \
-            from None
-    required = set(doc.get("extensionsRequired", []))
-    unsupported = required & {"KHR_draco_mesh_compression", "EXT_meshopt_compression",
-                              "KHR_mesh_quantization"}
-    if unsupported:
-        raise InputError(f"compressed geometry ({', '.join(sorted(unsupported))}) is not "
-                         "supported; re-export without mesh compression", path)
-    return GltfDocument(str(path), doc, buffers)
-
-
-def gltf_accessor(doc: GltfDocument, index: int) -> np.ndarray:
-    """Read accessor ``index``: (count, ncomp) array (float64 for float / normalized, else int64).
-
-    Handles byteStride, byteOffset, normalized integers, sparse substitution and accessors
-    without a bufferView (zeros). Matrix accessors come flat (count, 4|9|16), column-major.
-    """
-    try:
-        acc = doc.json["accessors"][index]
-        ctype = _COMPONENT[acc["componentType"]]
-        ncomp = _NCOMP[acc["type"]]
-        count = int(acc["count"])
-        out = _read_view(doc, acc.get("bufferView"), acc.get("byteOffset", 0), ctype, ncomp, count)
-        if "sparse" in acc:
-            sp = acc["sparse"]
-            n = int(sp["count"])
-            ityp = _COMPONENT[sp["indices"]["componentType"]]
-            idx = _read_view(doc, sp["indices"]["bufferView"], sp["indices"].get("byteOffset", 0),
-                             ityp, 1, n)[:, 0].astype(np.int64)
-            val = _read_view(doc, sp["values"]["bufferView"], sp["values"].get("byteOffset", 0),
-                             ctype, ncomp, n)
-            out = out.copy()
-            out[idx] = val
-    except (KeyError, IndexError, ValueError, TypeError) as e:
-        raise InputError(f"accessor {index} is broken ({type(e).__name__}: {e}); the file is "
-                         "corrupt or truncated", doc.path) from None
-    if ctype == np.float32:
-        return out.astype(np.float64)
-    if acc.get("normalized", False):
-        info = np.iinfo(ctype)
-        x = out.astype(np.float64) / info.max
-        return np.maximum(x, -1.0) if info.min < 0 else x
-    return out.astype(np.int64)
-
-
-def _read_view(doc: GltfDocument, view_index, byte_offset: int, ctype, ncomp: int,
-               count: int) -> np.ndarray:
-    """(count, ncomp) raw array of ``ctype`` from a bufferView (zeros without one)."""
-    if view_index is None:
-        return np.zeros((count, ncomp), dtype=ctype)
-    view = doc.json["bufferViews"][view_index]
-    buf = doc.buffers[view["buffer"]]
-    item = np.dtype(ctype).itemsize * ncomp
-    stride = view.get("byteStride") or item
-    start = view.get("byteOffset", 0) + byte_offset
-    need = start + (count - 1) * stride + item if count else start
-    if need > len(buf) or need > view.get("byteOffset", 0) + view["byteLength"] + 0:
-        raise ValueError(f"accessor runs past the end of its buffer ({need} > {len(buf)} bytes)")
-    if count == 0:
-        return np.zeros((0, ncomp), dtype=ctype)
-    arr = np.ndarray((count, ncomp), dtype=np.dtype(ctype).newbyteorder("<"), buffer=buf,
-                     offset=start, strides=(stride, np.dtype(ctype).itemsize))
-    return np.array(arr, dtype=ctype)
 
 
 def gltf_node_local(node: dict) -> np.ndarray:
@@ -471,7 +344,7 @@ def _primitive_faces(doc: GltfDocument, prim: dict, n: int) -> np.ndarray | None
     mode = prim.get("mode", 4)
     if mode not in (4, 5, 6):
         return None
-    idx = (gltf_accessor(doc, prim["indices"])[:, 0] if "indices" in prim
+    idx = (doc.accessor(prim["indices"])[:, 0] if "indices" in prim
            else np.arange(n, dtype=np.int64))
     if mode == 4:
         return idx[: len(idx) // 3 * 3].reshape(-1, 3)
@@ -496,7 +369,7 @@ def gltf_inverse_binds(doc: GltfDocument, skin_index: int) -> np.ndarray:
         raise InputError(f"skin {skin_index} is missing or has no joints", doc.path) from None
     if "inverseBindMatrices" not in skin:
         return np.tile(np.eye(4), (len(joints), 1, 1))
-    ibm = gltf_accessor(doc, skin["inverseBindMatrices"]).reshape(-1, 4, 4).transpose(0, 2, 1)
+    ibm = doc.accessor(skin["inverseBindMatrices"]).reshape(-1, 4, 4).transpose(0, 2, 1)
     if len(ibm) < len(joints):
         raise InputError(f"skin {skin_index}: {len(ibm)} inverse bind matrices for "
                          f"{len(joints)} joints", doc.path)
@@ -530,8 +403,8 @@ def _skin_weights(doc: GltfDocument, prim: dict, n: int) -> tuple[np.ndarray, np
     att = prim.get("attributes", {})
     js, ws, i = [], [], 0
     while f"JOINTS_{i}" in att and f"WEIGHTS_{i}" in att:
-        js.append(gltf_accessor(doc, att[f"JOINTS_{i}"]))
-        ws.append(np.nan_to_num(gltf_accessor(doc, att[f"WEIGHTS_{i}"]), nan=0.0))
+        js.append(doc.accessor(att[f"JOINTS_{i}"]))
+        ws.append(np.nan_to_num(doc.accessor(att[f"WEIGHTS_{i}"]), nan=0.0))
         i += 1
     if not js:
         return np.zeros((n, 0), np.int64), np.zeros((n, 0))
@@ -641,7 +514,7 @@ def load_gltf_primitives(doc: GltfDocument, scene: int | None = None,
             if "POSITION" not in prim.get("attributes", {}):
                 continue
             pa = prim["attributes"]["POSITION"]
-            p = gltf_accessor(doc, pa)
+            p = doc.accessor(pa)
             if p.shape[1] != 3:
                 raise InputError(f"mesh {mi} primitive {pi}: POSITION is not VEC3", doc.path)
             f = _primitive_faces(doc, prim, len(p))

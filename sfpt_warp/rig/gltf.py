@@ -27,165 +27,16 @@ Meshes with neither a skin nor a joint ancestor keep their rest world position i
 
 from __future__ import annotations
 
-import base64
-import json
-import struct
 from dataclasses import dataclass, field
 from pathlib import Path
 
 import numpy as np
 
 from sfpt_warp.errors import InputError
+from sfpt_warp.mesh.gltf_file import GltfDocument, read_gltf
 from sfpt_warp.quaternions import matrix_to_quat, quat_mul, quat_to_matrix, slerp
 
-_COMPONENT = {
-    5120: np.int8,
-    5121: np.uint8,
-    5122: np.int16,
-    5123: np.uint16,
-    5125: np.uint32,
-    5126: np.float32,
-}
-_N_COMPONENTS = {"SCALAR": 1, "VEC2": 2, "VEC3": 3, "VEC4": 4, "MAT2": 4, "MAT3": 9, "MAT4": 16}
-_NORMALISE = {np.int8: 127.0, np.uint8: 255.0, np.int16: 32767.0, np.uint16: 65535.0}
-_UNSUPPORTED_EXTENSIONS = {
-    "KHR_draco_mesh_compression",
-    "EXT_meshopt_compression",
-    "KHR_meshopt_compression",
-    "KHR_mesh_quantization",
-}
 _TRIANGLES, _TRIANGLE_STRIP, _TRIANGLE_FAN = 4, 5, 6
-
-
-# ----------------------------------------------------------------------------- file reading
-
-
-def _read_gltf_json(path: Path) -> tuple[dict, bytes | None]:
-    """The JSON document and the GLB binary chunk (None for .gltf or a GLB without one)."""
-    try:
-        data = path.read_bytes()
-    except OSError as e:
-        raise InputError(f"cannot read file ({e.strerror}); check the path", path) from e
-    if data[:4] == b"glTF":
-        if len(data) < 20:
-            raise InputError("truncated GLB header; re-export the file", path)
-        version, length = struct.unpack_from("<II", data, 4)
-        if version != 2:
-            raise InputError(f"GLB version {version}, only glTF 2.0 is supported", path)
-        doc, binary, offset = None, None, 12
-        while offset + 8 <= min(length, len(data)):
-            chunk_len, chunk_type = struct.unpack_from("<II", data, offset)
-            chunk = data[offset + 8 : offset + 8 + chunk_len]
-            if len(chunk) != chunk_len:
-                raise InputError("truncated GLB chunk; the file is incomplete", path)
-            if chunk_type == 0x4E4F534A:  # JSON
-                doc = chunk
-            elif chunk_type == 0x004E4942 and binary is None:  # BIN
-                binary = chunk
-            offset += 8 + chunk_len
-        if doc is None:
-            raise InputError("GLB without a JSON chunk; re-export the file", path)
-    else:
-        doc, binary = data, None
-    try:
-        gltf = json.loads(doc.decode("utf-8"))
-    except (UnicodeDecodeError, json.JSONDecodeError) as e:
-        raise InputError(f"not a glTF file: invalid JSON ({e}); expected .glb or .gltf", path) from e
-    if not isinstance(gltf, dict) or not str(gltf.get("asset", {}).get("version", "")).startswith("2"):
-        raise InputError("not a glTF 2.0 document (asset.version missing or not 2.x)", path)
-    required = set(gltf.get("extensionsRequired", [])) & _UNSUPPORTED_EXTENSIONS
-    if required:
-        raise InputError(
-            f"compressed glTF ({', '.join(sorted(required))}) is not supported; "
-            "decompress it first (e.g. gltf-transform copy --decompress)",
-            path,
-        )
-    return gltf, binary
-
-
-class _Accessors:
-    """Typed numpy views of a glTF document's accessors (strides, normalisation, sparse)."""
-
-    def __init__(self, gltf: dict, binary: bytes | None, path: Path):
-        self.gltf, self.path = gltf, path
-        self.buffers = [self._load_buffer(i, b, binary) for i, b in enumerate(gltf.get("buffers", []))]
-        self._cache: dict[int, np.ndarray] = {}
-
-    def _load_buffer(self, index: int, buf: dict, binary: bytes | None) -> bytes:
-        uri = buf.get("uri")
-        if uri is None:
-            if binary is None:
-                raise InputError(f"buffer {index} has no uri and there is no GLB binary chunk", self.path)
-            return binary
-        if uri.startswith("data:"):
-            try:
-                return base64.b64decode(uri.split(",", 1)[1])
-            except (IndexError, ValueError) as e:
-                raise InputError(f"buffer {index}: invalid data URI", self.path) from e
-        file = self.path.parent / uri
-        try:
-            return file.read_bytes()
-        except OSError as e:
-            raise InputError(f"buffer {index}: cannot read {uri!r} next to the .gltf ({e.strerror})", self.path) from e
-
-    def _view(self, view_index: int, byte_offset: int, count: int, dtype, n_comp: int, what: str) -> np.ndarray:
-        views = self.gltf.get("bufferViews", [])
-        if not 0 <= view_index < len(views):
-            raise InputError(f"{what}: bufferView {view_index} does not exist", self.path)
-        view = views[view_index]
-        buf = self.buffers[view["buffer"]]
-        item = np.dtype(dtype).itemsize
-        elem = item * n_comp
-        stride = view.get("byteStride") or elem
-        start = view.get("byteOffset", 0) + byte_offset
-        need = stride * (count - 1) + elem if count else 0
-        if start + need > len(buf) or byte_offset + need > view["byteLength"]:
-            raise InputError(f"{what}: data runs past its buffer; the file is truncated or corrupt", self.path)
-        if count == 0:
-            return np.zeros((0, n_comp), dtype=dtype)
-        arr = np.ndarray((count, n_comp), dtype=np.dtype(dtype).newbyteorder("<"), buffer=buf,
-                         offset=start, strides=(stride, item))
-        return arr.copy()
-
-    def read(self, index: int) -> np.ndarray:
-        """Accessor ``index`` as a (count, n_components) array: float64 for float or normalised
-        data, int64 for integer data."""
-        if index in self._cache:
-            return self._cache[index]
-        accessors = self.gltf.get("accessors", [])
-        if not isinstance(index, int) or not 0 <= index < len(accessors):
-            raise InputError(f"accessor {index} does not exist", self.path)
-        acc = accessors[index]
-        what = f"accessor {index}"
-        try:
-            dtype = _COMPONENT[acc["componentType"]]
-            n_comp = _N_COMPONENTS[acc["type"]]
-            count = int(acc["count"])
-        except KeyError as e:
-            raise InputError(f"{what}: unknown or missing componentType/type/count ({e})", self.path) from e
-        if "bufferView" in acc:
-            arr = self._view(acc["bufferView"], acc.get("byteOffset", 0), count, dtype, n_comp, what)
-        else:
-            arr = np.zeros((count, n_comp), dtype=dtype)
-        sparse = acc.get("sparse")
-        if sparse:
-            n = int(sparse["count"])
-            si, sv = sparse["indices"], sparse["values"]
-            idx = self._view(si["bufferView"], si.get("byteOffset", 0), n, _COMPONENT[si["componentType"]], 1, what)
-            vals = self._view(sv["bufferView"], sv.get("byteOffset", 0), n, dtype, n_comp, what)
-            idx = idx[:, 0].astype(np.int64)
-            if n and (idx.min() < 0 or idx.max() >= count):
-                raise InputError(f"{what}: sparse index out of range", self.path)
-            arr = arr.copy()
-            arr[idx] = vals
-        if dtype is np.float32:
-            out = arr.astype(np.float64)
-        elif acc.get("normalized", False):
-            out = np.maximum(arr.astype(np.float64) / _NORMALISE[dtype], -1.0)
-        else:
-            out = arr.astype(np.int64)
-        self._cache[index] = out
-        return out
 
 
 # ----------------------------------------------------------------------------- math helpers
@@ -491,10 +342,10 @@ def _node_tables(gltf: dict, path: Path):
     return names, parents, (t, q, s), local, np.asarray(order, dtype=np.int64)
 
 
-def _primitive_faces(prim: dict, acc: _Accessors, n: int, where: str, path: Path) -> np.ndarray:
+def _primitive_faces(prim: dict, acc: GltfDocument, n: int, where: str, path: Path) -> np.ndarray:
     """Triangles of a primitive as (F, 3) int64 local indices (strips and fans unrolled)."""
     mode = prim.get("mode", _TRIANGLES)
-    idx = acc.read(prim["indices"])[:, 0] if "indices" in prim else np.arange(n, dtype=np.int64)
+    idx = acc.accessor(prim["indices"])[:, 0] if "indices" in prim else np.arange(n, dtype=np.int64)
     if len(idx) and (idx.min() < 0 or idx.max() >= n):
         raise InputError(f"{where}: vertex index out of range", path)
     if mode == _TRIANGLES:
@@ -508,14 +359,14 @@ def _primitive_faces(prim: dict, acc: _Accessors, n: int, where: str, path: Path
     raise AssertionError("non-triangle primitives are filtered before")
 
 
-def _skin_weights(prim: dict, acc: _Accessors, n: int) -> tuple[np.ndarray, np.ndarray]:
+def _skin_weights(prim: dict, acc: GltfDocument, n: int) -> tuple[np.ndarray, np.ndarray]:
     """(n, M) joint indices (skin-local) and raw weights from all JOINTS_i/WEIGHTS_i sets."""
     attrs = prim["attributes"]
     ji, jw = [], []
     k = 0
     while f"JOINTS_{k}" in attrs and f"WEIGHTS_{k}" in attrs:
-        ji.append(acc.read(attrs[f"JOINTS_{k}"]).astype(np.int64))
-        jw.append(acc.read(attrs[f"WEIGHTS_{k}"]).astype(np.float64))
+        ji.append(acc.accessor(attrs[f"JOINTS_{k}"]).astype(np.int64))
+        jw.append(acc.accessor(attrs[f"WEIGHTS_{k}"]).astype(np.float64))
         k += 1
     if not ji:
         return np.zeros((n, 1), dtype=np.int64), np.zeros((n, 1))
@@ -628,7 +479,7 @@ def _bind_pose(gltf, acc, path, parents, local, order, joints, jpos, report):
         if not 0 <= s_i < len(skins):
             raise InputError(f"node {node_i}: skin {s_i} does not exist", path)
         skin = skins[s_i]
-        mats = acc.read(skin["inverseBindMatrices"]) if "inverseBindMatrices" in skin else None
+        mats = acc.accessor(skin["inverseBindMatrices"]) if "inverseBindMatrices" in skin else None
         if mats is not None and len(mats) < len(skin["joints"]):
             raise InputError(f"skin {s_i}: fewer inverse bind matrices than joints", path)
         ibms = np.tile(np.eye(4), (len(skin["joints"]), 1, 1)) if mats is None else mats.reshape(-1, 4, 4)[
@@ -662,8 +513,8 @@ def load_rigged(path: str | Path) -> RiggedCharacter:
     Raises InputError (naming the file) for unreadable, truncated, compressed or mesh-less files.
     Files with several skins are merged: joints are the union of all skins' joints."""
     path = Path(path)
-    gltf, binary = _read_gltf_json(path)
-    acc = _Accessors(gltf, binary, path)
+    acc = read_gltf(path)
+    gltf = acc.json
     names, parents, trs, local, order = _node_tables(gltf, path)
     nodes = gltf.get("nodes", [])
     skins = gltf.get("skins", [])
@@ -709,7 +560,7 @@ def load_rigged(path: str | Path) -> RiggedCharacter:
                 continue
             if "POSITION" not in prim.get("attributes", {}):
                 raise InputError(f"{where}: no POSITION attribute", path)
-            v = acc.read(prim["attributes"]["POSITION"])
+            v = acc.accessor(prim["attributes"]["POSITION"])
             n = len(v)
             if not np.isfinite(v).all():
                 raise InputError(f"{where}: NaN/inf vertex positions; repair the mesh", path)
@@ -776,7 +627,7 @@ def load_rigged(path: str | Path) -> RiggedCharacter:
         report=report,
     )
 
-def _read_clips(gltf: dict, acc: _Accessors, path: Path) -> list[Clip]:
+def _read_clips(gltf: dict, acc: GltfDocument, path: Path) -> list[Clip]:
     """All animations as Clips (channels without a target node are skipped, as the spec allows)."""
     clips = []
     n_nodes = len(gltf.get("nodes", []))
@@ -791,8 +642,8 @@ def _read_clips(gltf: dict, acc: _Accessors, path: Path) -> list[Clip]:
                 raise InputError(f"animation {a_i}: channel with an invalid node or sampler", path)
             smp = samplers[ch["sampler"]]
             interp = smp.get("interpolation", "LINEAR")
-            times = acc.read(smp["input"])[:, 0]
-            values = acc.read(smp["output"])
+            times = acc.accessor(smp["input"])[:, 0]
+            values = acc.accessor(smp["output"])
             if interp == "CUBICSPLINE":
                 values = values.reshape(len(times), 3, -1)
             elif target["path"] == "weights":
