@@ -10,7 +10,8 @@ import pytest
 
 from sfpt_warp.errors import InputError
 from sfpt_warp.mesh import axis_rotation, load_mesh, save_mesh
-from sfpt_warp.mesh.io import gltf_node_local, load_gltf_primitives, read_gltf
+from sfpt_warp.mesh.gltf_file import node_local
+from sfpt_warp.mesh.io import load_gltf_primitives, read_gltf
 
 
 def _mesh(seed=0):
@@ -244,7 +245,7 @@ def test_gltf_matches_trimesh_scene(tmp_path):
 def test_node_local_matrix_matches_trs():
     q = _quat([1, 2, 3], 0.7)
     node = {"translation": [1, 2, 3], "rotation": q, "scale": [2, 3, 4]}
-    m = gltf_node_local(node)
+    m = node_local(node)
     from scipy.spatial.transform import Rotation
 
     np.testing.assert_allclose(m[:3, :3], Rotation.from_quat(q).as_matrix() @ np.diag([2, 3, 4]),

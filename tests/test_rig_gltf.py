@@ -12,6 +12,7 @@ import pytest
 
 from sfpt_warp.errors import InputError
 from sfpt_warp.mesh.topology import unique_edges
+from sfpt_warp.mesh.gltf_file import trs_matrix
 from sfpt_warp.quaternions import matrix_to_quat, quat_to_matrix, slerp
 from sfpt_warp.rig.gltf import (
     Channel,
@@ -19,7 +20,6 @@ from sfpt_warp.rig.gltf import (
     decompose,
     load_rigged,
     retarget_clip,
-    trs_matrix,
 )
 
 # ----------------------------------------------------------------------------- a tiny GLB writer

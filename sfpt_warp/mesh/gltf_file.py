@@ -17,8 +17,9 @@ from urllib.parse import unquote
 import numpy as np
 
 from sfpt_warp.errors import InputError
+from sfpt_warp.quaternions import quat_to_matrix
 
-__all__ = ["GltfDocument", "read_gltf"]
+__all__ = ["GltfDocument", "main_root", "node_local", "primitive_faces", "read_gltf", "skin_attributes", "trs_matrix"]
 
 COMPONENT = {5120: np.int8, 5121: np.uint8, 5122: np.int16, 5123: np.uint16, 5125: np.uint32, 5126: np.float32}
 N_COMPONENTS = {"SCALAR": 1, "VEC2": 2, "VEC3": 3, "VEC4": 4, "MAT2": 4, "MAT3": 9, "MAT4": 16}
@@ -164,3 +165,78 @@ def read_gltf(path) -> GltfDocument:
     if not isinstance(buffers, list):
         raise InputError("'buffers' is not a list: not a glTF 2.0 document", path)
     return GltfDocument(str(path), gltf, [_buffer(i, b, binary, path) for i, b in enumerate(buffers)])
+
+
+# ----------------------------------------------------------------------------- shared by the readers
+
+
+def trs_matrix(t: np.ndarray, q: np.ndarray, s: np.ndarray) -> np.ndarray:
+    """Local node matrices ``T R S``: t (..., 3) translations, q (..., 4) xyzw rotations
+    (normalised; zero = identity), s (..., 3) scales -> (..., 4, 4) float64."""
+    t, s = np.asarray(t, dtype=np.float64), np.asarray(s, dtype=np.float64)
+    r = quat_to_matrix(q)
+    m = np.zeros(r.shape[:-2] + (4, 4))
+    m[..., :3, :3] = r * s[..., None, :]
+    m[..., :3, 3] = t
+    m[..., 3, 3] = 1.0
+    return m
+
+
+def node_local(node: dict) -> np.ndarray:
+    """(4, 4) float64 local matrix of a glTF node: its ``matrix`` (column-major in the file) or
+    T * R * S from its translation, rotation (xyzw) and scale."""
+    if "matrix" in node:
+        return np.asarray(node["matrix"], dtype=np.float64).reshape(4, 4).T
+    return trs_matrix(node.get("translation", [0.0, 0.0, 0.0]), node.get("rotation", [0.0, 0.0, 0.0, 1.0]),
+                      node.get("scale", [1.0, 1.0, 1.0]))
+
+
+def primitive_faces(doc: GltfDocument, prim: dict, n: int, where: str = "primitive") -> np.ndarray | None:
+    """(F, 3) int64 local triangles of a primitive with ``n`` vertices: TRIANGLES, or a
+    TRIANGLE_STRIP / TRIANGLE_FAN unrolled as the spec orders them (odd strip triangles
+    ``v_i, v_i+2, v_i+1``); None for points and lines. An index outside [0, n) is an InputError."""
+    mode = prim.get("mode", 4)
+    if mode not in (4, 5, 6):
+        return None
+    idx = doc.accessor(prim["indices"])[:, 0] if "indices" in prim else np.arange(n, dtype=np.int64)
+    if len(idx) and (idx.min() < 0 or idx.max() >= n):
+        raise InputError(f"{where}: vertex index out of range", doc.path)
+    if mode == 4:
+        return idx[: len(idx) // 3 * 3].reshape(-1, 3)
+    k = np.arange(max(len(idx) - 2, 0))
+    if mode == 5:
+        even = k % 2 == 0
+        a, b, c = idx[k], idx[k + 1], idx[k + 2]
+        return np.stack([a, np.where(even, b, c), np.where(even, c, b)], axis=1)
+    return np.stack([np.full_like(k, idx[0]), idx[k + 1], idx[k + 2]], axis=1)
+
+
+def skin_attributes(doc: GltfDocument, prim: dict, n: int) -> tuple[np.ndarray, np.ndarray]:
+    """A primitive's skin-local joint indices (n, 4k) int64 and raw weights (n, 4k) float64 (NaN
+    kept: the caller repairs), over all JOINTS_i / WEIGHTS_i sets; (n, 0) arrays without any."""
+    attrs = prim.get("attributes", {})
+    js, ws, k = [], [], 0
+    while f"JOINTS_{k}" in attrs and f"WEIGHTS_{k}" in attrs:
+        js.append(doc.accessor(attrs[f"JOINTS_{k}"]))
+        ws.append(doc.accessor(attrs[f"WEIGHTS_{k}"]))
+        k += 1
+    if not js:
+        return np.zeros((n, 0), np.int64), np.zeros((n, 0))
+    return np.concatenate(js, axis=1), np.concatenate(ws, axis=1)
+
+
+def main_root(skin_joints: list[int], parent: dict[int, int]) -> int:
+    """Position in ``skin_joints`` of the root joint with the most skin joints below it (root
+    joints: skin joints with no skin joint above them; several where a rig has IK targets; ties go
+    to the first listed). ``parent``: node -> parent node. Both readers place the bind pose by it."""
+    in_skin = set(skin_joints)
+    count: dict[int, int] = {}
+    for j in skin_joints:
+        p, top = j, j
+        while p in parent:
+            p = parent[p]
+            if p in in_skin:
+                top = p
+        count[top] = count.get(top, 0) + 1
+    best = max(count, key=lambda j: (count[j], -skin_joints.index(j)))
+    return skin_joints.index(best)

@@ -34,7 +34,7 @@ import numpy as np
 
 from sfpt_warp.atomic import atomic_path
 from sfpt_warp.errors import InputError
-from sfpt_warp.mesh.gltf_file import GltfDocument, read_gltf
+from sfpt_warp.mesh.gltf_file import GltfDocument, main_root, node_local, primitive_faces, read_gltf, skin_attributes
 
 MESH_EXTENSIONS = (".obj", ".off", ".ply", ".stl", ".gltf", ".glb")
 
@@ -284,26 +284,6 @@ class GltfPrimitive:
     position_accessor: int
 
 
-def gltf_node_local(node: dict) -> np.ndarray:
-    """(4, 4) float64 local matrix of a glTF node: ``matrix`` or T * R * S (quaternion xyzw)."""
-    if "matrix" in node:
-        return np.asarray(node["matrix"], dtype=np.float64).reshape(4, 4).T  # column-major
-    t = np.asarray(node.get("translation", [0, 0, 0]), dtype=np.float64)
-    x, y, z, w = np.asarray(node.get("rotation", [0, 0, 0, 1]), dtype=np.float64)
-    s = np.asarray(node.get("scale", [1, 1, 1]), dtype=np.float64)
-    n = x * x + y * y + z * z + w * w
-    x, y, z, w = (np.array([x, y, z, w]) / np.sqrt(n)) if n > 0 else (0.0, 0.0, 0.0, 1.0)
-    r = np.array([
-        [1 - 2 * (y * y + z * z), 2 * (x * y - z * w), 2 * (x * z + y * w)],
-        [2 * (x * y + z * w), 1 - 2 * (x * x + z * z), 2 * (y * z - x * w)],
-        [2 * (x * z - y * w), 2 * (y * z + x * w), 1 - 2 * (x * x + y * y)],
-    ])
-    m = np.eye(4)
-    m[:3, :3] = r * s[None, :]
-    m[:3, 3] = t
-    return m
-
-
 def gltf_scene_nodes(doc: GltfDocument, scene: int | None = None) -> list[tuple[int, np.ndarray]]:
     """Flatten the scene graph: [(node index, (4, 4) world matrix)] in depth-first order.
 
@@ -332,31 +312,19 @@ def gltf_scene_nodes(doc: GltfDocument, scene: int | None = None) -> list[tuple[
         if i in ancestors or not 0 <= i < len(nodes):
             raise InputError(f"node {i} is out of range or in a cycle of the scene graph",
                              doc.path)
-        world = parent @ gltf_node_local(nodes[i])
+        world = parent @ node_local(nodes[i])
         out.append((i, world))
         for c in reversed(nodes[i].get("children", [])):
             stack.append((c, world, ancestors + (i,)))
     return out
 
 
-def _primitive_faces(doc: GltfDocument, prim: dict, n: int) -> np.ndarray | None:
-    """(f, 3) local triangles of a primitive (modes 4, 5, 6); None for points / lines."""
-    mode = prim.get("mode", 4)
-    if mode not in (4, 5, 6):
-        return None
-    idx = (doc.accessor(prim["indices"])[:, 0] if "indices" in prim
-           else np.arange(n, dtype=np.int64))
-    if mode == 4:
-        return idx[: len(idx) // 3 * 3].reshape(-1, 3)
-    k = np.arange(max(len(idx) - 2, 0))
-    if mode == 5:  # strip: alternate winding
-        even = k % 2 == 0
-        a, b, c = idx[k], idx[k + 1], idx[k + 2]
-        return np.stack([a, np.where(even, b, c), np.where(even, c, b)], axis=1)
-    return np.stack([np.full_like(k, idx[0]), idx[k + 1], idx[k + 2]], axis=1)  # fan
-
-
 SKINNED_MODES = ("bind", "rest", "node", "raw")
+
+
+def _nan_free(joints: np.ndarray, weights: np.ndarray) -> tuple[np.ndarray, np.ndarray]:
+    """Skin attributes with NaN weights read as 0."""
+    return joints, np.nan_to_num(weights, nan=0.0)
 
 
 def gltf_inverse_binds(doc: GltfDocument, skin_index: int) -> np.ndarray:
@@ -392,42 +360,10 @@ def gltf_skin_matrices(doc: GltfDocument, skin_index: int,
     def world(j: int) -> np.ndarray:
         if j in worlds:
             return worlds[j]
-        m = gltf_node_local(js["nodes"][j])
+        m = node_local(js["nodes"][j])
         return world(parent[j]) @ m if j in parent else m
 
     return np.stack([world(j) for j in joints]) @ ibm[: len(joints)]
-
-
-def _skin_weights(doc: GltfDocument, prim: dict, n: int) -> tuple[np.ndarray, np.ndarray]:
-    """(n, 4k) joint indices and weights (NaN -> 0) over all JOINTS_i / WEIGHTS_i sets."""
-    att = prim.get("attributes", {})
-    js, ws, i = [], [], 0
-    while f"JOINTS_{i}" in att and f"WEIGHTS_{i}" in att:
-        js.append(doc.accessor(att[f"JOINTS_{i}"]))
-        ws.append(np.nan_to_num(doc.accessor(att[f"WEIGHTS_{i}"]), nan=0.0))
-        i += 1
-    if not js:
-        return np.zeros((n, 0), np.int64), np.zeros((n, 0))
-    return np.concatenate(js, axis=1), np.concatenate(ws, axis=1)
-
-
-def _main_root(skin_joints: list[int], parent: dict[int, int]) -> int:
-    """Position in ``skin_joints`` of the root joint with the most skin joints below it.
-
-    Root joints are skin joints with no skin joint above them (several with IK targets).
-    The same rule as ``sfpt_warp.rig.gltf``, so both readers agree on the bind placement.
-    """
-    in_skin = set(skin_joints)
-    count: dict[int, int] = {}
-    for j in skin_joints:
-        p, top = j, j
-        while p in parent:
-            p = parent[p]
-            if p in in_skin:
-                top = p
-        count[top] = count.get(top, 0) + 1
-    best = max(count, key=lambda j: (count[j], -skin_joints.index(j)))
-    return skin_joints.index(best)
 
 
 def gltf_bind_pose(doc: GltfDocument, scene: int | None = None
@@ -458,7 +394,7 @@ def gltf_bind_pose(doc: GltfDocument, scene: int | None = None
         mats = gltf_skin_matrices(doc, node["skin"], rest)  # world @ IBM
         ibm = gltf_inverse_binds(doc, node["skin"])
         joints = list(js["skins"][node["skin"]]["joints"])
-        a = mats[_main_root(joints, parent)]
+        a = mats[main_root(joints, parent)]
         placement[ni] = a
         for k, j in enumerate(joints):
             if j not in joint_bind:
@@ -472,7 +408,7 @@ def gltf_bind_pose(doc: GltfDocument, scene: int | None = None
         if ni in joint_bind:
             bind[ni] = joint_bind[ni]
         else:
-            local = gltf_node_local(nodes[ni])
+            local = node_local(nodes[ni])
             bind[ni] = bind[parent[ni]] @ local if ni in parent and parent[ni] in bind else local
     return rest, bind, placement
 
@@ -517,7 +453,7 @@ def load_gltf_primitives(doc: GltfDocument, scene: int | None = None,
             p = doc.accessor(pa)
             if p.shape[1] != 3:
                 raise InputError(f"mesh {mi} primitive {pi}: POSITION is not VEC3", doc.path)
-            f = _primitive_faces(doc, prim, len(p))
+            f = primitive_faces(doc, prim, len(p))
             if f is None:
                 continue
             _check_faces_in_range(f, len(p), doc.path)
@@ -528,7 +464,7 @@ def load_gltf_primitives(doc: GltfDocument, scene: int | None = None,
                 place = np.eye(4)
             elif has_skin and skinned == "rest":
                 mats = gltf_skin_matrices(doc, node["skin"], rest)
-                jt, wt = _skin_weights(doc, prim, len(p))
+                jt, wt = _nan_free(*skin_attributes(doc, prim, len(p)))
                 if jt.size and (jt.max() >= len(mats) or jt.min() < 0):
                     raise InputError(f"mesh {mi} primitive {pi}: joint index {jt.max()} out of "
                                      f"range for {len(mats)} skin joints", doc.path)

@@ -33,30 +33,10 @@ from pathlib import Path
 import numpy as np
 
 from sfpt_warp.errors import InputError
-from sfpt_warp.mesh.gltf_file import GltfDocument, read_gltf
-from sfpt_warp.quaternions import matrix_to_quat, quat_mul, quat_to_matrix, slerp
+from sfpt_warp.mesh.gltf_file import GltfDocument, main_root, primitive_faces, read_gltf, skin_attributes, trs_matrix
+from sfpt_warp.quaternions import matrix_to_quat, quat_mul, slerp
 
 _TRIANGLES, _TRIANGLE_STRIP, _TRIANGLE_FAN = 4, 5, 6
-
-
-# ----------------------------------------------------------------------------- math helpers
-
-
-def trs_matrix(t: np.ndarray, q: np.ndarray, s: np.ndarray) -> np.ndarray:
-    """Local node matrices ``T R S``.
-
-    Args:
-        t: (..., 3) translations; q: (..., 4) xyzw rotations; s: (..., 3) scales.
-    Returns:
-        (..., 4, 4) float64 homogeneous matrices.
-    """
-    t, s = np.asarray(t, dtype=np.float64), np.asarray(s, dtype=np.float64)
-    r = quat_to_matrix(q)
-    m = np.zeros(r.shape[:-2] + (4, 4))
-    m[..., :3, :3] = r * s[..., None, :]
-    m[..., :3, 3] = t
-    m[..., 3, 3] = 1.0
-    return m
 
 
 # ----------------------------------------------------------------------------- animation
@@ -342,37 +322,6 @@ def _node_tables(gltf: dict, path: Path):
     return names, parents, (t, q, s), local, np.asarray(order, dtype=np.int64)
 
 
-def _primitive_faces(prim: dict, acc: GltfDocument, n: int, where: str, path: Path) -> np.ndarray:
-    """Triangles of a primitive as (F, 3) int64 local indices (strips and fans unrolled)."""
-    mode = prim.get("mode", _TRIANGLES)
-    idx = acc.accessor(prim["indices"])[:, 0] if "indices" in prim else np.arange(n, dtype=np.int64)
-    if len(idx) and (idx.min() < 0 or idx.max() >= n):
-        raise InputError(f"{where}: vertex index out of range", path)
-    if mode == _TRIANGLES:
-        return idx[: len(idx) // 3 * 3].reshape(-1, 3)
-    if mode == _TRIANGLE_STRIP:
-        f = np.stack([idx[:-2], idx[1:-1], idx[2:]], axis=1)
-        f[1::2] = f[1::2][:, [1, 0, 2]]
-        return f
-    if mode == _TRIANGLE_FAN:
-        return np.stack([np.full(len(idx) - 2, idx[0]), idx[1:-1], idx[2:]], axis=1)
-    raise AssertionError("non-triangle primitives are filtered before")
-
-
-def _skin_weights(prim: dict, acc: GltfDocument, n: int) -> tuple[np.ndarray, np.ndarray]:
-    """(n, M) joint indices (skin-local) and raw weights from all JOINTS_i/WEIGHTS_i sets."""
-    attrs = prim["attributes"]
-    ji, jw = [], []
-    k = 0
-    while f"JOINTS_{k}" in attrs and f"WEIGHTS_{k}" in attrs:
-        ji.append(acc.accessor(attrs[f"JOINTS_{k}"]).astype(np.int64))
-        jw.append(acc.accessor(attrs[f"WEIGHTS_{k}"]).astype(np.float64))
-        k += 1
-    if not ji:
-        return np.zeros((n, 1), dtype=np.int64), np.zeros((n, 1))
-    return np.concatenate(ji, axis=1), np.concatenate(jw, axis=1)
-
-
 def _repair_weights(joint_index, joint_weight, verts, skinned, n_joints, report, path) -> np.ndarray:
     """Zero NaN/inf/negative weights and out-of-range joints, give weightless skinned vertices the
     weights of their nearest valid skinned vertex, renormalise rows to 1. Returns the weights."""
@@ -433,21 +382,6 @@ def _joint_tables(gltf: dict, parents: np.ndarray):
     return joints, jpos, joint_parents
 
 
-def _main_root(skin_joints: list[int], parents: np.ndarray) -> int:
-    """Index (into ``skin_joints``) of the root joint with the most skin joints below it."""
-    in_skin = set(skin_joints)
-    count = {}
-    for j in skin_joints:
-        p, top = j, j
-        while p >= 0:
-            if p in in_skin:
-                top = p
-            p = parents[p]
-        count[top] = count.get(top, 0) + 1
-    best = max(count, key=lambda j: (count[j], -skin_joints.index(j)))
-    return skin_joints.index(best)
-
-
 def _bind_pose(gltf, acc, path, parents, local, order, joints, jpos, report):
     """World inverse-bind tables of the skinned mesh nodes and the bind-pose world matrices.
 
@@ -484,7 +418,7 @@ def _bind_pose(gltf, acc, path, parents, local, order, joints, jpos, report):
             raise InputError(f"skin {s_i}: fewer inverse bind matrices than joints", path)
         ibms = np.tile(np.eye(4), (len(skin["joints"]), 1, 1)) if mats is None else mats.reshape(-1, 4, 4)[
             : len(skin["joints"])].transpose(0, 2, 1)  # column-major
-        r = _main_root(skin["joints"], parents)
+        r = main_root(skin["joints"], {c: int(p) for c, p in enumerate(parents) if p >= 0})
         a = world_rest[skin["joints"][r]] @ ibms[r]
         a_inv = _invert(a, f"skin {s_i} root joint bind", path)
         table = np.tile(np.eye(4), (n_j, 1, 1))
@@ -564,9 +498,11 @@ def load_rigged(path: str | Path) -> RiggedCharacter:
             n = len(v)
             if not np.isfinite(v).all():
                 raise InputError(f"{where}: NaN/inf vertex positions; repair the mesh", path)
-            f = _primitive_faces(prim, acc, n, where, path) + offset
+            f = primitive_faces(acc, prim, n, where) + offset
             if skinned:
-                ji, jw = _skin_weights(prim, acc, n)
+                ji, jw = skin_attributes(acc, prim, n)
+                if ji.shape[1] == 0:
+                    ji, jw = np.zeros((n, 1), dtype=np.int64), np.zeros((n, 1))
                 skin_joints = np.asarray([jpos[j] for j in skins[node["skin"]]["joints"]], dtype=np.int64)
                 ok = (ji >= 0) & (ji < len(skin_joints))
                 ji = np.where(ok, skin_joints[np.clip(ji, 0, len(skin_joints) - 1)], -1)
