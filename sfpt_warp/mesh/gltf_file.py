@@ -155,15 +155,16 @@ def read_gltf(path) -> GltfDocument:
         gltf = json.loads(doc.decode("utf-8"))
     except (UnicodeDecodeError, json.JSONDecodeError) as e:
         raise InputError(f"not a glTF file: invalid JSON ({e}); expected .glb or .gltf", path) from e
-    if not isinstance(gltf, dict) or not str(gltf.get("asset", {}).get("version", "")).startswith("2"):
+    asset = gltf.get("asset") if isinstance(gltf, dict) else None
+    if not isinstance(asset, dict) or not str(asset.get("version", "")).startswith("2"):
         raise InputError("not a glTF 2.0 document (asset.version missing or not 2.x)", path)
     required = set(gltf.get("extensionsRequired", [])) & UNSUPPORTED_EXTENSIONS
     if required:
         raise InputError(f"compressed glTF ({', '.join(sorted(required))}) is not supported; "
                          "decompress it first (e.g. gltf-transform copy --decompress)", path)
     buffers = gltf.get("buffers", [])
-    if not isinstance(buffers, list):
-        raise InputError("'buffers' is not a list: not a glTF 2.0 document", path)
+    if not isinstance(buffers, list) or not all(isinstance(b, dict) for b in buffers):
+        raise InputError("'buffers' is not a list of objects: not a glTF 2.0 document", path)
     return GltfDocument(str(path), gltf, [_buffer(i, b, binary, path) for i, b in enumerate(buffers)])
 
 
