@@ -19,7 +19,7 @@ import numpy as np
 from sfpt_warp.errors import InputError
 from sfpt_warp.quaternions import quat_to_matrix
 
-__all__ = ["GltfDocument", "main_root", "node_local", "primitive_faces", "read_gltf", "skin_attributes", "trs_matrix"]
+__all__ = ["GltfDocument", "inverse_binds", "main_root", "node_local", "primitive_faces", "read_gltf", "skin_attributes", "trs_matrix"]
 
 COMPONENT = {5120: np.int8, 5121: np.uint8, 5122: np.int16, 5123: np.uint16, 5125: np.uint32, 5126: np.float32}
 N_COMPONENTS = {"SCALAR": 1, "VEC2": 2, "VEC3": 3, "VEC4": 4, "MAT2": 4, "MAT3": 9, "MAT4": 16}
@@ -241,3 +241,20 @@ def main_root(skin_joints: list[int], parent: dict[int, int]) -> int:
         count[top] = count.get(top, 0) + 1
     best = max(count, key=lambda j: (count[j], -skin_joints.index(j)))
     return skin_joints.index(best)
+
+
+def inverse_binds(doc: GltfDocument, skin_index: int) -> np.ndarray:
+    """(J, 4, 4) float64 inverse bind matrices of a skin (identity where the file has none)."""
+    js = doc.json
+    try:
+        skin = js["skins"][skin_index]
+        joints = list(skin["joints"])
+    except (KeyError, IndexError, TypeError):
+        raise InputError(f"skin {skin_index} is missing or has no joints", doc.path) from None
+    if "inverseBindMatrices" not in skin:
+        return np.tile(np.eye(4), (len(joints), 1, 1))
+    ibm = doc.accessor(skin["inverseBindMatrices"]).reshape(-1, 4, 4).transpose(0, 2, 1)
+    if len(ibm) < len(joints):
+        raise InputError(f"skin {skin_index}: {len(ibm)} inverse bind matrices for "
+                         f"{len(joints)} joints", doc.path)
+    return ibm[: len(joints)]

@@ -34,7 +34,8 @@ import numpy as np
 
 from sfpt_warp.atomic import atomic_path
 from sfpt_warp.errors import InputError
-from sfpt_warp.mesh.gltf_file import GltfDocument, main_root, node_local, primitive_faces, read_gltf, skin_attributes
+from sfpt_warp.mesh.gltf_file import (GltfDocument, inverse_binds, main_root, node_local, primitive_faces, read_gltf,
+                                      skin_attributes)
 
 MESH_EXTENSIONS = (".obj", ".off", ".ply", ".stl", ".gltf", ".glb")
 
@@ -327,23 +328,6 @@ def _nan_free(joints: np.ndarray, weights: np.ndarray) -> tuple[np.ndarray, np.n
     return joints, np.nan_to_num(weights, nan=0.0)
 
 
-def gltf_inverse_binds(doc: GltfDocument, skin_index: int) -> np.ndarray:
-    """(J, 4, 4) float64 inverse bind matrices of a skin (identity where the file has none)."""
-    js = doc.json
-    try:
-        skin = js["skins"][skin_index]
-        joints = list(skin["joints"])
-    except (KeyError, IndexError, TypeError):
-        raise InputError(f"skin {skin_index} is missing or has no joints", doc.path) from None
-    if "inverseBindMatrices" not in skin:
-        return np.tile(np.eye(4), (len(joints), 1, 1))
-    ibm = doc.accessor(skin["inverseBindMatrices"]).reshape(-1, 4, 4).transpose(0, 2, 1)
-    if len(ibm) < len(joints):
-        raise InputError(f"skin {skin_index}: {len(ibm)} inverse bind matrices for "
-                         f"{len(joints)} joints", doc.path)
-    return ibm[: len(joints)]
-
-
 def gltf_skin_matrices(doc: GltfDocument, skin_index: int,
                        worlds: dict[int, np.ndarray] | None = None) -> np.ndarray:
     """(J, 4, 4) skinning matrices ``world(joint_j) @ inverseBind_j`` at the nodes' rest TRS.
@@ -352,7 +336,7 @@ def gltf_skin_matrices(doc: GltfDocument, skin_index: int,
     matrix (default: ``gltf_scene_nodes``; joints outside the scene use their own chain).
     """
     js = doc.json
-    ibm = gltf_inverse_binds(doc, skin_index)
+    ibm = inverse_binds(doc, skin_index)
     joints = list(js["skins"][skin_index]["joints"])
     worlds = dict(gltf_scene_nodes(doc)) if worlds is None else worlds
     parent = {c: i for i, n in enumerate(js.get("nodes", [])) for c in n.get("children", [])}
@@ -392,7 +376,7 @@ def gltf_bind_pose(doc: GltfDocument, scene: int | None = None
         if "mesh" not in node or node.get("skin") is None:
             continue
         mats = gltf_skin_matrices(doc, node["skin"], rest)  # world @ IBM
-        ibm = gltf_inverse_binds(doc, node["skin"])
+        ibm = inverse_binds(doc, node["skin"])
         joints = list(js["skins"][node["skin"]]["joints"])
         a = mats[main_root(joints, parent)]
         placement[ni] = a

@@ -33,7 +33,8 @@ from pathlib import Path
 import numpy as np
 
 from sfpt_warp.errors import InputError
-from sfpt_warp.mesh.gltf_file import GltfDocument, main_root, primitive_faces, read_gltf, skin_attributes, trs_matrix
+from sfpt_warp.mesh.gltf_file import (GltfDocument, inverse_binds, main_root, primitive_faces, read_gltf,
+                                      skin_attributes, trs_matrix)
 from sfpt_warp.quaternions import matrix_to_quat, quat_mul, slerp
 
 _TRIANGLES, _TRIANGLE_STRIP, _TRIANGLE_FAN = 4, 5, 6
@@ -413,11 +414,7 @@ def _bind_pose(gltf, acc, path, parents, local, order, joints, jpos, report):
         if not 0 <= s_i < len(skins):
             raise InputError(f"node {node_i}: skin {s_i} does not exist", path)
         skin = skins[s_i]
-        mats = acc.accessor(skin["inverseBindMatrices"]) if "inverseBindMatrices" in skin else None
-        if mats is not None and len(mats) < len(skin["joints"]):
-            raise InputError(f"skin {s_i}: fewer inverse bind matrices than joints", path)
-        ibms = np.tile(np.eye(4), (len(skin["joints"]), 1, 1)) if mats is None else mats.reshape(-1, 4, 4)[
-            : len(skin["joints"])].transpose(0, 2, 1)  # column-major
+        ibms = inverse_binds(acc, s_i)
         r = main_root(skin["joints"], {c: int(p) for c, p in enumerate(parents) if p >= 0})
         a = world_rest[skin["joints"][r]] @ ibms[r]
         a_inv = _invert(a, f"skin {s_i} root joint bind", path)
