@@ -6,7 +6,8 @@ sets (Pred→GT / GT→Pred over the distinct val bodies, as the evaluation harn
 Used to choose between inference / architecture variants before anything touches the test split.
 
     python benchmarks/val_variants.py --shared-dir ../shared [--weights W ...] [--anchor both]
-        [--correction 0,0 1,1 0.5,1] [--source-fit 0,0 3,0 3,1] [--upright 0,0 40,80] [--mirror both]
+        [--correction 0,0 1,1 0.5,1] [--source-fit 0,0 3,0 3,1] [--fit-whole off 0.03] [--upright 0,0 40,80]
+        [--mirror both]
 """
 
 from __future__ import annotations
@@ -35,6 +36,10 @@ def main(argv=None) -> int:
                    type=number_pair(int, float, "STEPS,MU"),
                    help="joint LBS fit of the source transforms to score (SFPT.source_fit_setting); "
                         "default: the weights' own")
+    p.add_argument("--fit-whole", nargs="*", default=None, metavar="MU|off",
+                   type=lambda v: None if v == "off" else float(v),
+                   help="the source fit's μ for sources in one main piece (SFPT.source_fit_whole; off = "
+                        "the same μ for all); default: the weights' own")
     p.add_argument("--upright", nargs="*", default=None, metavar="START,FULL",
                    type=number_pair(float, float, "START,FULL"),
                    help="undo the source's global motion from START to FULL degrees (SFPT.upright_setting; "
@@ -65,14 +70,18 @@ def main(argv=None) -> int:
     switch = {"off": [False], "on": [True], "both": [False, True]}  # --anchor / --mirror values
     anchors, mirrors = switch[a.anchor], switch[a.mirror]
     corrections, fits, uprights = ([None] if v is None else v for v in (a.correction, a.source_fit, a.upright))
+    wholes = ["own"] if a.fit_whole is None else a.fit_whole  # "own": leave the weights' setting
     labelled_sets = [n for n in sets if n.startswith("anny")]
-    print("| weights | anchor | self-correction | source fit | upright | mirror | " + " | ".join(sets)
+    print("| weights | anchor | self-correction | source fit | fit whole | upright | mirror | " + " | ".join(sets)
           + "".join(f" | {n} P→G / G→P" for n in labelled_sets) + " |")
-    print("|---|---|---|---|---|---|" + "---|" * (len(sets) + len(labelled_sets)))
+    print("|---|---|---|---|---|---|---|" + "---|" * (len(sets) + len(labelled_sets)))
     for w in a.weights:
         m = SFPTMethod(weights=w, device="cpu")
-        for anchor, corr, fit, up, mirror in itertools.product(anchors, corrections, fits, uprights, mirrors):
+        for anchor, corr, fit, whole, up, mirror in itertools.product(anchors, corrections, fits, wholes, uprights,
+                                                                      mirrors):
             m.mirror = mirror
+            if whole != "own":
+                m.model.source_fit_whole = whole
             m.model.decoder.anchor = anchor
             if corr is not None:
                 m.model.decoder.correction = corr
@@ -92,6 +101,7 @@ def main(argv=None) -> int:
                     c = labelled_consistency(first)
                     sem.append(f"{c['pred_to_gt']:.3f} / {c['gt_to_pred']:.3f}")
             print(f"| {w or 'shipped'} | {anchor} | {m.model.decoder.correction} | {m.model.source_fit_setting} | "
+                  f"{m.model.source_fit_whole} | "
                   f"{m.model.upright_setting} | {'on' if mirror else 'off'} | "
                   + " | ".join(row + sem) + f" |  ({time.time() - t0:.0f} s)")
     return 0

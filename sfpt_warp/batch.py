@@ -175,6 +175,21 @@ def vertex_normals_torch(verts: torch.Tensor, faces: torch.Tensor) -> torch.Tens
 # Collation
 
 
+def largest_piece_fraction(mesh: MeshBatch) -> np.ndarray:
+    """(B,) float64: the share of each mesh's vertices in its largest connected piece (components
+    of the face graph, ``sfpt_warp.mesh.validate.connected_component_labels``; 1.0 for a single
+    piece). Host work: the faces are read from the device."""
+    from sfpt_warp.mesh.validate import connected_component_labels
+
+    faces, n_faces, n_verts = (x.detach().cpu().numpy() for x in (mesh.faces, mesh.n_faces, mesh.n_verts))
+    out = np.ones(len(faces))
+    for b in range(len(faces)):
+        n = int(n_verts[b]) if len(n_verts) == len(faces) else int(n_verts[0])
+        _, lab = connected_component_labels(n, faces[b, : int(n_faces[b])])
+        out[b] = np.bincount(lab, minlength=1).max() / max(n, 1)
+    return out
+
+
 def _check_finite(verts: np.ndarray, what: str) -> None:
     """InputError naming ``what`` when a coordinate is NaN or infinite."""
     if not np.all(np.isfinite(verts)):

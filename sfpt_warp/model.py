@@ -19,6 +19,7 @@ import pkgutil
 from dataclasses import dataclass, replace
 from typing import Callable
 
+import numpy as np
 import torch
 import torch.nn as nn
 import torch.nn.functional as F
@@ -568,6 +569,10 @@ class TransformationDecoder(nn.Module):
 # ----------------------------------------------------------------------------------------------
 # The full network
 
+WHOLE_PIECE = 0.5
+"""A source whose largest connected piece holds at least this share of its vertices counts as
+one piece for :attr:`SFPT.source_fit_whole`."""
+
 
 @dataclass
 class SFPTOutput:
@@ -622,6 +627,9 @@ class SFPT(nn.Module):
         # (Gauss-Newton steps, prior strength μ) of the joint LBS fit of T^s, saved with the weights
         self.register_buffer("source_fit", torch.zeros(2))
         self._source_fit = (0, 0.0)  # host copy
+        # μ of that fit for a source in one main piece (inference only; < 0 = the same μ for all)
+        self.register_buffer("source_fit_whole_mu", torch.tensor(-1.0))
+        self._fit_whole: float | None = None  # host copy
         # (start, full) angles in degrees of undoing the source's global motion (sfpt_warp.upright)
         self.register_buffer("upright", torch.zeros(2))
         self._upright = (0.0, 0.0)
@@ -640,6 +648,35 @@ class SFPT(nn.Module):
             raise ValueError(f"source fit: steps must be an integer >= 0 and mu >= 0, got {value}")
         self._source_fit = (int(steps), float(mu))
         self.source_fit.copy_(torch.tensor([float(steps), float(mu)]))
+
+    @property
+    def source_fit_whole(self) -> float | None:
+        """μ of the joint fit, instead of :attr:`source_fit_setting`'s, for a source whose largest
+        connected piece holds at least :data:`WHOLE_PIECE` of its vertices, at inference (eval
+        mode) only; None = one μ for every source. A source in many pieces (a kitbashed rigged
+        character) keeps the stronger prior: its predicted weights are less reliable, and a
+        weaker prior lets the fit follow them (docs/model.md). Stored in the weights as
+        ``source_fit_whole_mu`` (−1 = None)."""
+        return self._fit_whole
+
+    @source_fit_whole.setter
+    def source_fit_whole(self, value) -> None:
+        if value is not None and not float(value) >= 0.0:
+            raise ValueError(f"source_fit_whole must be None or >= 0, got {value}")
+        self._fit_whole = None if value is None else float(value)
+        self.source_fit_whole_mu.fill_(-1.0 if value is None else float(value))
+
+    def _fit_strengths(self, rest: MeshBatch, mu: float):
+        """μ of the joint fit: ``mu``, or per source (B,) where :attr:`source_fit_whole` applies."""
+        if self._fit_whole is None or self.training:
+            return mu
+        from sfpt_warp.batch import largest_piece_fraction
+
+        whole = largest_piece_fraction(rest) >= WHOLE_PIECE
+        B = rest.verts.shape[0]
+        if len(whole) != B:  # frames of one source share its topology
+            whole = np.repeat(whole, B)
+        return torch.as_tensor(np.where(whole, self._fit_whole, mu), dtype=torch.float64)
 
     @property
     def upright_setting(self) -> tuple[float, float]:
@@ -661,6 +698,9 @@ class SFPT(nn.Module):
         if prefix + "source_fit" in state_dict:
             steps, mu = (float(v) for v in state_dict[prefix + "source_fit"])
             self._source_fit = (int(steps), float(f"{mu:.6g}"))  # the float32 buffer, as written
+        if prefix + "source_fit_whole_mu" in state_dict:
+            v = float(state_dict[prefix + "source_fit_whole_mu"])
+            self._fit_whole = None if v < 0 else float(f"{v:.6g}")
         if prefix + "upright" in state_dict:
             self._upright = tuple(float(f"{float(v):.6g}") for v in state_dict[prefix + "upright"])
 
@@ -682,7 +722,7 @@ class SFPT(nn.Module):
 
             C = OPS.part_centroids(rest.verts, W, n_verts=rest.n_verts) if centres is None else centres
             R, t, _ = fit_lbs_transforms(rest.verts, posed.verts, W, C, R, t, n_verts=rest.n_verts,
-                                         iters=steps, mu=mu)
+                                         iters=steps, mu=self._fit_strengths(rest, mu))
         q = matrix_to_quaternion(R)
         return R, t, q, torch.cat([t, q], dim=-1)
 
@@ -778,6 +818,7 @@ class SFPT(nn.Module):
 OPTIONAL_STATE = {"decoder.anchored": lambda: torch.zeros((), dtype=torch.bool),
                   "decoder.self_correction": lambda: torch.zeros(2),
                   "source_fit": lambda: torch.zeros(2),
+                  "source_fit_whole_mu": lambda: torch.tensor(-1.0),
                   "upright": lambda: torch.zeros(2)}
 
 

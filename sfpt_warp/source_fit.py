@@ -100,9 +100,10 @@ def _residual_h(h: torch.Tensor, posed: torch.Tensor, W: torch.Tensor, T: torch.
 
 
 def _energy(r, n, R, t, R0, t0, mass, mu, rho2):
-    """Objective and data term per mesh (B,); the rotation prior is ρ² (3 − tr R R0ᵀ) ≈ ρ² θ²."""
+    """Objective and data term per mesh (B,); the rotation prior is ρ² (3 − tr R R0ᵀ) ≈ ρ² θ²;
+    ``mu``: a float, or (B,) per mesh, or None (no prior)."""
     data = r.square().sum((1, 2)) / n
-    if mu == 0:
+    if mu is None:
         return data, data
     cos_term = 3.0 - (R * R0).sum((-1, -2))  # 3 − tr(R R0ᵀ) = 2 (1 − cos θ)
     prior = (mass * (rho2 * cos_term + (t - t0).square().sum(-1))).sum(-1)
@@ -136,7 +137,7 @@ def _homogeneous_moments(W: torch.Tensor, x: torch.Tensor) -> torch.Tensor:
 @torch.no_grad()
 def fit_lbs_transforms(rest: torch.Tensor, posed: torch.Tensor, weights: torch.Tensor, centres: torch.Tensor,
                        rotations: torch.Tensor, translations: torch.Tensor, n_verts: torch.Tensor | None = None,
-                       iters: int = 3, mu: float = 0.0, rho: float = 0.1, damping: float = 1e-3,
+                       iters: int = 3, mu: float | torch.Tensor = 0.0, rho: float = 0.1, damping: float = 1e-3,
                        tol: float = 1e-6):
     """Refine part transforms so that LBS with ``weights`` reproduces ``posed`` (see the module).
 
@@ -147,7 +148,7 @@ def fit_lbs_transforms(rest: torch.Tensor, posed: torch.Tensor, weights: torch.T
         rotations, translations: (B, K, 3, 3) / (B, K, 3) the start, e.g. weighted Procrustes.
         n_verts: (B,) valid vertex counts (None = all N).
         iters: Gauss-Newton steps (0 = return the start).
-        mu: strength of the prior towards the start (0 = none).
+        mu: strength of the prior towards the start (0 = none): a float, or (B,) one per mesh.
         rho: length (height-1 units) that converts rotation angles into distances in the prior.
         damping: initial Levenberg-Marquardt damping, relative to the diagonal.
         tol: stop early once every mesh's last accepted step lowered its objective by less than
@@ -176,6 +177,10 @@ def fit_lbs_transforms(rest: torch.Tensor, posed: torch.Tensor, weights: torch.T
     n = mask.sum(1).clamp_min(1.0)  # (B,)
     mass = W.sum(1) / n[:, None]  # (B, K)
     rho2 = float(rho) ** 2
+    if torch.is_tensor(mu):  # one strength per mesh (zeros act as no prior; no host read)
+        mu = mu.to(dtype=dt, device=x.device).reshape(B)
+    else:
+        mu = float(mu) or None
 
     r = _residual_h(h, pm, W, _affine(R, C, t))
     energy, mse = _energy(r, n, R, t, R0, t0, mass, mu, rho2)
@@ -196,8 +201,9 @@ def fit_lbs_transforms(rest: torch.Tensor, posed: torch.Tensor, weights: torch.T
     trans_part = trans_part.expand(B, K, 4, 3, 3)
     Wt = W.transpose(1, 2)  # (B, K, N)
     n3 = n.view(B, 1, 1)
-    if mu:
-        prior_d = mu * torch.cat([rho2 * mass[..., None].expand(B, K, 3), mass[..., None].expand(B, K, 3)], -1)
+    if mu is not None:
+        mu_k = mu.view(B, 1, 1) if torch.is_tensor(mu) else mu
+        prior_d = mu_k * torch.cat([rho2 * mass[..., None].expand(B, K, 3), mass[..., None].expand(B, K, 3)], -1)
         H_prior = torch.diag_embed(prior_d.reshape(B, 6 * K))
         R0t = R0.transpose(-1, -2)
     lam = torch.full((B,), float(damping), dtype=dt, device=x.device)
@@ -210,7 +216,7 @@ def fit_lbs_transforms(rest: torch.Tensor, posed: torch.Tensor, weights: torch.T
         H = torch.einsum("bklac,bkaij,blcim->bkjlm", Mn, Bm, Bm).reshape(B, 6 * K, 6 * K)
         G = (Wt @ (h[..., :, None] * r[..., None, :]).reshape(B, N, 12)).reshape(B, K, 4, 3)
         g = torch.einsum("bkaij,bkai->bkj", Bm, G) / n3  # (B, K, 6)
-        if mu:
+        if mu is not None:
             # half-gradient of μ m ρ² (3 − tr R R0ᵀ) w.r.t. a left increment ω: ½ μ m ρ² vee(R R0ᵀ)
             # (= μ m ρ² φ for a small angle φ; the GN Hessian of the term is μ m ρ² I)
             g = g + prior_d * torch.cat([0.5 * _vee(R @ R0t), t - t0], -1)

@@ -147,6 +147,76 @@ def test_padded_batch_equals_each_mesh_alone_and_float32_in_float32_out():
     assert R32.dtype == torch.float32 and t32.dtype == torch.float32
 
 
+def test_one_strength_per_mesh_equals_each_mesh_alone():
+    """mu as a (B,) tensor: each mesh fitted with its own prior, as if alone (a zero = no prior)."""
+    x, W, C, R_true, t_true, g = _case(B=3, N=90, K=4, seed=11)
+    p = _pose(x, W, C, R_true, t_true) + 0.03 * torch.randn(x.shape, generator=g, dtype=D)
+    R0, t0 = weighted_procrustes(x, p, W)
+    mus = [0.5, 0.0, 0.05]
+    R, t, info = fit_lbs_transforms(x, p, W, C, R0, t0, iters=4, mu=torch.tensor(mus), tol=0)  # same steps
+    for b, mu in enumerate(mus):
+        Rb, tb, ib = fit_lbs_transforms(x[b:b + 1], p[b:b + 1], W[b:b + 1], C[b:b + 1], R0[b:b + 1], t0[b:b + 1],
+                                        iters=4, mu=mu, tol=0)
+        torch.testing.assert_close(R[b:b + 1], Rb, atol=1e-10, rtol=0)
+        torch.testing.assert_close(t[b:b + 1], tb, atol=1e-10, rtol=0)
+        torch.testing.assert_close(info.energy_final[b:b + 1], ib.energy_final, atol=0, rtol=1e-8)
+
+
+def _pieces(n_pieces: int):
+    """A mesh of ``n_pieces`` disjoint tubes stacked along +Y (vertices, faces), as a MeshBatch."""
+    import numpy as np
+
+    from sfpt_warp.batch import collate_meshes
+    from sfpt_warp.evaluate.synthetic import tube_mesh
+
+    v, f = tube_mesh(0.1)
+    vs = [np.asarray(v) * [1, 1.0 / n_pieces, 1] + [0, k / n_pieces, 0] for k in range(n_pieces)]
+    fs = [np.asarray(f) + k * len(v) for k in range(n_pieces)]
+    return collate_meshes([(np.concatenate(vs), np.concatenate(fs))], "cpu")
+
+
+def test_one_piece_sources_get_their_own_prior_at_inference():
+    """SFPT.source_fit_whole: the fit's μ for a source whose largest piece holds >= half of it,
+    in eval mode only; travels with the weights; the pieces are counted from the faces."""
+    from dataclasses import replace
+
+    from sfpt_warp.batch import largest_piece_fraction, stack_meshes
+    from sfpt_warp.model import WHOLE_PIECE
+
+    one, three = _pieces(1), _pieces(3)
+    assert largest_piece_fraction(one).tolist() == [1.0]
+    assert largest_piece_fraction(three) == pytest.approx([1 / 3])
+    assert largest_piece_fraction(stack_meshes([one, three])) == pytest.approx([1.0, 1 / 3])
+    assert WHOLE_PIECE == 0.5
+    m = SFPT().eval()
+    m.source_fit_setting = (4, 0.1)
+    assert m.source_fit_whole is None and m._fit_strengths(one, 0.1) == 0.1  # off: one μ for all
+    with pytest.raises(ValueError):
+        m.source_fit_whole = -0.5
+    m.source_fit_whole = 0.02
+    both = stack_meshes([one, three])
+    assert m._fit_strengths(both, 0.1).tolist() == [0.02, 0.1]
+    frames = replace(one, verts=one.verts.expand(3, -1, -1), n_verts=one.n_verts.expand(3))  # frames of one source
+    assert m._fit_strengths(frames, 0.1).tolist() == [0.02] * 3
+    m.train()
+    assert m._fit_strengths(both, 0.1) == 0.1  # training keeps the config's μ
+    m2 = SFPT()
+    m2.load_state_dict(m.state_dict())
+    assert m2.source_fit_whole == 0.02
+    assert "source_fit_whole_mu" in with_optional_state({}) and float(with_optional_state({})["source_fit_whole_mu"]) < 0
+
+    # in eval mode the one-piece source's transforms are those of the plain setting with that μ
+    g = torch.Generator().manual_seed(3)
+    W = torch.softmax(torch.randn(1, one.max_verts, 40, generator=g) * 3, -1)
+    posed = one.with_verts(one.verts + 0.02 * torch.randn(one.verts.shape, generator=g))
+    m.eval()
+    got = m.source_transforms(one, posed, W)
+    m.source_fit_whole, m.source_fit_setting = None, (4, 0.02)
+    want = m.source_transforms(one, posed, W)
+    for a, b in zip(got, want):
+        torch.testing.assert_close(a, b, atol=0, rtol=0)
+
+
 def test_model_setting_travels_with_the_weights_and_lowers_the_source_error():
     from sfpt_warp.batch import collate_meshes
     from sfpt_warp.evaluate.synthetic import tube_mesh
@@ -207,13 +277,15 @@ def test_set_inference_options_writes_only_the_settings(tmp_path):
         sys.path.pop(0)
     out = tmp_path / "w.safetensors"
     assert set_inference_options.main([str(DEFAULT_WEIGHTS), "--source-fit", "3,0.5", "--correction", "0.5,1",
-                                       "--upright", "40,80", "--out", str(out)]) == 0
+                                       "--upright", "40,80", "--fit-whole", "0.05", "--out", str(out)]) == 0
     m = load_model(out)
     assert m.source_fit_setting == (3, 0.5) and m.decoder.correction == (0.5, 1.0)
-    assert m.upright_setting == (40.0, 80.0)
+    assert m.upright_setting == (40.0, 80.0) and m.source_fit_whole == 0.05
     a, b = load_tensors(DEFAULT_WEIGHTS), load_tensors(out)
     changed = {k for k in b if k not in a or not torch.equal(a[k], b[k])}
-    assert changed <= {"source_fit", "decoder.self_correction", "upright"}  # upright: new since the shipped file
+    assert changed <= {"source_fit", "decoder.self_correction", "upright", "source_fit_whole_mu"}
+    assert set_inference_options.main([str(out), "--fit-whole", "off"]) == 0
+    assert load_model(out).source_fit_whole is None
     with safe_open(str(DEFAULT_WEIGHTS), "pt") as f0, safe_open(str(out), "pt") as f1:
         assert f0.metadata() == f1.metadata()
 
