@@ -355,7 +355,7 @@ def gltf_bind_pose(doc: GltfDocument, scene: int | None = None
     """World matrices of the bind pose, with the placement of each skinned mesh node.
 
     A skin's bind shape is placed rigidly by ``A = world(r) @ IBM_r`` of its main root joint
-    r (``_main_root``); its joints' bind frames are ``A @ IBM_j^-1`` (first skin wins when two
+    r (``gltf_file.main_root``); its joints' bind frames are ``A @ IBM_j^-1`` (first skin wins when two
     skins share a joint); other nodes follow their parent with their file TRS. When the file's
     node TRS is the bind pose, this equals the file's rest pose.
 
