@@ -323,11 +323,6 @@ def gltf_scene_nodes(doc: GltfDocument, scene: int | None = None) -> list[tuple[
 SKINNED_MODES = ("bind", "rest", "node", "raw")
 
 
-def _nan_free(joints: np.ndarray, weights: np.ndarray) -> tuple[np.ndarray, np.ndarray]:
-    """Skin attributes with NaN weights read as 0."""
-    return joints, np.nan_to_num(weights, nan=0.0)
-
-
 def gltf_skin_matrices(doc: GltfDocument, skin_index: int,
                        worlds: dict[int, np.ndarray] | None = None) -> np.ndarray:
     """(J, 4, 4) skinning matrices ``world(joint_j) @ inverseBind_j`` at the nodes' rest TRS.
@@ -448,7 +443,8 @@ def load_gltf_primitives(doc: GltfDocument, scene: int | None = None,
                 place = np.eye(4)
             elif has_skin and skinned == "rest":
                 mats = gltf_skin_matrices(doc, node["skin"], rest)
-                jt, wt = _nan_free(*skin_attributes(doc, prim, len(p)))
+                jt, wt = skin_attributes(doc, prim, len(p))
+                wt = np.nan_to_num(wt, nan=0.0)  # a NaN weight counts as 0
                 if jt.size and (jt.max() >= len(mats) or jt.min() < 0):
                     raise InputError(f"mesh {mi} primitive {pi}: joint index {jt.max()} out of "
                                      f"range for {len(mats)} skin joints", doc.path)
