@@ -1,4 +1,6 @@
-"""The joint LBS fit of the part transforms (sfpt_warp.source_fit), against float64 references."""
+"""The joint LBS fit of the part transforms (sfpt_warp.source_fit, on the Warp kernels of
+sfpt_kernels.lbs_fit), against float64 references: autograd's Gauss-Newton step, LBS-made poses,
+and the plain-torch fit of sfpt_warp.reference.source_fit."""
 
 from __future__ import annotations
 
@@ -9,7 +11,9 @@ import torch
 
 from sfpt_warp.model import SFPT, quaternion_to_matrix, with_optional_state
 from sfpt_warp.reference import lbs, part_centroids, weighted_procrustes
-from sfpt_warp.source_fit import _moments, _skew, fit_lbs_transforms, lbs_residual
+from sfpt_warp.reference import source_fit as torch_fit
+from sfpt_warp.reference.source_fit import moments
+from sfpt_warp.source_fit import fit_lbs_transforms, lbs_residual
 
 D = torch.float64
 
@@ -22,6 +26,13 @@ def _case(B=2, N=200, K=5, seed=0, sharp=3.0):
     R = quaternion_to_matrix(torch.randn(B, K, 4, generator=g, dtype=D))
     t = torch.randn(B, K, 3, generator=g, dtype=D) * 0.1
     return x, W, C, R, t, g
+
+
+def _skew(v):
+    """(..., 3) → (..., 3, 3) with ``_skew(a) @ b = a × b``."""
+    x, y, z = v.unbind(-1)
+    o = torch.zeros_like(x)
+    return torch.stack([o, -z, y, z, o, -x, -y, x, o], -1).unflatten(-1, (3, 3))
 
 
 def _pose(x, W, C, R, t):
@@ -41,7 +52,7 @@ def test_residual_is_reference_lbs_minus_posed_and_zero_on_padding():
 
 def test_moments_match_the_definition():
     x, W, *_ = _case(B=2, N=50, K=4)
-    M0, M1, M2 = _moments(W, x)
+    M0, M1, M2 = moments(W, x)
     torch.testing.assert_close(M0, torch.einsum("bnk,bnl->bkl", W, W))
     torch.testing.assert_close(M1, torch.einsum("bnk,bnl,bni->bkli", W, W, x))
     torch.testing.assert_close(M2, torch.einsum("bnk,bnl,bni,bnj->bklij", W, W, x, x))
@@ -313,3 +324,57 @@ def test_every_device_matches_the_float64_cpu_fit(device):
     torch.testing.assert_close(R.cpu().double(), R_ref, atol=2e-5, rtol=0)
     torch.testing.assert_close(t.cpu().double(), t_ref, atol=2e-5, rtol=0)
     assert (info.energy_final.cpu() <= info.energy_init.cpu()).all()
+
+
+@pytest.mark.parametrize("case", ["noisy", "padded_per_mesh_mu", "half_turn", "empty_part", "float32", "no_prior"])
+def test_equals_the_plain_torch_fit_step_by_step(case, device):
+    """Same iterates as the torch reference (einsum normal equations) after 1..4 steps, so each
+    step's acceptance, damping and transforms agree, not only the end point (later steps gain
+    ~1e-16 of the objective here: their acceptance is decided by rounding)."""
+    x, W, C, R_true, t_true, g = _case(B=3, N=160, K=6, seed=21)
+    n, mu, dtype = None, 0.1, D
+    if case == "half_turn":
+        R_true[:, 2] = torch.diag(torch.tensor([1.0, -1.0, -1.0], dtype=D))
+    if case == "empty_part":
+        W = W.clone()
+        W[..., 4] = 0.0
+        W = W / W.sum(-1, keepdim=True)
+        C = part_centroids(x, W)
+    p = _pose(x, W, C, R_true, t_true) + 0.02 * torch.randn(x.shape, generator=g, dtype=D)
+    if case == "padded_per_mesh_mu":
+        n, mu = torch.tensor([160, 100, 37]), torch.tensor([0.0, 0.03, 0.5], dtype=D)
+    if case == "float32":
+        dtype = torch.float32
+    if case == "no_prior":
+        mu = 0.0
+    R0, t0 = weighted_procrustes(x, p, W, n_verts=n)
+    args = [v.to(dtype) for v in (x, p, W, C, R0, t0)]
+    for iters in range(1, 5):
+        R_ref, t_ref, info_ref = torch_fit.fit_lbs_transforms(*args, n_verts=n, iters=iters, mu=mu, tol=0.0)
+        dev = [v.to(device) for v in args]
+        R, t, info = fit_lbs_transforms(*dev, n_verts=None if n is None else n.to(device), iters=iters,
+                                        mu=mu.to(device) if torch.is_tensor(mu) else mu, tol=0.0)
+        assert R.dtype == dtype and R.device.type == torch.device(device).type
+        assert info.accepted.cpu().tolist() == info_ref["accepted"].tolist()
+        atol = 1e-12 if dtype == D else 1e-6
+        torch.testing.assert_close(R.cpu(), R_ref, atol=atol, rtol=0)
+        torch.testing.assert_close(t.cpu(), t_ref, atol=atol, rtol=0)
+        torch.testing.assert_close(info.energy_final.cpu(), info_ref["energy_final"], atol=0, rtol=1e-10)
+        torch.testing.assert_close(info.mse_final.cpu(), info_ref["mse_final"], atol=0, rtol=1e-10)
+
+
+def test_early_stop_matches_the_torch_fit_and_a_part_collapsed_to_a_point_stays_finite():
+    x, W, C, R_true, t_true, _ = _case(B=2, N=120, K=4, seed=4)
+    p = _pose(x, W, C, R_true, t_true)  # exactly representable: converges, then stops
+    R0, t0 = weighted_procrustes(x, p, W)
+    R, t, info = fit_lbs_transforms(x, p, W, C, R0, t0, iters=30, mu=0.0)
+    R_ref, t_ref, info_ref = torch_fit.fit_lbs_transforms(x, p, W, C, R0, t0, iters=30, mu=0.0)
+    torch.testing.assert_close(R, R_ref, atol=1e-12, rtol=0)
+    assert (info.accepted < 30).all() and (info.mse_final < 1e-20).all()
+    # the vertices of part 1 all at one point (its rotation is seen only through the blend with
+    # its neighbours), undamped: the fit stays finite and never raises the energy
+    x2 = x.clone()
+    x2[:, W[0].argmax(-1) == 1] = x2[:, :1]
+    R, t, info = fit_lbs_transforms(x2, p, W, C, R0, t0, iters=5, mu=0.0, damping=0.0)
+    assert torch.isfinite(R).all() and torch.isfinite(t).all()
+    assert (info.energy_final <= info.energy_init).all()

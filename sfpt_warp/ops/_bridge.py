@@ -45,6 +45,7 @@ _WARP_DTYPES = {
     (torch.float64, "vec3"): wp.vec3d,
     (torch.float32, "mat33"): wp.mat33f,
     (torch.float64, "mat33"): wp.mat33d,
+    (torch.float64, "mat44"): wp.mat44d,
     (torch.float32, "quat"): wp.quatf,
     (torch.float64, "quat"): wp.quatd,
     (torch.float32, "vec12"): VEC12[wp.float32],
@@ -52,7 +53,7 @@ _WARP_DTYPES = {
     (torch.int32, "scalar"): wp.int32,
     (torch.int64, "scalar"): wp.int64,
 }
-_TRAILING = {"scalar": (), "vec3": (3,), "mat33": (3, 3), "quat": (4,), "vec12": (12,)}
+_TRAILING = {"scalar": (), "vec3": (3,), "mat33": (3, 3), "mat44": (4, 4), "quat": (4,), "vec12": (12,)}
 
 FLOAT_DTYPES = (torch.float32, torch.float64)
 
