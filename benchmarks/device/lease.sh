@@ -3,7 +3,7 @@
 # .gpuwhl_min (trimesh, roma, tqdm, fast-simplification wheels), .annyslim (anny without the data
 # files its compact cache replaces) and .gpuz (motion bank + anny cache + train characters, gzipped):
 # installs everything in the machine's temp dir (kept on a warm machine: benchmarks/device/paths.sh),
-# runs the CUDA tests and (BENCH_TRANSFER=1, default) the transfer benchmark, then trains MINUTES (with CONFIG, default train.sh's).
+# runs the CUDA tests, the source-fit benchmark and (BENCH_TRANSFER=1, default) the transfer benchmark, then trains MINUTES (with CONFIG, default train.sh's).
 # Usage: [CUDA_TESTS=0] [BENCH_TRANSFER=0] [BENCH_REFINE=0] bash benchmarks/device/lease.sh MINUTES [CONFIG]   (MINUTES=0: no training)
 # Later calls on the same machine need no carried files: `bash benchmarks/device/train.sh MINUTES`.
 set -uo pipefail
@@ -24,6 +24,7 @@ timeout 100 python3 -m pytest -q -p no:cacheprovider tests/test_bridge.py tests/
 grep -E "^E |FAILED|passed|failed" "$out/cuda_tests_full.txt" | cut -c1-300 | tail -40 | tee "$out/cuda_tests.txt"
 timeout 120 python3 benchmarks/device/refine_graph_check.py 2>&1 | grep -v "^Module" | tail -14 | tee "$out/refine_graph.txt"
 fi
+timeout 60 python3 benchmarks/bench_source_fit.py --device cuda 2>&1 | grep -v "^Module" | tee "$out/source_fit_cuda.txt"
 if [ "${BENCH_TRANSFER:-1}" = 1 ]; then  # one transfer on CUDA, then with refinement (+ 300 steps): docs/benchmarks.md
   timeout 100 python3 benchmarks/bench_transfer.py --device cuda --reps 5 --profile 15 --pyprofile 30 2>&1 \
     | grep -v "^Module" | tee "$out/transfer_cuda.txt"
