@@ -95,6 +95,8 @@ def main(argv=None) -> int:
             ("best-fit R* + network t", pmd(R_fit, t_net)),
             ("pseudo ground truth (source R^s, t^s)", pmd(out.src_rot, out.src_trans)),
             ("network R + source t^s", pmd(R_net, out.src_trans)),
+            ("source R^s + network t", pmd(out.src_rot, t_net)),
+            ("source R^s + best-fit t*", pmd(out.src_rot, t_fit)),
         ]
         # whole-body displacement (centroid of the posed mesh minus centroid at rest): the network's
         # prediction shifted to the ground truth's, or to the source's (a test-time estimate)
@@ -112,6 +114,9 @@ def main(argv=None) -> int:
         for lam in (1e-3, 1e-2, 1e-1):
             t_j = joint_translations(tgt.verts, W, C, R_net, t_net, mask, lam)
             rows.append((f"network R + joint-consistent t (prior λ {lam:g})", pmd(R_net, t_j)))
+        for lam in (1e-3, 1e-2, 1e-1):
+            t_js = joint_translations(tgt.verts, W, C, out.src_rot, t_net, mask, lam)
+            rows.append((f"source R^s + joint-consistent t (prior λ {lam:g} to the network's t)", pmd(out.src_rot, t_js)))
         predj = OPS.lbs(tgt.verts, W, C, R_net, t_j, n_verts=n)
         d_j = centroid(predj, m3) - centroid(tgt.verts, m3)
         rows.append(("  the same, shifted to the ground truth's whole-body displacement", pmd(R_net, t_j + (d_gt - d_j)[:, None])))
