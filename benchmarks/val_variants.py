@@ -7,7 +7,7 @@ Used to choose between inference / architecture variants before anything touches
 
     python benchmarks/val_variants.py --shared-dir ../shared [--weights W ...] [--anchor both]
         [--correction 0,0 1,1 0.5,1] [--source-fit 0,0 3,0 3,1] [--fit-whole off 0.03] [--upright 0,0 40,80]
-        [--mirror both]
+        [--mirror both] [--heading both --turn 0,0 10,10 15,-15]
 """
 
 from __future__ import annotations
@@ -19,6 +19,21 @@ import time
 import numpy as np
 
 from _args import number_pair  # benchmarks/_args.py, beside this script
+
+
+def turned(sample, src_deg: float, tgt_deg: float):
+    """A PairSample with its source (rest and posed) turned about +Y by ``src_deg`` and its target
+    (rest and ground truth) by ``tgt_deg`` (+Z towards +X), about the network origin."""
+    from dataclasses import replace
+
+    def rot(deg):
+        c, s = np.cos(np.radians(deg)), np.sin(np.radians(deg))
+        return np.array([[c, 0.0, s], [0.0, 1.0, 0.0], [-s, 0.0, c]], dtype=np.float32)
+
+    Rs, Rt = rot(src_deg), rot(tgt_deg)
+    tgt_posed = None if sample.tgt_posed is None else sample.tgt_posed @ Rt.T
+    return replace(sample, src=replace(sample.src, rest=sample.src.rest @ Rs.T), src_posed=sample.src_posed @ Rs.T,
+                   tgt=replace(sample.tgt, rest=sample.tgt.rest @ Rt.T), tgt_posed=tgt_posed)
 
 
 def main(argv=None) -> int:
@@ -46,6 +61,11 @@ def main(argv=None) -> int:
                         "0,0 = off); default: the weights' own")
     p.add_argument("--mirror", choices=["off", "on", "both"], default="off",
                    help="test-time mirror average (sfpt_warp.mirror; SFPTMethod(mirror=True))")
+    p.add_argument("--heading", choices=["off", "on", "both"], default="off",
+                   help="test-time heading correction (sfpt_warp.heading; SFPTMethod(heading=True))")
+    p.add_argument("--turn", nargs="*", default=None, metavar="SRC,TGT", type=number_pair(float, float, "SRC,TGT"),
+                   help="every pair turned about +Y: the source (rest and posed) by SRC degrees, the target "
+                        "(rest and ground truth) by TGT; one table row per value")
     p.add_argument("--n-anny", type=int, default=48)
     p.add_argument("--n-char", type=int, default=24)
     p.add_argument("--rest-self", action="store_true", help="also score each val character at rest onto itself")
@@ -68,18 +88,19 @@ def main(argv=None) -> int:
         chars = sets["val-cyberpunk"] + sets["val-fox"]
         sets["val-chars-rest-self"] = rest_self_pairs(chars, len(chars))
     switch = {"off": [False], "on": [True], "both": [False, True]}  # --anchor / --mirror values
-    anchors, mirrors = switch[a.anchor], switch[a.mirror]
+    anchors, mirrors, headings = switch[a.anchor], switch[a.mirror], switch[a.heading]
+    turns = [(0.0, 0.0)] if a.turn is None else [tuple(map(float, v)) for v in a.turn]
     corrections, fits, uprights = ([None] if v is None else v for v in (a.correction, a.source_fit, a.upright))
     wholes = ["own"] if a.fit_whole is None else a.fit_whole  # "own": leave the weights' setting
     labelled_sets = [n for n in sets if n.startswith("anny")]
-    print("| weights | anchor | self-correction | source fit | fit whole | upright | mirror | " + " | ".join(sets)
-          + "".join(f" | {n} P→G / G→P" for n in labelled_sets) + " |")
-    print("|---|---|---|---|---|---|---|" + "---|" * (len(sets) + len(labelled_sets)))
+    print("| weights | anchor | self-correction | source fit | fit whole | upright | mirror | heading | turn | "
+          + " | ".join(sets) + "".join(f" | {n} P→G / G→P" for n in labelled_sets) + " |")
+    print("|---|---|---|---|---|---|---|---|---|" + "---|" * (len(sets) + len(labelled_sets)))
     for w in a.weights:
         m = SFPTMethod(weights=w, device="cpu")
-        for anchor, corr, fit, whole, up, mirror in itertools.product(anchors, corrections, fits, wholes, uprights,
-                                                                      mirrors):
-            m.mirror = mirror
+        for anchor, corr, fit, whole, up, mirror, heading, turn in itertools.product(
+                anchors, corrections, fits, wholes, uprights, mirrors, headings, turns):
+            m.mirror, m.heading = mirror, heading
             if whole != "own":
                 m.model.source_fit_whole = whole
             m.model.decoder.anchor = anchor
@@ -92,6 +113,7 @@ def main(argv=None) -> int:
             t0 = time.time()
             row, sem = [], []
             for name, data in sets.items():
+                data = [turned(s, *turn) for s in data] if turn != (0.0, 0.0) else data
                 preds = m.predict_batch(data)
                 row.append(f"{np.mean([pmd(pr.verts, s.tgt_posed, s.tgt.rest) for s, pr in zip(data, preds)]):.{a.digits}f}")
                 if name in labelled_sets:  # each distinct body once (its first prediction), as the harness does
@@ -102,7 +124,8 @@ def main(argv=None) -> int:
                     sem.append(f"{c['pred_to_gt']:.3f} / {c['gt_to_pred']:.3f}")
             print(f"| {w or 'shipped'} | {anchor} | {m.model.decoder.correction} | {m.model.source_fit_setting} | "
                   f"{m.model.source_fit_whole} | "
-                  f"{m.model.upright_setting} | {'on' if mirror else 'off'} | "
+                  f"{m.model.upright_setting} | {'on' if mirror else 'off'} | {'on' if heading else 'off'} | "
+                  f"{turn[0]:g}, {turn[1]:g} | "
                   + " | ".join(row + sem) + f" |  ({time.time() - t0:.0f} s)")
     return 0
 

@@ -77,6 +77,10 @@ frames are given: name_0000.obj, ...) or .glb (a skinned, animated glTF 2.0 asse
                    help="also run the network on the pair mirrored left-right and average the two predictions "
                         "(on human bodies a little more accurate, on rigged characters a little less; less "
                         "stretching on both; ~1.8x the time)")
+    p.add_argument("--no-heading", action="store_true",
+                   help="do not correct the heading: by default a source or target turned up to 30 degrees away "
+                        "from the front axis (read off its left-right symmetry) is turned to face it for the "
+                        "network, and the result back")
     p.add_argument("--device", default=None, help="cpu or cuda (default: cuda if available)")
     p.add_argument("--weights", default=None, help="model weights (.safetensors); default: bundled")
     p.add_argument("--smooth", type=float, default=None, help="animations: Gaussian sigma, in frames, of the temporal smoothing of the part "

@@ -70,12 +70,14 @@ class Prepared:
         warnings: fixable problems found (already emitted as ``TransferWarning``).
         key: digest of what was prepared (the mesh as read, its role, axes and the face budget);
             equal keys = the same preparation (:class:`PoseTransfer`'s caches use it).
+        turn: its heading turn (``sfpt_warp.heading``), computed on first use with ``heading``.
     """
 
     mesh: Mesh
     net: NetworkMesh
     warnings: list[str] = field(default_factory=list)
     key: str = ""
+    turn: Any = None
 
     @property
     def name(self) -> str:
@@ -317,6 +319,10 @@ class PoseTransfer:
             parts). 1.5–1.7 % lower PMD on the anny test sets, 0.6–0.8 % higher on the rigged
             test characters, less edge distortion on all, ~1.8× the time of a transfer
             (docs/results.md, docs/benchmarks.md). Off by default.
+        heading: turn a source or target that faces up to 30° away from +Z (about +Y) to face it
+            before the network, and the answer back (``sfpt_warp.heading``): the heading is read
+            off the mesh's left-right symmetry; meshes that face +Z within 3°, or that are not
+            clearly symmetric, are left as they are. On by default.
     Example:
         >>> pt = PoseTransfer.from_pretrained()
         >>> res = pt.transfer("src_rest.obj", "src_pose.obj", "target.glb")
@@ -324,7 +330,7 @@ class PoseTransfer:
     """
 
     def __init__(self, model, device=None, max_faces: int = DEFAULT_MAX_FACES,
-                 batch_size: int = 8, cache: int = 8, mirror: bool = False):
+                 batch_size: int = 8, cache: int = 8, mirror: bool = False, heading: bool = True):
         from sfpt_warp.model import SFPT
 
         if not isinstance(model, SFPT):
@@ -339,6 +345,7 @@ class PoseTransfer:
         self.batch_size = int(batch_size)
         self.cache_size = int(cache)
         self.mirror = bool(mirror)
+        self.heading = bool(heading)
         self._prepared: OrderedDict[str, Prepared] = OrderedDict()
         self._halves: OrderedDict[str, MeshHalf] = OrderedDict()
         self._batches: OrderedDict[str, Any] = OrderedDict()
@@ -436,56 +443,104 @@ class PoseTransfer:
         return batch
 
     @staticmethod
-    def _half_key(prep: Prepared, mirrored: bool):
-        """Cache key of a mesh's rest half (its mirror image's has its own); None = not cached
-        (a Prepared made elsewhere has no key)."""
-        return None if not prep.key else prep.key + ("|mirrored" if mirrored else "")
+    def _half_key(prep: Prepared, mirrored: bool, turned: bool = False):
+        """Cache key of a mesh's rest half (its mirror image's and its turned image's have their
+        own); None = not cached (a Prepared made elsewhere has no key)."""
+        if not prep.key:
+            return None
+        return prep.key + ("|turned" if turned and prep.turn.active else "") + ("|mirrored" if mirrored else "")
 
-    def _mesh_half(self, prep: Prepared, batch, mirrored: bool = False) -> MeshHalf:
+    def _turns(self, src: Prepared, tgt: Prepared):
+        """The heading turns of the pair (``sfpt_warp.heading``, computed once per preparation), or
+        None when ``heading`` is off or neither mesh is turned."""
+        if not self.heading:
+            return None
+        from sfpt_warp.heading import heading_turn
+
+        for prep, role in ((src, "source"), (tgt, "target")):
+            if prep.turn is None:
+                prep.turn = heading_turn(prep.net.vertices)
+                if prep.turn.active:
+                    where = f"{prep.mesh.path}: " if prep.mesh.path else ""
+                    msg = (f"the {role} faces {abs(prep.turn.deg):.1f}° off the front axis, towards "
+                           f"{'+X' if prep.turn.deg > 0 else '-X'} (read off its left-right symmetry); it is turned "
+                           f"about +Y to face the front for the network, and the result turned back "
+                           f"(--no-heading / heading=False: keep it as is)")
+                    prep.warnings.append(msg)
+                    warnings.warn(where + msg, TransferWarning, stacklevel=4)
+        return (src.turn, tgt.turn) if src.turn.active or tgt.turn.active else None
+
+    @staticmethod
+    def _turned(turns, src_b, tgt_b, frames_net: Sequence[np.ndarray]):
+        """The pair's batches and the source's network frames in the canonical frames of ``turns``."""
+        from sfpt_warp.heading import turn_mesh_batch
+
+        ts, tt = turns
+        return turn_mesh_batch(src_b, [ts]), turn_mesh_batch(tgt_b, [tt]), [ts.apply(f) for f in frames_net]
+
+    @staticmethod
+    def _turn_prediction(pred: Prediction, turn, back: bool) -> Prediction:
+        """``pred``'s target parts (and the source's transforms, which the refinement applies to
+        the target) from the target's canonical frame to its own (``back``) or the other way."""
+        from sfpt_warp.heading import turn_parts
+
+        c, _, q, t = turn_parts([turn], pred.centres[None], None, pred.quats[None], pred.translations[None], back)
+        _, R, _, ts = turn_parts([turn], None, pred.src_rot[None], None, pred.src_trans[None], back)
+        return replace(pred, centres=c[0], quats=q[0], translations=t[0], src_rot=R[0], src_trans=ts[0])
+
+    def _mesh_half(self, prep: Prepared, batch, mirrored: bool = False, turned: bool = False) -> MeshHalf:
         """One mesh's rest half, from the cache when this mesh was seen before in this role."""
-        key = self._half_key(prep, mirrored)
+        key = self._half_key(prep, mirrored, turned)
         half = self._recall(self._halves, key)
         if half is None:
             half = mesh_half(self.model, batch)
             self._remember(self._halves, key, half)
         return half
 
-    def _rest_halves(self, src: Prepared, tgt: Prepared, src_b, tgt_b, mirrored: bool = False) -> RestHalves:
+    def _rest_halves(self, src: Prepared, tgt: Prepared, src_b, tgt_b, mirrored: bool = False,
+                     turned: bool = False) -> RestHalves:
         """The pair's rest halves, each mesh's half from the cache when that mesh was seen before;
         on CUDA two new meshes run as one network batch (:func:`mesh_halves`). ``mirrored``: the
-        batches are the meshes' mirror images (:func:`sfpt_warp.mirror.mirror_mesh_batch`)."""
-        ks, kt = self._half_key(src, mirrored), self._half_key(tgt, mirrored)
+        batches are the meshes' mirror images (:func:`sfpt_warp.mirror.mirror_mesh_batch`);
+        ``turned``: they are in their heading turns' canonical frames (:meth:`_turned`)."""
+        ks, kt = self._half_key(src, mirrored, turned), self._half_key(tgt, mirrored, turned)
         if self.device.type == "cuda" and ks and kt and ks != kt and \
                 self._recall(self._halves, ks) is None and self._recall(self._halves, kt) is None:
             hs, ht = mesh_halves(self.model, [src_b, tgt_b])
             self._remember(self._halves, ks, hs)
             self._remember(self._halves, kt, ht)
             return pair_halves(hs, ht)
-        return pair_halves(self._mesh_half(src, src_b, mirrored), self._mesh_half(tgt, tgt_b, mirrored))
+        return pair_halves(self._mesh_half(src, src_b, mirrored, turned), self._mesh_half(tgt, tgt_b, mirrored, turned))
 
     def predict(self, src: Prepared, frames_net: Sequence[np.ndarray], tgt: Prepared,
                 refine: bool = False, refine_steps: int = 300, batches=None) -> Prediction:
         """Network (and optional refinement) for T network-space frames of the source.
         ``batches``: the two meshes' ``MeshBatch``es (source rest, target) if already collated."""
         src_b, tgt_b = batches or (self._batch(src), self._batch(tgt))
-        halves = self._rest_halves(src, tgt, src_b, tgt_b)
-        pred = predict_transforms(self.model, src_b, list(frames_net), src.net.faces, tgt_b,
-                                  self.batch_size, halves=halves)
+        frames = list(frames_net)
+        turns = self._turns(src, tgt)
+        if turns:  # the network runs on the meshes turned to face +Z (sfpt_warp.heading)
+            src_b, tgt_b, frames = self._turned(turns, src_b, tgt_b, frames)
+        turned = turns is not None
+        halves = self._rest_halves(src, tgt, src_b, tgt_b, turned=turned)
+        pred = predict_transforms(self.model, src_b, frames, src.net.faces, tgt_b, self.batch_size, halves=halves)
         if self.mirror:
-            pred = self._mirror_averaged(pred, src, list(frames_net), tgt, src_b, tgt_b)
+            pred = self._mirror_averaged(pred, src, frames, tgt, src_b, tgt_b, turned)
+        if turns:
+            pred = self._turn_prediction(pred, turns[1], back=True)
         if refine:
             pred = self.refine(pred, tgt, refine_steps)
         return pred
 
     def _mirror_averaged(self, pred: Prediction, src: Prepared, frames_net: list, tgt: Prepared,
-                         src_b, tgt_b) -> Prediction:
+                         src_b, tgt_b, turned: bool = False) -> Prediction:
         """``pred`` averaged part by part with the prediction for the pair mirrored left-right
         (``sfpt_warp.mirror``); the source transforms (refinement's pseudo ground truth) stay the
         direct run's."""
         from sfpt_warp.mirror import average_mirrored_run, mirror_mesh_batch, mirror_points
 
         src_m, tgt_m = mirror_mesh_batch(src_b), mirror_mesh_batch(tgt_b)
-        halves = self._rest_halves(src, tgt, src_m, tgt_m, mirrored=True)
+        halves = self._rest_halves(src, tgt, src_m, tgt_m, mirrored=True, turned=turned)
         pm = predict_transforms(self.model, src_m, [mirror_points(f) for f in frames_net],
                                 src.net.faces[:, ::-1].copy(), tgt_m, self.batch_size, halves=halves)
         one = lambda p: (p.weights[None], p.centres[None], p.quats[None], p.translations[None])  # noqa: E731
@@ -502,9 +557,14 @@ class PoseTransfer:
         from sfpt_warp.cycle import cycle_distances
 
         src_b, tgt_b = batches or (self._batch(src), self._batch(tgt))
-        back = pair_halves(self._mesh_half(tgt, tgt_b), self._mesh_half(src, src_b))
-        return cycle_distances(self.model, src_b, tgt_b, tgt.net.faces, back, pred, list(frames_net),
-                               self.batch_size)
+        frames = list(frames_net)
+        turns = self._turns(src, tgt)
+        if turns:  # in the canonical frames, as the prediction was made (distances do not change)
+            src_b, tgt_b, frames = self._turned(turns, src_b, tgt_b, frames)
+            pred = self._turn_prediction(pred, turns[1], back=False)
+        turned = turns is not None
+        back = pair_halves(self._mesh_half(tgt, tgt_b, turned=turned), self._mesh_half(src, src_b, turned=turned))
+        return cycle_distances(self.model, src_b, tgt_b, tgt.net.faces, back, pred, frames, self.batch_size)
 
     def refine(self, pred: Prediction, tgt: Prepared, steps: int = 300) -> Prediction:
         """Test-time refinement of the T frames' part transforms (``sfpt_warp.refine``)."""

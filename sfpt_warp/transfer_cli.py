@@ -103,7 +103,8 @@ def transfer_cli(args) -> int:
                 original(message, category, filename, lineno, file, line)
 
         warnings.showwarning = show
-        pt = PoseTransfer.from_pretrained(args.weights, args.device, mirror=getattr(args, "mirror", False))
+        pt = PoseTransfer.from_pretrained(args.weights, args.device, mirror=getattr(args, "mirror", False),
+                                          heading=not getattr(args, "no_heading", False))
         frames, fps, what = _source_inputs(args.source_posed, up, front)
         t_load = time.perf_counter() - t0
         _say(f"model on {pt.device} ({'bundled weights' if args.weights is None else args.weights}), "

@@ -44,12 +44,15 @@ class SFPTMethod:
         refine_options: keyword arguments for ``refine_transforms`` (e.g. ``{"w_edge": 100}``).
         mirror: also run each case mirrored left-right and average the two predictions part by
             part (``sfpt_warp.mirror``; twice the network time), before any refinement.
+        heading: turn a source or target that faces a little away from +Z to face it before the
+            network, and the answer back (``sfpt_warp.heading``; a no-op on meshes that face +Z).
     Raises:
         InputError: missing / unreadable weights, or weights that do not fit the network.
     """
 
     def __init__(self, weights=None, device="cpu", batch_size: int = 8, name: str = "sfpt", model=None,
-                 refine: bool = False, refine_options: dict | None = None, mirror: bool = False):
+                 refine: bool = False, refine_options: dict | None = None, mirror: bool = False,
+                 heading: bool = False):
         from sfpt_warp.transfer import _pick_device, load_model
 
         if batch_size < 1:
@@ -57,6 +60,7 @@ class SFPTMethod:
         self.name = name
         self.refine = bool(refine)
         self.mirror = bool(mirror)
+        self.heading = bool(heading)
         self.refine_options = dict(refine_options or {})
         self.batch_size = int(batch_size)
         self.device = _pick_device(device)
@@ -86,14 +90,24 @@ class SFPTMethod:
 
         blind = [replace(s, tgt_posed=None) for s in samples]  # the network never sees the GT
         batch = collate_pairs(blind, self.device)
+        net_batch, turns = batch, None
+        if self.heading:
+            from sfpt_warp.heading import turn_pair_batch, turn_parts
+
+            net_batch, _, turns = turn_pair_batch(batch)
         with torch.no_grad():
-            out = self.model(batch, cycle=False)
+            out = self.model(net_batch, cycle=False)
             parts = out.tgt_weights, out.tgt_centres, out.tgt_quat, out.tgt_trans
+            source = out.src_rot, out.src_trans
             if self.mirror:
-                parts = self._mirror_averaged(batch, parts)
+                parts = self._mirror_averaged(net_batch, parts)
+            if turns is not None:  # back to the target's own frame (the source's transforms too:
+                # the refinement applies them to the target)
+                W, (C, _, q, t) = parts[0], turn_parts(turns, parts[1], None, parts[2], parts[3])
+                parts, source = (W, C, q, t), turn_parts(turns, None, source[0], None, source[1])[1::2]
         tgt = batch.tgt_rest
         if self.refine:
-            pred = self._refined(parts, (out.src_rot, out.src_trans), tgt, self.refine_options)
+            pred = self._refined(parts, source, tgt, self.refine_options)
         else:
             from sfpt_warp.model import OPS
 
