@@ -239,6 +239,8 @@ def main(argv=None) -> int:
                    help="self-transfer cases of anny-test and test-humanoids targets each (0 = none)")
     p.add_argument("--batch-size", type=int, default=8)
     p.add_argument("--refine", action="store_true", help="also score sfpt_refine (network + test-time refinement)")
+    p.add_argument("--heading", action="store_true",
+                   help="also score sfpt_heading (the network with the heading correction, sfpt_warp.heading)")
     p.add_argument("--mirror", action="store_true",
                    help="also score sfpt_mirror (the network averaged with its run on the mirrored pair)")
     p.add_argument("--refine-w-edge", type=float, default=None, help="with --refine: the edge weight (default: refine's)")
@@ -257,6 +259,8 @@ def main(argv=None) -> int:
                                   refine_options=opts))
     if a.mirror:
         methods.append(SFPTMethod(a.weights, device=a.device, batch_size=a.batch_size, name="sfpt_mirror", mirror=True))
+    if a.heading:
+        methods.append(SFPTMethod(a.weights, device=a.device, batch_size=a.batch_size, name="sfpt_heading", heading=True))
     res = evaluate(methods, sets, out, batch_size=a.batch_size)
     targets = check_targets(res)
     names = [m.name for m in methods]
