@@ -202,3 +202,29 @@ def test_evaluation_method_corrects_the_heading_too():
     err_on = np.linalg.norm(on - base @ Rt.T, axis=1).mean()
     err_off = np.linalg.norm(off - base @ Rt.T, axis=1).mean()
     assert err_on < 1e-4 and err_off > 100 * err_on, (err_on, err_off)
+
+
+def test_cli_reports_the_turn_and_no_heading_keeps_it(tmp_path, capsys):
+    """`sfpt transfer` on a turned target: a warning names the file and the angle, the output
+    equals the API's; --no-heading: no warning, the network's own (worse) answer."""
+    from sfpt_warp.cli import main
+    from sfpt_warp.mesh import save_mesh
+
+    rest, pose, tgt = _pair()
+    t_path = tmp_path / "turned_target.obj"
+    save_mesh(t_path, tgt.vertices @ _rot_y(12.0).T, tgt.faces)
+    argv = ["transfer", "--source-rest", str(ASSETS_DIR / "source_rest.ply"), "--source-posed",
+            str(ASSETS_DIR / "source_wave.ply"), "--target", str(t_path), "--device", "cpu"]
+    assert main(argv + ["--out", str(tmp_path / "on.obj")]) == 0
+    err = capsys.readouterr().err
+    assert "turned_target.obj" in err and "faces 12.0° off the front axis, towards +X" in err
+    assert main(argv + ["--out", str(tmp_path / "off.obj"), "--no-heading"]) == 0
+    assert "off the front axis" not in capsys.readouterr().err
+    on, off = load_mesh(tmp_path / "on.obj").vertices, load_mesh(tmp_path / "off.obj").vertices
+    with warnings.catch_warnings():
+        warnings.simplefilter("ignore")
+        api = PoseTransfer.from_pretrained(device="cpu").transfer(ASSETS_DIR / "source_rest.ply",
+                                                                  ASSETS_DIR / "source_wave.ply", t_path)
+    np.testing.assert_allclose(on, api.vertices, atol=1e-5)
+    assert np.abs(on - off).max() > 1e-2 * np.ptp(tgt.vertices[:, 1])
+    assert any("off the front axis" in w for w in api.warnings)
