@@ -228,3 +228,28 @@ def test_cli_reports_the_turn_and_no_heading_keeps_it(tmp_path, capsys):
     np.testing.assert_allclose(on, api.vertices, atol=1e-5)
     assert np.abs(on - off).max() > 1e-2 * np.ptp(tgt.vertices[:, 1])
     assert any("off the front axis" in w for w in api.warnings)
+
+
+def test_turned_sequence_and_refinement_follow_the_turn():
+    """A 2-frame sequence of a turned pair = its frames one by one; the refinement (whose pseudo
+    ground truth is the source's transforms, turned back with the target) on the turned pair =
+    the unturned pair's refinement turned."""
+    from sfpt_warp.motion import transfer_sequence
+
+    rest, pose, tgt = _pair()
+    lunge = load_mesh(ASSETS_DIR / "source_lunge.ply")
+    Rs, Rt = _rot_y(-17.0), _rot_y(9.0)
+    R0, T0 = (rest.vertices, rest.faces), (tgt.vertices, tgt.faces)
+    R1, T1 = (rest.vertices @ Rs.T, rest.faces), (tgt.vertices @ Rt.T, tgt.faces)
+    with warnings.catch_warnings():
+        warnings.simplefilter("ignore")
+        pt = PoseTransfer.from_pretrained(device="cpu")
+        poses = [p.vertices @ Rs.T for p in (pose, lunge)]
+        seq = transfer_sequence(pt, R1, poses, T1)
+        singles = [pt.transfer(R1, p, T1) for p in poses]
+        ref0 = pt.transfer(R0, (pose.vertices, pose.faces), T0, refine=True)
+        ref1 = pt.transfer(R1, (pose.vertices @ Rs.T, pose.faces), T1, refine=True)
+    for i, s in enumerate(singles):
+        np.testing.assert_allclose(seq.vertices[i], s.vertices, atol=1e-5)
+    h = np.ptp(tgt.vertices[:, 1])
+    assert np.linalg.norm(ref1.vertices - ref0.vertices @ Rt.T, axis=1).mean() < 2e-4 * h
