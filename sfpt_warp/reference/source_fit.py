@@ -110,25 +110,9 @@ def fit_lbs_transforms(rest: torch.Tensor, posed: torch.Tensor, weights: torch.T
                        rotations: torch.Tensor, translations: torch.Tensor, n_verts: torch.Tensor | None = None,
                        iters: int = 3, mu: float | torch.Tensor = 0.0, rho: float = 0.1, damping: float = 1e-3,
                        tol: float = 1e-6):
-    """Refine part transforms so that LBS with ``weights`` reproduces ``posed`` (torch reference of
-    :func:`sfpt_warp.source_fit.fit_lbs_transforms`).
-
-    Args:
-        rest, posed: (B, N, 3) the mesh at rest and posed, same vertex order.
-        weights: (B, N, K) skinning weights (padded rows ignored).
-        centres: (B, K, 3) the part centres the transforms act about.
-        rotations, translations: (B, K, 3, 3) / (B, K, 3) the start, e.g. weighted Procrustes.
-        n_verts: (B,) valid vertex counts (None = all N).
-        iters: Gauss-Newton steps (0 = return the start).
-        mu: strength of the prior towards the start (0 = none): a float, or (B,) one per mesh.
-        rho: length (height-1 units) that converts rotation angles into distances in the prior.
-        damping: initial Levenberg-Marquardt damping, relative to the diagonal.
-        tol: stop early once every mesh's last accepted step lowered its objective by less than
-            this fraction (one host read per step; 0 = always ``iters`` steps).
-    Returns:
-        (rotations (B, K, 3, 3), translations (B, K, 3), info dict); a step that does not lower a
-        mesh's objective is rejected for that mesh (its damping grows), so ``energy_final <=
-        energy_init`` per mesh.
+    """The torch reference of :func:`sfpt_warp.source_fit.fit_lbs_transforms`: the same arguments,
+    iteration and result, with the info as a dict of the same fields (``energy_init``,
+    ``energy_final``, ``mse_init``, ``mse_final``, ``accepted``).
     """
     B, N, _ = rest.shape
     K = weights.shape[-1]
