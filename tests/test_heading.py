@@ -253,3 +253,18 @@ def test_turned_sequence_and_refinement_follow_the_turn():
         np.testing.assert_allclose(seq.vertices[i], s.vertices, atol=1e-5)
     h = np.ptp(tgt.vertices[:, 1])
     assert np.linalg.norm(ref1.vertices - ref0.vertices @ Rt.T, axis=1).mean() < 2e-4 * h
+
+
+def test_mirror_average_runs_in_the_turned_frame():
+    """mirror=True on a turned pair = the unturned pair's mirror-averaged result, turned: the
+    mirror (x -> -x) is taken in the canonical frame, where it is the character's left-right."""
+    rest, pose, tgt = _pair()
+    Rs, Rt = _rot_y(11.0), _rot_y(-14.0)
+    with warnings.catch_warnings():
+        warnings.simplefilter("ignore")
+        pt = PoseTransfer.from_pretrained(device="cpu", mirror=True)
+        a = pt.transfer((rest.vertices, rest.faces), (pose.vertices, pose.faces), (tgt.vertices, tgt.faces))
+        b = pt.transfer((rest.vertices @ Rs.T, rest.faces), (pose.vertices @ Rs.T, pose.faces),
+                        (tgt.vertices @ Rt.T, tgt.faces))
+    h = np.ptp(tgt.vertices[:, 1])
+    assert np.linalg.norm(b.vertices - a.vertices @ Rt.T, axis=1).mean() < 1e-4 * h
