@@ -23,7 +23,9 @@ class Prediction:
         weights: (M, K) target skinning weights on its network vertices.
         centres: (K, 3) target part centres (network space).
         quats: (T, K, 4) xyzw, translations: (T, K, 3): target part transforms.
-        src_rot: (T, K, 3, 3), src_trans: (T, K, 3): source part transforms (weighted Procrustes).
+        src_rot: (T, K, 3, 3), src_trans: (T, K, 3): source part transforms (Procrustes and the
+            joint fit); after ``PoseTransfer``'s heading correction, expressed in the target's
+            frame (they serve as the refinement's pseudo ground truth on the target).
         refine_info: what ``refine_transforms`` reported, or None.
         cycle_errors: (T,) cycle-check errors (% of the source's height), or None.
         cycle_source: (T, N_s) the round-trip distances on the source file's vertices (same
