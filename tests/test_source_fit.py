@@ -326,7 +326,8 @@ def test_every_device_matches_the_float64_cpu_fit(device):
     assert (info.energy_final.cpu() <= info.energy_init.cpu()).all()
 
 
-@pytest.mark.parametrize("case", ["noisy", "padded_per_mesh_mu", "half_turn", "empty_part", "float32", "no_prior"])
+@pytest.mark.parametrize("case", ["noisy", "padded_per_mesh_mu", "half_turn", "empty_part", "float32", "no_prior",
+                                  "planar_part", "collinear_part"])
 def test_equals_the_plain_torch_fit_step_by_step(case, device):
     """Same iterates as the torch reference (einsum normal equations) after 1..4 steps, so each
     step's acceptance, damping and transforms agree, not only the end point (later steps gain
@@ -339,6 +340,13 @@ def test_equals_the_plain_torch_fit_step_by_step(case, device):
         W = W.clone()
         W[..., 4] = 0.0
         W = W / W.sum(-1, keepdim=True)
+        C = part_centroids(x, W)
+    if case in ("planar_part", "collinear_part"):  # the vertices that part 1 dominates on a plane / a line
+        x = x.clone()
+        own = W.argmax(-1) == 1
+        x[..., 2][own] = 0.05
+        if case == "collinear_part":
+            x[..., 1][own] = -0.1
         C = part_centroids(x, W)
     p = _pose(x, W, C, R_true, t_true) + 0.02 * torch.randn(x.shape, generator=g, dtype=D)
     if case == "padded_per_mesh_mu":
