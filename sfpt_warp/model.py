@@ -336,19 +336,25 @@ class EdgeConv(nn.Module):
         super().__init__()
         self.mlp = MLP([2 * c_in, c_out, c_out])
         self.c_out = c_out
+        self._folded = None  # (parameter versions, inference weights): see _inference_weights
 
     def forward(self, x: torch.Tensor, mesh: MeshBatch) -> torch.Tensor:
         """x: (B, N, C_in) → (B, N, C_out)."""
         B, N, C = x.shape
         flat = x.reshape(B * N, C)
         first = self.mlp.linears[0]
-        w_i, w_d = first.weight[:, :C], first.weight[:, C:]
-        own = F.linear(flat, w_i - w_d, first.bias)  # (B·N, out): (A − B) x_i + b
+        inference = not self.training and not torch.is_grad_enabled()
+        if inference:
+            w_own, w_d, folded, sign = self._inference_weights()
+        else:
+            w_d = first.weight[:, C:]
+            w_own = first.weight[:, :C] - w_d
+        own = F.linear(flat, w_own, first.bias)  # (B·N, out): (A − B) x_i + b
         nbr = F.linear(flat, w_d)  # (B·N, out): B x_j
         # index_select, not own[idx]: the same gather, ~2.5x faster on the CPU
         msg = own.index_select(0, mesh.nbr_dst).add_(nbr.index_select(0, mesh.nbr_src))  # (M, out)
-        if not self.training and not torch.is_grad_enabled():
-            return self._inference(msg, mesh, B, N)
+        if inference:
+            return self._inference(msg, mesh, B, N, folded, sign)
         msg = self.mlp.norms[0](F.relu(msg))
         for lin, bn in zip(self.mlp.linears[1:], self.mlp.norms[1:]):
             msg = bn(F.relu(lin(msg)))
@@ -357,7 +363,33 @@ class EdgeConv(nn.Module):
         out = out.scatter_reduce(0, idx, msg, reduce="amax", include_self=False)
         return out.reshape(B, N, self.c_out)
 
-    def _inference(self, msg: torch.Tensor, mesh: MeshBatch, B: int, N: int) -> torch.Tensor:
+    def _inference_weights(self):
+        """The inference weights derived from the parameters: the first layer's split ``(A − B, B)``,
+        the later layers with the BatchNorms before them folded in (:func:`_fold_batchnorm`; the
+        last one's rows signed) and the last BatchNorm's signs (see :meth:`_inference`). Made once
+        and kept while no parameter or statistic changes (their version counters, storage, dtype
+        and device are the key: an optimiser step, ``load_state_dict`` or ``.to()`` remakes them),
+        so an inference pass issues none of these ~13 small operations."""
+        lins, norms = self.mlp.linears, self.mlp.norms
+        tensors = [t for lin in lins for t in (lin.weight, lin.bias)]
+        tensors += [t for bn in norms for t in (bn.weight, bn.bias, bn.running_mean, bn.running_var)]
+        key = tuple((t.data_ptr(), t._version, t.dtype, t.device) for t in tensors)
+        if self._folded is None or self._folded[0] != key:
+            with torch.inference_mode(False), torch.no_grad():  # ordinary tensors, usable anywhere
+                C = lins[0].weight.shape[1] // 2
+                w_d = lins[0].weight[:, C:].contiguous()
+                w_own = lins[0].weight[:, :C] - w_d
+                sign = torch.where(norms[-1].weight < 0, -1.0, 1.0).to(lins[0].weight.dtype)
+                folded = []
+                for lin, bn in zip(lins[1:], norms[:-1]):
+                    w, b = _fold_batchnorm(bn, lin)
+                    if lin is lins[-1]:
+                        w, b = w * sign[:, None], b * sign
+                    folded.append((w, b))
+            self._folded = (key, (w_own, w_d, folded, sign))
+        return self._folded[1]
+
+    def _inference(self, msg: torch.Tensor, mesh: MeshBatch, B: int, N: int, folded, sign) -> torch.Tensor:
         """Inference (eval mode, no autograd) from the first layer's pre-activations msg (M, out):
         the same values with no BatchNorm pass over the M messages.
 
@@ -368,12 +400,8 @@ class EdgeConv(nn.Module):
         s < 0; the min is taken as the max of the exactly negated channel (weight rows × −1; the
         sign of s is the sign of the BatchNorm weight).
         """
-        lins, norms = self.mlp.linears, self.mlp.norms
-        sign = torch.where(norms[-1].weight < 0, -1.0, 1.0).to(msg.dtype)
-        for lin, bn in zip(lins[1:], norms[:-1]):
-            w, b = _fold_batchnorm(bn, lin)
-            if lin is lins[-1]:
-                w, b = w * sign[:, None], b * sign
+        norms = self.mlp.norms
+        for w, b in folded:
             msg = F.linear(F.relu(msg), w, b)
         out = msg.new_zeros(B * N, self.c_out)
         idx = mesh.nbr_dst.unsqueeze(-1).expand(-1, self.c_out)

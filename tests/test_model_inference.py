@@ -66,3 +66,37 @@ def test_sfpt_skinning_and_encoder_unchanged_by_the_inference_path(device):
         Z2 = net.encoder(mb, W_t2)
     torch.testing.assert_close(W2, W.detach(), rtol=1e-5, atol=1e-6)
     torch.testing.assert_close(Z2, Z.detach(), rtol=1e-5, atol=1e-5)
+
+
+def test_edgeconv_inference_weights_follow_every_change_of_the_parameters():
+    """The folded inference weights are kept between passes and remade whenever a parameter or
+    statistic changes (in place, by assignment, by load_state_dict, by a dtype change): every
+    pass equals the autograd path of the current parameters."""
+    gen = torch.Generator().manual_seed(2)
+    mb = collate_meshes(_meshes(), "cpu")
+    conv = EdgeConv(6, 16)
+    _randomise_batchnorms(conv, gen)
+    conv.eval()
+    x = mb.features() + 0.1 * torch.randn(mb.features().shape, generator=gen)
+
+    def check(c, xx):
+        with torch.no_grad():
+            fast = c(xx, mb)
+        torch.testing.assert_close(fast, c(xx, mb).detach(), rtol=1e-5, atol=1e-6)
+        return fast
+
+    first = check(conv, x)
+    kept = conv._folded[1]
+    check(conv, x)
+    assert conv._folded[1] is kept  # nothing changed: the same tensors
+    with torch.no_grad():
+        conv.mlp.norms[0].running_var.mul_(3.0)  # in place (an optimiser step or a statistics update)
+    assert not torch.allclose(check(conv, x), first)
+    conv.mlp.linears[1].weight.data = torch.randn(conv.mlp.linears[1].weight.shape, generator=gen)
+    check(conv, x)
+    other = EdgeConv(6, 16)
+    _randomise_batchnorms(other, gen)
+    conv.load_state_dict(other.state_dict())
+    torch.testing.assert_close(check(conv, x), check(other.eval(), x), rtol=0, atol=0)
+    conv.double()
+    assert check(conv, x.double()).dtype == torch.float64
