@@ -73,12 +73,18 @@ def estimate_heading(vertices) -> tuple[float, float]:
     costs = np.array([cost(g) for g in grid])
     i = int(costs.argmin())
     lo, hi = grid[max(i - 1, 0)], grid[min(i + 1, len(grid) - 1)]
-    for _ in range(12):  # golden-section search on the bracket (to ~0.03°)
-        a, b = lo + 0.382 * (hi - lo), lo + 0.618 * (hi - lo)
-        if cost(a) < cost(b):
-            hi = b
+    g = 0.5 * (math.sqrt(5.0) - 1.0)  # golden-section search on the bracket, one new cost a step
+    a, b = hi - g * (hi - lo), lo + g * (hi - lo)
+    ca, cb = cost(a), cost(b)
+    for _ in range(14):  # the bracket shrinks to 0.618^14 of 10°: ~0.01°
+        if ca < cb:
+            hi, b, cb = b, a, ca
+            a = hi - g * (hi - lo)
+            ca = cost(a)
         else:
-            lo = a
+            lo, a, ca = a, b, cb
+            b = lo + g * (hi - lo)
+            cb = cost(b)
     theta = 0.5 * (lo + hi)
     median = float(np.median(costs))
     return float(theta), (cost(theta) / median if median > 0 else float("inf"))
