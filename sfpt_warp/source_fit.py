@@ -37,7 +37,7 @@ from dataclasses import dataclass
 import torch
 
 from sfpt_warp.ops.lbs_fit import LBSFitSteps
-from sfpt_warp.reference.source_fit import homogeneous_moments, lbs_residual
+from sfpt_warp.reference.source_fit import homogeneous_moments, lbs_residual, padded_inputs
 
 __all__ = ["FitInfo", "fit_lbs_transforms", "lbs_residual"]
 
@@ -78,22 +78,12 @@ def fit_lbs_transforms(rest: torch.Tensor, posed: torch.Tensor, weights: torch.T
         mesh's objective is rejected for that mesh (its damping grows), so ``energy_final <=
         energy_init`` per mesh.
     """
-    B, N, _ = rest.shape
+    B = rest.shape[0]
     K = weights.shape[-1]
     out_dtype = rotations.dtype
     dt = torch.float64
-    x, p, W, C = rest.to(dt), posed.to(dt), weights.to(dt), centres.to(dt)
-    R, t = rotations.to(dt), translations.to(dt)
-    if n_verts is None:
-        mask = torch.ones(B, N, dtype=dt, device=x.device)
-        h, pm = torch.cat([x, mask[..., None]], -1), p
-    else:
-        mask = (torch.arange(N, device=x.device)[None] < n_verts.to(x.device)[:, None]).to(dt)
-        W = W * mask[..., None]
-        h, pm = torch.cat([x, mask[..., None]], -1) * mask[..., None], p * mask[..., None]
-    # h (B, N, 4): homogeneous rest points [v̄_i; 1], zero on padding, as pm (posed) and W: the
-    # moments and the gradient then ignore padded rows without a mask
-    n = mask.sum(1).clamp_min(1.0)  # (B,)
+    x, p, W, h, pm, mask, n = padded_inputs(rest, posed, weights, n_verts)  # zero on padded rows
+    C, R, t = centres.to(dt), rotations.to(dt), translations.to(dt)
     if iters <= 0 or K == 0:
         mse = lbs_residual(x, p, W, C, R, t, mask).square().sum((1, 2)) / n
         zero = torch.zeros(B, dtype=torch.long, device=x.device)

@@ -6,8 +6,8 @@ torch ops only: the normal equations from the homogeneous weight moments by eins
 ``H_kl = Σ_ab M_klab B_kaᵀ B_lb / n``, ``g_k = Σ_a B_kaᵀ G_ka / n`` with
 ``B_ka = [−[A_k e_a]× | δ_a3 I]`` (3 × 6), ``A_k = [R_k | −R_k C_k]``. About a hundred torch
 operations a step: the oracle of the tests and the baseline of ``benchmarks/bench_source_fit.py``.
-The weight moments (:func:`homogeneous_moments`) and :func:`lbs_residual` are shared with the
-Warp version. Returns ``(rotations, translations, info)`` with ``info`` a dict of the same
+The weight moments (:func:`homogeneous_moments`), the padded inputs (:func:`padded_inputs`) and
+:func:`lbs_residual` are shared with the Warp version. Returns ``(rotations, translations, info)`` with ``info`` a dict of the same
 fields as ``sfpt_warp.source_fit.FitInfo``.
 """
 
@@ -18,7 +18,7 @@ import math
 
 import torch
 
-__all__ = ["fit_lbs_transforms", "homogeneous_moments", "lbs_residual", "moments"]
+__all__ = ["fit_lbs_transforms", "homogeneous_moments", "lbs_residual", "moments", "padded_inputs"]
 
 
 @functools.lru_cache(maxsize=16)
@@ -105,6 +105,24 @@ def homogeneous_moments(W: torch.Tensor, x: torch.Tensor) -> torch.Tensor:
     return torch.cat([top, bottom], -2)
 
 
+def padded_inputs(rest: torch.Tensor, posed: torch.Tensor, weights: torch.Tensor, n_verts: torch.Tensor | None):
+    """The fit's float64 inputs with padded rows zeroed: x, p (B, N, 3), W (B, N, K), h (B, N, 4)
+    the homogeneous rest points [v̄_i; 1], pm (B, N, 3) the posed points, mask (B, N) and the
+    valid counts n (B,) (at least 1). With h, pm and W zero on padding, the moments, the
+    gradient and every residual ignore padded rows without a mask."""
+    B, N, _ = rest.shape
+    dt = torch.float64
+    x, p, W = rest.to(dt), posed.to(dt), weights.to(dt)
+    if n_verts is None:
+        mask = torch.ones(B, N, dtype=dt, device=x.device)
+        h, pm = torch.cat([x, mask[..., None]], -1), p
+    else:
+        mask = (torch.arange(N, device=x.device)[None] < n_verts.to(x.device)[:, None]).to(dt)
+        W = W * mask[..., None]
+        h, pm = torch.cat([x, mask[..., None]], -1) * mask[..., None], p * mask[..., None]
+    return x, p, W, h, pm, mask, mask.sum(1).clamp_min(1.0)
+
+
 @torch.no_grad()
 def fit_lbs_transforms(rest: torch.Tensor, posed: torch.Tensor, weights: torch.Tensor, centres: torch.Tensor,
                        rotations: torch.Tensor, translations: torch.Tensor, n_verts: torch.Tensor | None = None,
@@ -118,19 +136,10 @@ def fit_lbs_transforms(rest: torch.Tensor, posed: torch.Tensor, weights: torch.T
     K = weights.shape[-1]
     out_dtype = rotations.dtype
     dt = torch.float64
-    x, p, W, C = rest.to(dt), posed.to(dt), weights.to(dt), centres.to(dt)
+    x, p, W, h, pm, mask, n = padded_inputs(rest, posed, weights, n_verts)
+    C = centres.to(dt)
     R, t = rotations.to(dt).clone(), translations.to(dt).clone()
     R0, t0 = R.clone(), t.clone()
-    if n_verts is None:
-        mask = torch.ones(B, N, dtype=dt, device=x.device)
-        h, pm = torch.cat([x, mask[..., None]], -1), p
-    else:
-        mask = (torch.arange(N, device=x.device)[None] < n_verts.to(x.device)[:, None]).to(dt)
-        W = W * mask[..., None]
-        h, pm = torch.cat([x, mask[..., None]], -1) * mask[..., None], p * mask[..., None]
-    # h (B, N, 4): homogeneous rest points [v̄_i; 1], zero on padding, as pm (posed): every
-    # residual below is then 0 on padded rows without a mask
-    n = mask.sum(1).clamp_min(1.0)  # (B,)
     mass = W.sum(1) / n[:, None]  # (B, K)
     rho2 = float(rho) ** 2
     if torch.is_tensor(mu):  # one strength per mesh (zeros act as no prior; no host read)
