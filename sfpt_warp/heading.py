@@ -135,12 +135,9 @@ def batch_turns(mesh) -> list[Turn]:
     return [heading_turn(verts[b, : int(n[b])]) for b in range(len(verts))]
 
 
-def turn_mesh_batch(mesh, turns: list[Turn], frames_of_one: bool = False):
+def turn_mesh_batch(mesh, turns: list[Turn]):
     """A ``MeshBatch`` with mesh b's vertices mapped by ``turns[b]`` (normals turned; padded rows
-    stay zero; faces, edges and graph unchanged). ``frames_of_one``: ``turns`` holds one turn for
-    every mesh (frames of one source)."""
-    if frames_of_one:
-        turns = turns * mesh.batch_size
+    stay zero; faces, edges and graph unchanged); the batch itself where no turn is active."""
     if not any(t.active for t in turns):
         return mesh
     Q, d = _turns_tensors(turns, mesh.verts)
