@@ -47,6 +47,11 @@ def test_dead_band_and_asymmetric_meshes_are_left_alone():
     assert not heading_turn(v).active and not heading_turn(v @ _rot_y(0.6 * DEADBAND_DEG).T).active
     t = heading_turn(v @ _rot_y(1.5 * DEADBAND_DEG).T)
     assert t.active and abs(t.deg - 1.5 * DEADBAND_DEG) < 0.1
+    # a body in an asymmetric pose given as a rest mesh (the bundled lunge: the search's best plane
+    # is ~19° off) has no clear mirror plane: left alone, turned or not
+    lunge, _ = _body("source_lunge.ply")
+    assert estimate_heading(lunge)[1] > MAX_SCORE
+    assert not heading_turn(lunge).active and not heading_turn(lunge @ _rot_y(10).T).active
     # no clear mirror plane: a random cloud (and too few points, NaN) -> identity
     g = np.random.default_rng(0)
     cloud = g.normal(size=(600, 3)) * [0.3, 0.5, 0.2]
