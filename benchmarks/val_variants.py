@@ -26,11 +26,9 @@ def turned(sample, src_deg: float, tgt_deg: float):
     (rest and ground truth) by ``tgt_deg`` (+Z towards +X), about the network origin."""
     from dataclasses import replace
 
-    def rot(deg):
-        c, s = np.cos(np.radians(deg)), np.sin(np.radians(deg))
-        return np.array([[c, 0.0, s], [0.0, 1.0, 0.0], [-s, 0.0, c]], dtype=np.float32)
+    from sfpt_warp.heading import rotation_about_y
 
-    Rs, Rt = rot(src_deg), rot(tgt_deg)
+    Rs, Rt = (rotation_about_y(d).astype(np.float32) for d in (src_deg, tgt_deg))
     tgt_posed = None if sample.tgt_posed is None else sample.tgt_posed @ Rt.T
     return replace(sample, src=replace(sample.src, rest=sample.src.rest @ Rs.T), src_posed=sample.src_posed @ Rs.T,
                    tgt=replace(sample.tgt, rest=sample.tgt.rest @ Rt.T), tgt_posed=tgt_posed)

@@ -30,7 +30,7 @@ import numpy as np
 import torch
 
 __all__ = ["DEADBAND_DEG", "MAX_DEG", "MAX_SCORE", "Turn", "batch_turns", "estimate_heading", "heading_turn",
-           "turn_mesh_batch", "turn_pair_batch", "turn_parts"]
+           "rotation_about_y", "turn_mesh_batch", "turn_pair_batch", "turn_parts"]
 
 MAX_DEG = 30.0
 """Largest heading error looked for, degrees (either way)."""
@@ -45,7 +45,8 @@ _SAMPLES = 500  # vertices used by the estimate (evenly spaced in the mesh's ord
 _GRID_DEG = 5.0
 
 
-def _rot_y(deg: float) -> np.ndarray:
+def rotation_about_y(deg: float) -> np.ndarray:
+    """(3, 3) float64 R_y(θ), θ in degrees (+Z towards +X for θ > 0)."""
     a = math.radians(deg)
     c, s = math.cos(a), math.sin(a)
     return np.array([[c, 0.0, s], [0.0, 1.0, 0.0], [-s, 0.0, c]])
@@ -116,7 +117,7 @@ def heading_turn(vertices) -> Turn:
     deg, score = estimate_heading(v)
     if abs(deg) < DEADBAND_DEG or not score <= MAX_SCORE:
         return Turn(0.0, np.eye(3), np.zeros(3))
-    Q = _rot_y(-deg)
+    Q = rotation_about_y(-deg)
     w = v @ Q.T
     d = -0.5 * (w.min(0) + w.max(0))
     d[1] = 0.0  # a turn about +Y keeps the height and its centre
