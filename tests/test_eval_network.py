@@ -74,11 +74,12 @@ def test_sfpt_plugs_into_harness(tmp_path, shipped):
 def test_cli_runs_the_registered_method(tmp_path, capsys):
     assert main_eval(["--list"]) == 0
     listed = capsys.readouterr().out
-    for name in ("sfpt", "test-humanoids", "test-animals"):
+    for name in ("sfpt", "sfpt_heading", "test-humanoids", "test-animals"):
         assert name in listed
-    assert main_eval(["--datasets", "synthetic", "--methods", "rest,sfpt", "--limit", "3", "--batch-size", "2",
-                      "--out", str(tmp_path), "--quiet"]) == 0
-    assert "| sfpt | 3 |" in (tmp_path / "results.md").read_text()
+    assert main_eval(["--datasets", "synthetic", "--methods", "rest,sfpt,sfpt_heading", "--limit", "3",
+                      "--batch-size", "2", "--out", str(tmp_path), "--quiet"]) == 0
+    table = (tmp_path / "results.md").read_text()
+    assert "| sfpt | 3 |" in table and "| sfpt_heading | 3 |" in table
 
 
 def test_bad_weights_raise_input_error(tmp_path):

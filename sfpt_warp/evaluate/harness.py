@@ -327,6 +327,13 @@ def _register_builtins() -> None:
 
     register_method("sfpt_mirror", sfpt_mirror)
 
+    def sfpt_heading():  # the network with the heading correction (sfpt_warp.heading), as PoseTransfer runs it
+        from sfpt_warp.evaluate.network import SFPTMethod
+
+        return SFPTMethod(device="auto", name="sfpt_heading", heading=True)
+
+    register_method("sfpt_heading", sfpt_heading)
+
     def characters(groups):
         def make(args):
             from sfpt_warp.evaluate.datasets import character_pairs
