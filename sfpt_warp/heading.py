@@ -5,8 +5,8 @@ The network was trained on characters facing +Z at rest, and it is sensitive to 
 (validation, docs/results.md: the whole pair turned by 5° scores +3.6 % PMD on the anny bodies, by
 15° +25 %). A character's heading is read off its left-right mirror symmetry: the vertical plane
 through its vertex centroid across which the mesh best matches its mirror image (mean distance of
-each of ~800 mirrored vertices to its nearest vertex, a KD-tree; a 3° grid over ±``MAX_DEG`` refined by
-golden-section search). Front and back share that plane, so the declared front (+Z) picks the
+each of ~500 mirrored vertices to its nearest vertex: a KD-tree on the CPU, a brute-force
+nearest search with torch on a GPU; a 5° grid over ±``MAX_DEG`` refined by golden-section search). Front and back share that plane, so the declared front (+Z) picks the
 side: only turns within ±``MAX_DEG`` are found. The correction is applied only where it is clear:
 a turn of at least ``DEADBAND_DEG`` (the estimate on characters that face +Z exactly is within
 ±2.7° on the shared characters and anny bodies, docs/results.md) and a symmetry score (the best
@@ -43,6 +43,7 @@ MAX_SCORE = 0.5
 
 _SAMPLES = 500  # vertices used by the estimate (evenly spaced in the mesh's order)
 _GRID_DEG = 5.0
+_CHUNK = 16384  # vertices per brute-force block on a GPU (S × _CHUNK float64: 64 MB)
 
 
 def rotation_about_y(deg: float) -> np.ndarray:
@@ -52,23 +53,56 @@ def rotation_about_y(deg: float) -> np.ndarray:
     return np.array([[c, 0.0, s], [0.0, 1.0, 0.0], [-s, 0.0, c]])
 
 
-def estimate_heading(vertices) -> tuple[float, float]:
-    """(θ degrees, symmetry score) of a rest mesh (N, 3), +Y up: the turn about +Y of its mirror
-    plane from the YZ plane, within ±MAX_DEG, and the score (0 = a perfect mirror image; see the
-    module). Deterministic."""
+def _normal(deg: float) -> np.ndarray:
+    """(3,) the left-right axis (+X) turned about +Y by θ degrees: the mirror plane's normal."""
+    a = math.radians(deg)
+    return np.array([math.cos(a), 0.0, -math.sin(a)])
+
+
+def _kdtree_cost(v: np.ndarray, p: np.ndarray):
+    """cost(θ degrees) -> float: the mean distance of the samples ``p`` (S, 3) mirrored across the
+    plane of normal ``_normal(θ)`` through the origin to their nearest vertex of ``v`` (N, 3),
+    float64, with a KD-tree (CPU; ~0.3 ms a cost at S = 500)."""
     from scipy.spatial import cKDTree
 
+    tree = cKDTree(v)
+
+    def cost(deg: float) -> float:
+        n = _normal(deg)
+        return float(tree.query(p - 2.0 * np.outer(p @ n, n))[0].mean())
+    return cost
+
+
+def _brute_cost(v: np.ndarray, p: np.ndarray, device):
+    """The same cost as :func:`_kdtree_cost`, by brute force with torch on ``device`` (a GPU:
+    S × N squared distances in blocks of ``_CHUNK`` vertices pick each sample's nearest vertex, its
+    distance then taken exactly; float64, one host read a cost)."""
+    pt = torch.as_tensor(p, dtype=torch.float64, device=device)
+    vt = torch.as_tensor(v, dtype=torch.float64, device=device)
+    blocks = [(i, c, (c * c).sum(1)) for i, c in zip(range(0, len(vt), _CHUNK), vt.split(_CHUNK))]
+
+    def cost(deg: float) -> float:
+        n = pt.new_tensor(_normal(deg))
+        q = pt - 2.0 * (pt @ n)[:, None] * n
+        best = [(cc - 2.0 * (q @ c.T)).min(1) for _, c, cc in blocks]  # |q − v|² − |q|²
+        k = torch.stack([b.values for b in best]).argmin(0)  # (S,) each sample's block
+        idx = torch.stack([b.indices + i for (i, _, _), b in zip(blocks, best)]).gather(0, k[None])[0]
+        return float((q - vt[idx]).norm(dim=1).mean())
+    return cost
+
+
+def estimate_heading(vertices, device=None) -> tuple[float, float]:
+    """(θ degrees, symmetry score) of a rest mesh (N, 3), +Y up: the turn about +Y of its mirror
+    plane from the YZ plane, within ±MAX_DEG, and the score (0 = a perfect mirror image; see the
+    module). Deterministic. ``device``: where the nearest-vertex distances are computed (None or
+    "cpu": a KD-tree; a GPU: torch, the same search on the same float64 distances)."""
     v = np.asarray(vertices, dtype=np.float64).reshape(-1, 3)
     if len(v) < 4 or not np.isfinite(v).all():
         return 0.0, float("inf")
     v = v - v.mean(0)
     p = v[np.linspace(0, len(v) - 1, _SAMPLES).astype(np.int64)] if len(v) > _SAMPLES else v
-    tree = cKDTree(v)
-
-    def cost(deg: float) -> float:  # mean distance of the mirrored samples to the nearest vertex
-        a = math.radians(deg)
-        n = np.array([math.cos(a), 0.0, -math.sin(a)])  # the left-right axis turned by θ
-        return float(tree.query(p - 2.0 * np.outer(p @ n, n))[0].mean())
+    on_cpu = device is None or torch.device(device).type == "cpu"
+    cost = _kdtree_cost(v, p) if on_cpu else _brute_cost(v, p, device)
 
     grid = np.arange(-MAX_DEG, MAX_DEG + 1e-9, _GRID_DEG)
     costs = np.array([cost(g) for g in grid])
@@ -110,11 +144,12 @@ class Turn:
         return (p @ self.Q.T + self.d).astype(p.dtype, copy=False)
 
 
-def heading_turn(vertices) -> Turn:
+def heading_turn(vertices, device=None) -> Turn:
     """The :class:`Turn` that makes a rest mesh (N, 3) (network space) face +Z, or the identity
-    where the heading is within the dead band or not reliable (see the module)."""
+    where the heading is within the dead band or not reliable (see the module); ``device`` as in
+    :func:`estimate_heading`."""
     v = np.asarray(vertices, dtype=np.float64).reshape(-1, 3)
-    deg, score = estimate_heading(v)
+    deg, score = estimate_heading(v, device)
     if abs(deg) < DEADBAND_DEG or not score <= MAX_SCORE:
         return Turn(0.0, np.eye(3), np.zeros(3))
     Q = rotation_about_y(-deg)
@@ -131,9 +166,10 @@ def _turns_tensors(turns, like: torch.Tensor):
 
 
 def batch_turns(mesh) -> list[Turn]:
-    """One :class:`Turn` per mesh of a ``MeshBatch`` (its valid vertices; host work)."""
+    """One :class:`Turn` per mesh of a ``MeshBatch`` (its valid vertices; the estimate on the
+    batch's device)."""
     verts, n = mesh.verts.detach().cpu().numpy(), mesh.n_verts.cpu().numpy()
-    return [heading_turn(verts[b, : int(n[b])]) for b in range(len(verts))]
+    return [heading_turn(verts[b, : int(n[b])], mesh.verts.device) for b in range(len(verts))]
 
 
 def turn_mesh_batch(mesh, turns: list[Turn]):

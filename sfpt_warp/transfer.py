@@ -459,7 +459,7 @@ class PoseTransfer:
 
         for prep, role in ((src, "source"), (tgt, "target")):
             if prep.turn is None:
-                prep.turn = heading_turn(prep.net.vertices)
+                prep.turn = heading_turn(prep.net.vertices, self.device)
                 if prep.turn.active:
                     where = f"{prep.mesh.path}: " if prep.mesh.path else ""
                     msg = (f"the {role} faces {abs(prep.turn.deg):.1f}° off the front axis, towards "

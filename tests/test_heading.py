@@ -42,6 +42,25 @@ def test_the_heading_of_a_turned_body_is_found(deg):
     assert abs(est - deg) < 0.1 and score < 0.05  # the bundled bodies are mirror-symmetric
 
 
+def test_brute_force_distances_equal_the_kd_tree(device, monkeypatch):
+    """The GPU's nearest-vertex cost (torch, brute force, in blocks) equals the CPU's KD-tree one,
+    so the estimate is the same on every device."""
+    import sfpt_warp.heading as heading
+
+    v, _ = _body()
+    v = v @ _rot_y(11.0).T
+    v = v - v.mean(0)
+    p = v[::7]
+    monkeypatch.setattr(heading, "_CHUNK", 1000)  # several blocks (4,910 vertices)
+    tree, brute = heading._kdtree_cost(v, p), heading._brute_cost(v, p, device)
+    for deg in (-30.0, -3.3, 0.0, 10.7, 11.0, 29.0):
+        assert brute(deg) == pytest.approx(tree(deg), rel=1e-9, abs=1e-12)
+    est, score = estimate_heading(v, device)
+    ref, ref_score = estimate_heading(v)
+    assert abs(est - ref) < 1e-6 and score == pytest.approx(ref_score, rel=1e-6)
+    assert abs(est - 11.0) < 0.1
+
+
 def test_dead_band_and_asymmetric_meshes_are_left_alone():
     v, _ = _body("target_child.ply")
     assert not heading_turn(v).active and not heading_turn(v @ _rot_y(0.6 * DEADBAND_DEG).T).active
