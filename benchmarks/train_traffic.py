@@ -7,7 +7,8 @@ Builds one batch of the config's training stream (on the CPU; needs the data, do
 one training step (forward + losses, backward, gradient clipping + AdamW) under a
 ``TorchDispatchMode`` and adds up, per phase and per op, the bytes every non-view aten op writes
 (its outputs) and reads (its tensor inputs; a broadcast axis counted once), and the FLOPs of mm / addmm /
-bmm / baddbmm (torch's ``flop_counter`` formulas). The forward is split by module (encoder stacks,
+bmm / baddbmm (torch's ``flop_counter`` formulas); Warp launches count as their array inputs read
+and outputs written once ("warp:<kernel>"). The forward is split by module (encoder stacks,
 skinning predictor, decoder, losses, the rest); the backward by op. Both scale linearly with the
 batch, so the totals are also printed per sample.
 
@@ -38,7 +39,7 @@ from count_ops import _MATMULS, _label  # noqa: E402  (the same phase labelling 
 
 from sfpt_warp.batch import collate_pairs  # noqa: E402
 from sfpt_warp.losses import LossConfig, total_loss  # noqa: E402
-from sfpt_warp.model import SFPT  # noqa: E402
+from sfpt_warp.model import SFPT, set_ops_backend  # noqa: E402
 from sfpt_warp.train import TrainConfig, build_sources, fps_samples, sample_batch  # noqa: E402
 
 
@@ -82,6 +83,41 @@ class _Traffic(TorchDispatchMode):
         return out
 
 
+def _count_warp_launches(traffic: _Traffic) -> None:
+    """Add each Warp launch of the ``sfpt_kernels`` modules to ``traffic`` as op "warp:<kernel>":
+    its array inputs read once and its array outputs written once (the dispatch mode does not see
+    them)."""
+    import importlib
+    import pkgutil
+
+    import warp as wp
+
+    import sfpt_kernels
+    from sfpt_kernels._common import ArrayView
+
+    def size(a) -> int:
+        if not isinstance(a, (wp.array, ArrayView)):
+            return 0
+        n = 1
+        for s in a.shape:
+            n *= s
+        return n * wp.types.type_size_in_bytes(a.dtype)
+
+    for info in pkgutil.iter_modules(sfpt_kernels.__path__):
+        mod = importlib.import_module(f"sfpt_kernels.{info.name}")
+        if info.name.startswith("_") or not hasattr(mod, "launch"):
+            continue
+
+        def counted(kernel, dim, inputs, outputs, *args, _launch=mod.launch, **kwargs):
+            key = (traffic.phase[0], f"warp:{kernel.key}")
+            traffic.ops[key] += 1
+            traffic.read[key] += sum(map(size, inputs))
+            traffic.written[key] += sum(map(size, outputs))
+            return _launch(kernel, dim, inputs, outputs, *args, **kwargs)
+
+        mod.launch = counted
+
+
 def _sum(counter: collections.Counter, phase: str | None = None) -> float:
     return float(sum(v for (p, _), v in counter.items() if phase is None or p == phase))
 
@@ -94,7 +130,11 @@ def main(argv=None) -> int:
     ap.add_argument("--bandwidth-tbs", type=float, default=3.35, help="the card's memory bandwidth, TB/s")
     ap.add_argument("--tflops", type=float, default=495.0, help="the card's dense matrix rate, TFLOP/s")
     ap.add_argument("--top", type=int, default=12, help="rows of the per-op tables")
+    ap.add_argument("--ops-backend", default="auto", choices=["auto", "ops", "reference"],
+                    help="where the network's geometric ops and EdgeConv's max come from (sfpt_warp.model."
+                         "set_ops_backend): the Warp ops, or torch (reference) to compare")
     a = ap.parse_args(argv)
+    set_ops_backend(a.ops_backend)
     cfg = TrainConfig.from_json(a.config)
     sources = build_sources(cfg.sources, "train", cfg.seed, torch.device("cpu"))
     batch = collate_pairs(sample_batch(sources, cfg.mix, range(a.batch), cfg.seed, a.step), "cpu",
@@ -109,6 +149,7 @@ def main(argv=None) -> int:
     _label(model.decoder, "forward", "forward: transformation decoder", phase)
     cycle = not bool(batch.paired.all())
     traffic = _Traffic(phase)
+    _count_warp_launches(traffic)
     with traffic:
         out = model(batch, cycle=cycle)
         phase[0] = "losses"
@@ -123,7 +164,7 @@ def main(argv=None) -> int:
     nv = batch.tgt_rest.n_verts.float().mean().item(), batch.src_rest.n_verts.float().mean().item()
     print(f"## Memory traffic and matrix FLOPs of one training step ({Path(a.config).name}, batch {B}: "
           f"{int(batch.paired.sum())} paired, mean target / source vertices {nv[0]:.0f} / {nv[1]:.0f}, "
-          f"cycle pass {'on' if cycle else 'off'})\n")
+          f"cycle pass {'on' if cycle else 'off'}, ops backend {a.ops_backend})\n")
     print("| phase | ops (not views) | GB written | GB read | of the written: in tensors ≥ 64 MiB | GFLOP (matrix) |\n"
           "|---|---:|---:|---:|---:|---:|")
     phases = list(dict.fromkeys(p for p, _ in traffic.written))

@@ -11,6 +11,7 @@ All coordinates are in network space (+Y up, +Z front, height 1), as ``sfpt_warp
 
 from __future__ import annotations
 
+import functools
 from dataclasses import dataclass, replace
 from typing import Sequence
 
@@ -24,6 +25,7 @@ from sfpt_warp.mesh.fps import farthest_point_indices_batch
 from sfpt_warp.mesh.topology import unique_edges, vertex_normals
 
 __all__ = [
+    "Groups",
     "MeshBatch",
     "PairBatch",
     "collate_meshes",
@@ -31,6 +33,7 @@ __all__ = [
     "stack_meshes",
     "collate_characters",
     "collate_pairs",
+    "group_by_row",
     "vertex_normals_torch",
 ]
 
@@ -78,6 +81,12 @@ class MeshBatch:
     @property
     def device(self) -> torch.device:
         return self.verts.device
+
+    @functools.cached_property
+    def groups(self) -> "Groups":
+        """The EdgeConv messages grouped by receiving vertex (:func:`group_by_row` of ``nbr_dst``
+        over the B · N rows): made on first use, on the batch's device, and kept with the batch."""
+        return group_by_row(self.nbr_dst, self.batch_size * self.max_verts)
 
     def features(self) -> torch.Tensor:
         """(B, N, 6) network input: position then unit normal; padded rows zero."""
@@ -216,6 +225,27 @@ def _pad(arrays: Sequence[np.ndarray], length: int, dtype) -> np.ndarray:
     for b, a in enumerate(arrays):
         out[b, : len(a)] = a
     return out
+
+
+@dataclass(frozen=True)
+class Groups:
+    """Messages grouped by receiving row (CSR), for ``OPS.segment_max``: ``order`` (M,) int32
+    message indices sorted by row (stable: a row's messages in their original order), ``offsets``
+    (rows + 1,) int32 (row r's messages are ``order[offsets[r]:offsets[r + 1]]``)."""
+
+    order: torch.Tensor
+    offsets: torch.Tensor
+
+
+def group_by_row(dst: torch.Tensor, rows: int) -> Groups:
+    """:class:`Groups` of messages whose receiving rows are ``dst`` (M,) int32/int64 in [0, rows):
+    a stable sort and a binary search on ``dst``'s device, no host read (on the CPU a row
+    outside [0, rows) raises InputError)."""
+    if dst.device.type == "cpu" and dst.numel() and (int(dst.min()) < 0 or int(dst.max()) >= rows):
+        raise InputError(f"group_by_row: receiving rows outside [0, {rows})")
+    rows_sorted, order = torch.sort(dst, stable=True)
+    bounds = torch.arange(rows + 1, device=dst.device, dtype=dst.dtype)
+    return Groups(order.to(torch.int32), torch.searchsorted(rows_sorted, bounds, out_int32=True))
 
 
 def _graph(edges: Sequence[np.ndarray], n_verts: Sequence[int], N: int) -> tuple[np.ndarray, np.ndarray]:

@@ -3,7 +3,7 @@
 Everything works on padded batches (``sfpt_warp.batch.MeshBatch``): per-vertex tensors are
 (B, N, C) with a (B, N) validity mask, and every BatchNorm is *masked* (statistics over valid rows
 only), so padding never changes a result. The geometric steps (part centres, weighted Procrustes,
-LBS, edge lengths) go through :data:`OPS`, the one place that picks the Warp-backed torch ops of
+LBS, edge lengths, EdgeConv's max in training) go through :data:`OPS`, the one place that picks the Warp-backed torch ops of
 ``sfpt_warp.ops`` (falling back to the plain-torch ``sfpt_warp.reference`` while an op is missing).
 
 Shapes: B meshes, N vertices, K = 40 parts. Quaternions are xyzw, rotations act on column vectors,
@@ -53,7 +53,7 @@ __all__ = [
 # ----------------------------------------------------------------------------------------------
 # The one indirection to the geometric ops
 
-OP_NAMES = ("part_centroids", "lbs", "weighted_procrustes", "edge_length_loss")
+OP_NAMES = ("part_centroids", "lbs", "weighted_procrustes", "edge_length_loss", "segment_max")
 _BACKENDS = {"auto": ("sfpt_warp.ops", "sfpt_warp.reference"), "ops": ("sfpt_warp.ops",),
              "reference": ("sfpt_warp.reference",)}
 _backend = os.environ.get("SFPT_OPS_BACKEND", "auto")
@@ -358,6 +358,10 @@ class EdgeConv(nn.Module):
         msg = self.mlp.norms[0](F.relu(msg))
         for lin, bn in zip(self.mlp.linears[1:], self.mlp.norms[1:]):
             msg = bn(F.relu(lin(msg)))
+        if msg.requires_grad and msg.dtype in (torch.float32, torch.float64):  # (BatchNorm: float32 under autocast)
+            # OPS' (Warp) max keeps each maximum's message: a one-pass backward (sfpt_warp.ops.segment_max)
+            g = mesh.groups
+            return OPS.segment_max(msg, g.order, g.offsets).reshape(B, N, self.c_out)
         out = msg.new_zeros(B * N, self.c_out)
         idx = mesh.nbr_dst.unsqueeze(-1).expand(-1, self.c_out)
         out = out.scatter_reduce(0, idx, msg, reduce="amax", include_self=False)

@@ -8,6 +8,7 @@ Plain-torch equivalents with the same signatures live in ``sfpt_warp.reference``
 from .centroids import part_centroids
 from .edges import edge_length_loss
 from .procrustes import weighted_procrustes
+from .segment_max import segment_max
 from .skinning import lbs, lbs_sparse, quat_to_matrix, topk_weights
 
-__all__ = ["edge_length_loss", "lbs", "lbs_sparse", "part_centroids", "quat_to_matrix", "topk_weights", "weighted_procrustes"]
+__all__ = ["edge_length_loss", "lbs", "lbs_sparse", "part_centroids", "quat_to_matrix", "segment_max", "topk_weights", "weighted_procrustes"]
