@@ -5,8 +5,9 @@
 
 Builds one batch of the config's training stream (on the CPU; needs the data, docs/data.md), runs
 one training step (forward + losses, backward, gradient clipping + AdamW) under a
-``TorchDispatchMode`` and adds up, per phase and per op, the bytes every non-view aten op writes
-(its outputs) and reads (its tensor inputs; a broadcast axis counted once), and the FLOPs of mm / addmm /
+``TorchDispatchMode`` and adds up, per phase and per op, the bytes every aten op writes
+(its outputs) and reads (its tensor inputs; a broadcast axis counted once; views and bare
+allocations move nothing), and the FLOPs of mm / addmm /
 bmm / baddbmm (torch's ``flop_counter`` formulas); Warp launches count as their array inputs read
 and outputs written once ("warp:<kernel>"). The forward is split by module (encoder stacks,
 skinning predictor, decoder, losses, the rest); the backward by op. Both scale linearly with the
@@ -18,8 +19,9 @@ floors, per sample, against the measured step say whether the step is bound by m
 by arithmetic or by neither (then launches or waiting for data). The defaults are an H100 SXM's
 HBM3 bandwidth (3.35 TB/s) and its dense TF32 tensor rate (495 TFLOP/s; bf16: 989); real kernels
 reach 60–90 % of the first and far less of the second at these shapes, so the floors are optimistic.
-On the CPU the optimiser runs per tensor (on CUDA torch uses its multi-tensor path): its op count
-here is not the card's, its bytes are.
+The step counted is the card's: EdgeConv's fused ReLU + BatchNorm (CUDA only in training,
+``MaskedBatchNorm.fused_devices``) is switched on here too. On the CPU the optimiser runs per
+tensor (on CUDA torch uses its multi-tensor path): its op count here is not the card's, its bytes are.
 """
 
 from __future__ import annotations
@@ -39,7 +41,7 @@ from count_ops import _MATMULS, _label  # noqa: E402  (the same phase labelling 
 
 from sfpt_warp.batch import collate_pairs  # noqa: E402
 from sfpt_warp.losses import LossConfig, total_loss  # noqa: E402
-from sfpt_warp.model import SFPT, set_ops_backend  # noqa: E402
+from sfpt_warp.model import SFPT, MaskedBatchNorm, set_ops_backend  # noqa: E402
 from sfpt_warp.train import TrainConfig, build_sources, fps_samples, sample_batch  # noqa: E402
 
 
@@ -66,7 +68,7 @@ class _Traffic(TorchDispatchMode):
     def __torch_dispatch__(self, func, types, args=(), kwargs=None):
         kwargs = kwargs or {}
         out = func(*args, **kwargs)
-        if func.is_view:
+        if func.is_view or func._overloadpacket in _ALLOCATIONS:  # no data moved
             return out
         key = (self.phase[0], str(func._overloadpacket).replace("aten.", ""))
         outs = out if isinstance(out, (tuple, list)) else (out,)
@@ -118,6 +120,10 @@ def _count_warp_launches(traffic: _Traffic) -> None:
         mod.launch = counted
 
 
+_ALLOCATIONS = {torch.ops.aten.empty, torch.ops.aten.empty_like, torch.ops.aten.new_empty,
+                torch.ops.aten.empty_strided, torch.ops.aten.new_empty_strided}
+
+
 def _sum(counter: collections.Counter, phase: str | None = None) -> float:
     return float(sum(v for (p, _), v in counter.items() if phase is None or p == phase))
 
@@ -135,6 +141,7 @@ def main(argv=None) -> int:
                          "set_ops_backend): the Warp ops, or torch (reference) to compare")
     a = ap.parse_args(argv)
     set_ops_backend(a.ops_backend)
+    MaskedBatchNorm.fused_devices = ("cpu", "cuda")  # count the card's path (the fused ReLU + BatchNorm)
     cfg = TrainConfig.from_json(a.config)
     sources = build_sources(cfg.sources, "train", cfg.seed, torch.device("cpu"))
     batch = collate_pairs(sample_batch(sources, cfg.mix, range(a.batch), cfg.seed, a.step), "cpu",

@@ -53,7 +53,7 @@ __all__ = [
 # ----------------------------------------------------------------------------------------------
 # The one indirection to the geometric ops
 
-OP_NAMES = ("part_centroids", "lbs", "weighted_procrustes", "edge_length_loss", "segment_max")
+OP_NAMES = ("part_centroids", "lbs", "weighted_procrustes", "edge_length_loss", "segment_max", "relu_batchnorm")
 _BACKENDS = {"auto": ("sfpt_warp.ops", "sfpt_warp.reference"), "ops": ("sfpt_warp.ops",),
              "reference": ("sfpt_warp.reference",)}
 _backend = os.environ.get("SFPT_OPS_BACKEND", "auto")
@@ -273,6 +273,29 @@ class MaskedBatchNorm(nn.Module):
             return y.reshape(shape)
         return self._explicit(flat, mask).reshape(shape)
 
+    fused_devices = ("cuda",)
+    """Device types where :meth:`relu_forward` trains with the fused op. Not the CPU: there Warp runs
+    a kernel on one thread, and torch's multi-threaded ReLU + BatchNorm make a training step ~1.9×
+    faster (docs/kernels.md)."""
+
+    def relu_forward(self, x: torch.Tensor) -> torch.Tensor:
+        """``self(F.relu(x))`` for (R, C) rows that are all valid (EdgeConv's messages). Training on
+        one process with gradients, on a device of ``fused_devices``: the fused
+        ``OPS.relu_batchnorm`` (the ReLU's output never stored, sfpt_warp.ops.relu_batchnorm),
+        running statistics updated as torch does; elsewhere the plain path."""
+        flat = _full_precision(x)
+        if not (self.training and flat.device.type in self.fused_devices and flat.requires_grad and torch.is_grad_enabled() and flat.dim() == 2
+                and flat.shape[0] >= 2 and flat.dtype in (torch.float32, torch.float64) and flat.dtype == self.weight.dtype
+                and not _sync_batchnorm()):
+            return self(F.relu(x))
+        y, mean, var = OPS.relu_batchnorm(flat, self.weight, self.bias, self.eps)
+        with torch.no_grad():
+            n = flat.shape[0]
+            self.running_mean.lerp_(mean.to(self.running_mean.dtype), self.momentum)
+            self.running_var.lerp_((var * (n / (n - 1))).to(self.running_var.dtype), self.momentum)
+            self.num_batches_tracked += 1
+        return y
+
     def _explicit(self, flat: torch.Tensor, mask: torch.Tensor | None) -> torch.Tensor:
         """Training statistics by explicit formulas: data parallel (synchronised) or < 2 valid rows
         (where ``F.batch_norm`` refuses; the variance is then 0). flat: (R, C) → (R, C)."""
@@ -355,9 +378,9 @@ class EdgeConv(nn.Module):
         msg = own.index_select(0, mesh.nbr_dst).add_(nbr.index_select(0, mesh.nbr_src))  # (M, out)
         if inference:
             return self._inference(msg, mesh, B, N, folded, sign)
-        msg = self.mlp.norms[0](F.relu(msg))
+        msg = self.mlp.norms[0].relu_forward(msg)  # bn(relu(·)), fused in training
         for lin, bn in zip(self.mlp.linears[1:], self.mlp.norms[1:]):
-            msg = bn(F.relu(lin(msg)))
+            msg = bn.relu_forward(lin(msg))
         if msg.requires_grad and msg.dtype in (torch.float32, torch.float64):  # (BatchNorm: float32 under autocast)
             # OPS' (Warp) max keeps each maximum's message: a one-pass backward (sfpt_warp.ops.segment_max)
             g = mesh.groups

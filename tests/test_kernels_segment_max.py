@@ -118,24 +118,44 @@ def _two_meshes():
             (np.asarray(b.vertices, np.float32) * 0.7, np.asarray(b.faces))]
 
 
-def test_edgeconv_training_gradients_equal_with_either_op(device):
+def _stack_gradients(net, mesh, backend: str):
+    set_ops_backend(backend)
+    try:
+        net.zero_grad()
+        y = net(mesh)
+        loss = (y * torch.linspace(-1, 1, y.shape[-1], device=y.device, dtype=y.dtype)).square().mean()
+        loss.backward()
+    finally:
+        set_ops_backend("auto")
+    return loss.item(), [p.grad.double().clone() for p in net.parameters()]
+
+
+def _worst(grads, truth) -> float:
+    """Largest difference over the parameters, relative to each parameter's largest gradient."""
+    return max(float((g - t).abs().max() / t.abs().max()) for g, t in zip(grads, truth) if t.abs().max() > 1e-9)
+
+
+def test_edgeconv_training_gradients_equal_with_either_op(device, monkeypatch):
     """A GCU stack in training mode (BatchNorm on the messages, whose ReLU zeros tie at the max):
-    the loss and every parameter's gradient agree between the Warp op and torch's scatter_reduce."""
+    every parameter's gradient with the Warp ops (this max and the fused ReLU + BatchNorm) equals
+    torch's (scatter_reduce, F.relu + F.batch_norm) in float64, and in float32 is as close to
+    that float64 truth as torch's float32 (measured: 9e-4 against torch's 5e-2 relative to each
+    parameter's largest gradient: the fused BatchNorm sums in float64)."""
+    import copy
+    import dataclasses
+
+    from sfpt_warp.model import MaskedBatchNorm
+
+    monkeypatch.setattr(MaskedBatchNorm, "fused_devices", ("cpu", "cuda"))  # the fused ReLU + BatchNorm too
     mesh = collate_meshes(_two_meshes(), device)
+    mesh64 = dataclasses.replace(mesh, verts=mesh.verts.double(), normals=mesh.normals.double())
     torch.manual_seed(0)
     net = GCUStack().to(device).train()
-    grads, losses = {}, {}
-    for backend in ("ops", "reference"):
-        set_ops_backend(backend)
-        try:
-            net.zero_grad()
-            y = net(mesh)
-            loss = (y * torch.linspace(-1, 1, y.shape[-1], device=device)).square().mean()
-            loss.backward()
-        finally:
-            set_ops_backend("auto")
-        losses[backend] = loss.item()
-        grads[backend] = [p.grad.clone() for p in net.parameters()]
-    assert losses["ops"] == pytest.approx(losses["reference"], rel=1e-6)
-    for g_ops, g_ref in zip(grads["ops"], grads["reference"]):
-        torch.testing.assert_close(g_ops, g_ref, rtol=1e-4, atol=1e-6)
+    net64 = copy.deepcopy(net).double()
+    loss_ops, g_ops = _stack_gradients(copy.deepcopy(net64), mesh64, "ops")
+    loss_ref, truth = _stack_gradients(copy.deepcopy(net64), mesh64, "reference")
+    assert loss_ops == pytest.approx(loss_ref, rel=1e-12) and _worst(g_ops, truth) < 1e-9
+    loss32, g32 = _stack_gradients(copy.deepcopy(net), mesh, "ops")
+    _, g32_ref = _stack_gradients(copy.deepcopy(net), mesh, "reference")
+    assert loss32 == pytest.approx(loss_ref, rel=1e-5)
+    assert _worst(g32, truth) <= max(_worst(g32_ref, truth), 5e-3)
