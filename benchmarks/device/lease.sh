@@ -19,7 +19,7 @@ mkdir -p "$out"
 nvidia-smi --query-gpu=name,memory.total,driver_version --format=csv,noheader
 if [ "${CUDA_TESTS:-1}" = 1 ]; then  # CUDA_TESTS=0: skip the CUDA tests and the graph check (a short lease)
 timeout 100 python3 -m pytest -q -p no:cacheprovider tests/test_bridge.py tests/test_batch.py tests/test_kernels_centroids.py \
-  tests/test_kernels_skinning.py tests/test_kernels_edges.py tests/test_kernels_procrustes.py tests/test_kernels_segment_max.py tests/test_mesh_closest.py tests/test_refine.py tests/test_source_fit.py tests/test_cycle.py tests/test_upright.py tests/test_model.py tests/test_model_inference.py tests/test_mirror.py tests/test_heading.py \
+  tests/test_kernels_skinning.py tests/test_kernels_edges.py tests/test_kernels_procrustes.py tests/test_kernels_segment_max.py tests/test_kernels_relu_batchnorm.py tests/test_mesh_closest.py tests/test_refine.py tests/test_source_fit.py tests/test_cycle.py tests/test_upright.py tests/test_model.py tests/test_model_inference.py tests/test_mirror.py tests/test_heading.py \
   -k cuda --tb=short 2>&1 | grep -v '^Module' > "$out/cuda_tests_full.txt"
 grep -E "^E |FAILED|passed|failed" "$out/cuda_tests_full.txt" | cut -c1-300 | tail -40 | tee "$out/cuda_tests.txt"
 timeout 120 python3 benchmarks/device/refine_graph_check.py 2>&1 | grep -v "^Module" | tail -14 | tee "$out/refine_graph.txt"
