@@ -42,16 +42,22 @@ ROWS = 256
 
 
 @wp.kernel
-def moments_kernel(x: wp.array2d(dtype=Any), sums: wp.array2d(dtype=wp.float64)):
+def moments_kernel(u: wp.array2d(dtype=Any), x: wp.array2d(dtype=Any), relu_u: int,
+                   sums: wp.array2d(dtype=wp.float64)):
+    """sums[:, c] += [Σ u', Σ u' · r] over a block of rows, r = max(x, 0) and u' = max(u, 0) if
+    ``relu_u`` else u: the forward's [Σ r, Σ r²] (u = x) and the backward's [Σ g, Σ g · r] (u = g)."""
     blk, c = wp.tid()
     start = blk * ROWS
     end = wp.min(start + ROWS, x.shape[0])
+    zero = type(x[0, 0])(0.0)
     s = wp.float64(0.0)
     q = wp.float64(0.0)
     for i in range(start, end):
-        r = wp.float64(wp.max(x[i, c], type(x[i, c])(0.0)))
-        s += r
-        q += r * r
+        ui = u[i, c]
+        if relu_u != 0:
+            ui = wp.max(ui, zero)
+        s += wp.float64(ui)
+        q += wp.float64(ui) * wp.float64(wp.max(x[i, c], zero))
     wp.atomic_add(sums, 0, c, s)
     wp.atomic_add(sums, 1, c, q)
 
@@ -61,21 +67,6 @@ def normalise_kernel(x: wp.array2d(dtype=Any), coef: wp.array2d(dtype=Any), y: w
     i, c = wp.tid()
     v = x[i, c]
     y[i, c] = wp.max(v, type(v)(0.0)) * coef[0, c] + coef[1, c]
-
-
-@wp.kernel
-def grad_moments_kernel(g: wp.array2d(dtype=Any), x: wp.array2d(dtype=Any), sums: wp.array2d(dtype=wp.float64)):
-    blk, c = wp.tid()
-    start = blk * ROWS
-    end = wp.min(start + ROWS, x.shape[0])
-    s = wp.float64(0.0)
-    q = wp.float64(0.0)
-    for i in range(start, end):
-        gi = wp.float64(g[i, c])
-        s += gi
-        q += gi * wp.float64(wp.max(x[i, c], type(x[i, c])(0.0)))
-    wp.atomic_add(sums, 0, c, s)
-    wp.atomic_add(sums, 1, c, q)
 
 
 @wp.kernel
@@ -135,9 +126,8 @@ for _s, *_ in PRECISIONS:
     _v = wp.array(dtype=_s)
     wp.overload(forward_coefficients_kernel, {"weight": _v, "bias": _v, "coef": _a})
     wp.overload(backward_coefficients_kernel, {"weight": _v, "coef": _a, "grad_weight": _v, "grad_bias": _v})
-    wp.overload(moments_kernel, {"x": _a})
+    wp.overload(moments_kernel, {"u": _a, "x": _a})
     wp.overload(normalise_kernel, {"x": _a, "coef": _a, "y": _a})
-    wp.overload(grad_moments_kernel, {"g": _a, "x": _a})
     wp.overload(grad_input_kernel, {"g": _a, "x": _a, "coef": _a, "gx": _a})
 
 
@@ -147,7 +137,7 @@ def _blocks(m: int) -> int:
 
 def moments(x, sums, stream=None) -> None:
     """sums (2, C) float64 += [Σ_i max(x_ic, 0), Σ_i max(x_ic, 0)²] over the rows of x (M, C)."""
-    launch(moments_kernel, (_blocks(x.shape[0]), x.shape[1]), [x], [sums], device=x.device, stream=stream)
+    launch(moments_kernel, (_blocks(x.shape[0]), x.shape[1]), [x, x, 1], [sums], device=x.device, stream=stream)
 
 
 def forward_coefficients(sums, weight, bias, n_rows: int, eps: float, coef, stats, stream=None) -> None:
@@ -172,7 +162,7 @@ def normalise(x, coef, y, stream=None) -> None:
 
 def grad_moments(g, x, sums, stream=None) -> None:
     """sums (2, C) float64 += [Σ_i g_ic, Σ_i g_ic · max(x_ic, 0)]."""
-    launch(grad_moments_kernel, (_blocks(x.shape[0]), x.shape[1]), [g, x], [sums], device=x.device, stream=stream)
+    launch(moments_kernel, (_blocks(x.shape[0]), x.shape[1]), [g, x, 0], [sums], device=x.device, stream=stream)
 
 
 def grad_input(g, x, coef, gx, stream=None) -> None:
