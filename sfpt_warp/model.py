@@ -3,8 +3,9 @@
 Everything works on padded batches (``sfpt_warp.batch.MeshBatch``): per-vertex tensors are
 (B, N, C) with a (B, N) validity mask, and every BatchNorm is *masked* (statistics over valid rows
 only), so padding never changes a result. The geometric steps (part centres, weighted Procrustes,
-LBS, edge lengths, EdgeConv's max in training) go through :data:`OPS`, the one place that picks the Warp-backed torch ops of
-``sfpt_warp.ops`` (falling back to the plain-torch ``sfpt_warp.reference`` while an op is missing).
+LBS, edge lengths) and, in training, EdgeConv's max and its messages' ReLU + BatchNorm go through
+:data:`OPS`, the one place that picks the Warp-backed torch ops of ``sfpt_warp.ops`` (falling back
+to the plain-torch ``sfpt_warp.reference`` while an op is missing).
 
 Shapes: B meshes, N vertices, K = 40 parts. Quaternions are xyzw, rotations act on column vectors,
 part transforms act about part centres: ``v' = R_k (v − C_k) + C_k + t_k`` (docs/conventions.md).
@@ -284,9 +285,10 @@ class MaskedBatchNorm(nn.Module):
         ``OPS.relu_batchnorm`` (the ReLU's output never stored, sfpt_warp.ops.relu_batchnorm),
         running statistics updated as torch does; elsewhere the plain path."""
         flat = _full_precision(x)
-        if not (self.training and flat.device.type in self.fused_devices and flat.requires_grad and torch.is_grad_enabled() and flat.dim() == 2
-                and flat.shape[0] >= 2 and flat.dtype in (torch.float32, torch.float64) and flat.dtype == self.weight.dtype
-                and not _sync_batchnorm()):
+        fused = (self.training and torch.is_grad_enabled() and flat.requires_grad and flat.dim() == 2
+                 and flat.shape[0] >= 2 and flat.device.type in self.fused_devices
+                 and flat.dtype in (torch.float32, torch.float64) and flat.dtype == self.weight.dtype)
+        if not fused or _sync_batchnorm():  # data parallel: the synchronised statistics of forward()
             return self(F.relu(x))
         y, mean, var = OPS.relu_batchnorm(flat, self.weight, self.bias, self.eps)
         with torch.no_grad():
