@@ -5,7 +5,7 @@
 ``sfpt_warp.reference.segment_max`` is that). What differs is the backward, and the memory it
 needs: torch's saves the (M, C) messages and the (R, C) result and, to split the gradient
 between tied messages, compares every message with its row's maximum again, counts the ties and
-divides (about eight passes over (M, C) tensors: a third of a training step's memory traffic
+divides (about eight passes over (M, C) tensors: a fifth of a training step's memory traffic
 in the EdgeConv backward, ``benchmarks/train_traffic.py``); this one keeps the winner of each
 (row, channel) from the forward, an (R, C) int32 tensor, and writes the (M, C) gradient in one
 pass. Ties give the whole gradient to the first tied message in the CSR order (torch's gives each
