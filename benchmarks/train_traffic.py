@@ -28,7 +28,7 @@ from __future__ import annotations
 
 import argparse
 import collections
-import functools
+import contextlib
 import sys
 from pathlib import Path
 
@@ -85,10 +85,11 @@ class _Traffic(TorchDispatchMode):
         return out
 
 
-def _count_warp_launches(traffic: _Traffic) -> None:
-    """Add each Warp launch of the ``sfpt_kernels`` modules to ``traffic`` as op "warp:<kernel>":
-    its array inputs read once and its array outputs written once (the dispatch mode does not see
-    them)."""
+@contextlib.contextmanager
+def _counting_warp_traffic(traffic: _Traffic):
+    """Add each Warp launch of the ``sfpt_kernels`` modules to ``traffic`` as op "warp:<kernel>"
+    while the context is open: its array inputs read once and its array outputs written once (the
+    dispatch mode does not see them)."""
     import importlib
     import pkgutil
 
@@ -105,19 +106,26 @@ def _count_warp_launches(traffic: _Traffic) -> None:
             n *= s
         return n * wp.types.type_size_in_bytes(a.dtype)
 
-    for info in pkgutil.iter_modules(sfpt_kernels.__path__):
-        mod = importlib.import_module(f"sfpt_kernels.{info.name}")
-        if info.name.startswith("_") or not hasattr(mod, "launch"):
-            continue
-
-        def counted(kernel, dim, inputs, outputs, *args, _launch=mod.launch, **kwargs):
+    def counted(launch):
+        def f(kernel, dim, inputs, outputs, *args, **kwargs):
             key = (traffic.phase[0], f"warp:{kernel.key}")
             traffic.ops[key] += 1
             traffic.read[key] += sum(map(size, inputs))
             traffic.written[key] += sum(map(size, outputs))
-            return _launch(kernel, dim, inputs, outputs, *args, **kwargs)
+            return launch(kernel, dim, inputs, outputs, *args, **kwargs)
+        return f
 
-        mod.launch = counted
+    saved = {}
+    for info in pkgutil.iter_modules(sfpt_kernels.__path__):
+        mod = importlib.import_module(f"sfpt_kernels.{info.name}")
+        if not info.name.startswith("_") and hasattr(mod, "launch"):
+            saved[mod] = mod.launch
+            mod.launch = counted(mod.launch)
+    try:
+        yield
+    finally:
+        for mod, launch in saved.items():
+            mod.launch = launch
 
 
 _ALLOCATIONS = {torch.ops.aten.empty, torch.ops.aten.empty_like, torch.ops.aten.new_empty,
@@ -156,8 +164,7 @@ def main(argv=None) -> int:
     _label(model.decoder, "forward", "forward: transformation decoder", phase)
     cycle = not bool(batch.paired.all())
     traffic = _Traffic(phase)
-    _count_warp_launches(traffic)
-    with traffic:
+    with _counting_warp_traffic(traffic), traffic:
         out = model(batch, cycle=cycle)
         phase[0] = "losses"
         loss, _ = total_loss(out, batch, loss_cfg)
