@@ -89,7 +89,7 @@ class _Traffic(TorchDispatchMode):
 def _counting_warp_traffic(traffic: _Traffic):
     """Add each Warp launch of the ``sfpt_kernels`` modules to ``traffic`` as op "warp:<kernel>"
     while the context is open: its array inputs read once and its array outputs written once (the
-    dispatch mode does not see them)."""
+    dispatch mode does not see them; an array passed twice counts once)."""
     import importlib
     import pkgutil
 
@@ -106,12 +106,20 @@ def _counting_warp_traffic(traffic: _Traffic):
             n *= s
         return n * wp.types.type_size_in_bytes(a.dtype)
 
+    def distinct(arrays):  # an array passed twice (the same memory) is read once
+        seen = {}
+        for a in arrays:
+            if isinstance(a, (wp.array, ArrayView)):
+                ptr = a.ptr if isinstance(a, wp.array) else a.descriptor.data
+                seen[(ptr, tuple(a.shape))] = a
+        return seen.values()
+
     def counted(launch):
         def f(kernel, dim, inputs, outputs, *args, **kwargs):
             key = (traffic.phase[0], f"warp:{kernel.key}")
             traffic.ops[key] += 1
-            traffic.read[key] += sum(map(size, inputs))
-            traffic.written[key] += sum(map(size, outputs))
+            traffic.read[key] += sum(map(size, distinct(inputs)))
+            traffic.written[key] += sum(map(size, distinct(outputs)))
             return launch(kernel, dim, inputs, outputs, *args, **kwargs)
         return f
 

@@ -54,6 +54,7 @@ def test_train_traffic_counts_bytes_against_hand_counts():
     msg = torch.randn(6, 4)
     grp = group_by_row(torch.tensor([0, 1, 0, 2, 1, 0]), 3)
     ops.segment_max(msg, grp.order, grp.offsets)  # the kernels loaded outside the count
+    ops.relu_batchnorm(msg, torch.ones(4), torch.zeros(4))
     with _counting_warp_traffic(traffic), traffic:
         y = torch.nn.functional.linear(x, w, b)  # addmm: writes 7·3 floats, reads 7·5 + 3·5 + 3
         phase[0] = "b"
@@ -62,6 +63,8 @@ def test_train_traffic_counts_bytes_against_hand_counts():
         torch.zeros(1, 3).scatter_reduce(0, idx, y, reduce="amax")  # the expanded index: 7 int64
         phase[0] = "warp"
         ops.segment_max(msg, grp.order, grp.offsets)
+        phase[0] = "bn"
+        ops.relu_batchnorm(msg, torch.ones(4), torch.zeros(4))  # its moments kernel gets x twice
     f4 = 4
     assert traffic.written[("a", "addmm")] == 21 * f4
     assert traffic.read[("a", "addmm")] == (35 + 15 + 3) * f4
@@ -72,5 +75,7 @@ def test_train_traffic_counts_bytes_against_hand_counts():
     key = ("warp", "warp:segment_max_kernel")
     assert traffic.ops[key] == 1
     assert traffic.read[key] == (24 + 6 + 4) * f4 and traffic.written[key] == (12 + 12) * f4
+    key = ("bn", "warp:moments_kernel")  # x passed as both of its inputs: read once
+    assert traffic.read[key] == 24 * f4 and traffic.written[key] == 2 * 4 * 8
     import sfpt_kernels.segment_max as K
     assert K.launch.__module__ == "sfpt_kernels._common"  # restored after the context
