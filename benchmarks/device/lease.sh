@@ -9,14 +9,7 @@
 set -uo pipefail
 minutes=${1:-7}
 source benchmarks/device/paths.sh || exit 1
-sfpt_install .gpuwhl_min
-tar xzf .annyslim/anny-slim.tar.gz -C "$site"
-mkdir -p "$gpu_data" && tar xzf .gpuz/gpu.tar.gz -C "$gpu_data"
-export SFPT_TEST_DEVICES=cuda
-sfpt_data_env  # the anny cache etc. for the tests that build bodies (the slim anny has no mesh data)
-out=${OUT:-device_out}
-mkdir -p "$out"
-nvidia-smi --query-gpu=name,memory.total,driver_version --format=csv,noheader
+sfpt_lease_setup  # wheels, anny, data, CUDA-only tests, $out (paths.sh)
 if [ "${CUDA_TESTS:-1}" = 1 ]; then  # CUDA_TESTS=0: skip the CUDA tests and the graph check (a short lease)
 timeout 100 python3 -m pytest -q -p no:cacheprovider tests/test_bridge.py tests/test_batch.py tests/test_kernels_centroids.py \
   tests/test_kernels_skinning.py tests/test_kernels_edges.py tests/test_kernels_procrustes.py tests/test_kernels_segment_max.py tests/test_kernels_relu_batchnorm.py tests/test_mesh_closest.py tests/test_refine.py tests/test_source_fit.py tests/test_cycle.py tests/test_upright.py tests/test_model.py tests/test_model_inference.py tests/test_mirror.py tests/test_heading.py \

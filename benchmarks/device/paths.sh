@@ -27,3 +27,18 @@ sfpt_install() {
   python3 -m pip install -q --no-index --no-deps --no-compile --target "$site" "$1"/*.whl
   ln -sfn "$PWD/kernels" "$site/sfpt_kernels"  # the kernels/ directory is imported as sfpt_kernels
 }
+
+# The second call of a lease (lease.sh, quick.sh), carrying .gpuwhl_min, .annyslim and .gpuz:
+# installs the wheels and the slim anny, unpacks the data, makes the tests run on CUDA only with
+# the data settings, and sets $out (the results folder, $OUT on the machine).
+sfpt_lease_setup() {
+  sfpt_install .gpuwhl_min
+  tar xzf .annyslim/anny-slim.tar.gz -C "$site"
+  mkdir -p "$gpu_data" && tar xzf .gpuz/gpu.tar.gz -C "$gpu_data"
+  export SFPT_TEST_DEVICES=cuda
+  sfpt_data_env  # the anny cache etc. for the tests that build bodies (the slim anny has no mesh data)
+  out=${OUT:-device_out}
+  mkdir -p "$out"
+  nvidia-smi --query-gpu=name,memory.total,driver_version --format=csv,noheader
+}
+

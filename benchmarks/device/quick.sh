@@ -7,14 +7,7 @@
 set -uo pipefail
 minutes=${1:-0}
 source benchmarks/device/paths.sh || exit 1
-sfpt_install .gpuwhl_min
-tar xzf .annyslim/anny-slim.tar.gz -C "$site"
-mkdir -p "$gpu_data" && tar xzf .gpuz/gpu.tar.gz -C "$gpu_data"
-export SFPT_TEST_DEVICES=cuda
-sfpt_data_env
-out=${OUT:-device_out}
-mkdir -p "$out"
-nvidia-smi --query-gpu=name,memory.total,driver_version --format=csv,noheader
+sfpt_lease_setup  # wheels, anny, data, CUDA-only tests, $out (paths.sh)
 timeout 120 python3 -m pytest -q -p no:cacheprovider tests/test_kernels_segment_max.py tests/test_kernels_relu_batchnorm.py \
   tests/test_heading.py tests/test_source_fit.py -k cuda --tb=short 2>&1 | grep -v '^Module' > "$out/cuda_tests_quick_full.txt"
 grep -E "^E |FAILED|passed|failed" "$out/cuda_tests_quick_full.txt" | cut -c1-300 | tail -30 | tee "$out/cuda_tests_quick.txt"
