@@ -125,3 +125,39 @@ def test_rest_only_characters(shared_dir):
     assert len(chars) == 6
     for ch in chars:
         assert np.isfinite(ch.rest).all() and abs(np.ptp(ch.rest[:, 1]) - 1) < 1e-5
+
+
+@pytest.mark.shared
+def test_character_pair_source(shared_dir):
+    from sfpt_warp.data.sources import make_source
+    from sfpt_warp.data.splits import TEST_GROUPS, VAL_GROUPS, get_split
+
+    src = make_source({"kind": "character_pairs", "cross": 0.5, "shared_dir": str(shared_dir)}, "train")
+    groups = get_split("train", shared_dir=shared_dir).character_groups
+    train_files = set(C.all_files(groups))
+    assert train_files.isdisjoint(C.all_files(TEST_GROUPS + VAL_GROUPS))
+    # only the train split's characters; every pair in both directions
+    assert {f for p, _ in src.self_pairs + src.cross_pairs for f in (p.a, p.b)} <= train_files
+    assert len(src.cross_pairs) == 2 * len(C.gt_pairs(groups))
+    assert all(p.a == p.b for p, _ in src.self_pairs) and len(src.self_pairs) >= 15
+    a = src.sample(6, np.random.default_rng(3))
+    b = src.sample_each([np.random.default_rng(3 + i) for i in range(6)])
+    c = src.sample(6, np.random.default_rng(3))
+    for s, s2 in zip(a, c):  # the same rng state, the same samples
+        assert s.meta == s2.meta
+        np.testing.assert_array_equal(s.tgt_posed, s2.tgt_posed)
+    kinds = set()
+    for s in a + b:
+        assert s.paired and s.tgt_posed.shape == s.tgt.rest.shape and np.isfinite(s.tgt_posed).all()
+        assert s.tgt.labels is not None and s.src.labels is not None
+        assert set(s.meta["pair"]) <= train_files and s.tgt.name == s.meta["pair"][1].rsplit(".", 1)[0]
+        if s.src.name == s.tgt.name:  # a self pair: the ground truth is the source's own pose
+            np.testing.assert_array_equal(s.tgt_posed, s.src_posed)
+            kinds.add("self")
+        else:
+            kinds.add("cross")
+    assert kinds == {"self", "cross"}
+    only_self = make_source({"kind": "character_pairs", "cross": 0.0, "shared_dir": str(shared_dir)}, "train")
+    assert all(s.src.name == s.tgt.name for s in only_self.sample(4, np.random.default_rng(0)))
+    with pytest.raises(InputError, match="cross"):
+        make_source({"kind": "character_pairs", "cross": 1.5, "shared_dir": str(shared_dir)}, "train")

@@ -21,7 +21,7 @@ def test_config_is_consistent(path):
     cfg = TrainConfig.from_json(path)  # unknown keys are an InputError
     assert cfg.sources and set(cfg.mix) <= set(cfg.sources), (cfg.mix, list(cfg.sources))
     assert abs(sum(cfg.mix.values()) - 1.0) < 1e-6
-    assert all(spec.get("kind") in ("anny", "rest_only", "toy") for spec in cfg.sources.values())
+    assert all(spec.get("kind") in ("anny", "rest_only", "character_pairs", "toy") for spec in cfg.sources.values())
     assert all(spec.get("kind") == "anny" for spec in cfg.val_sources.values())
     assert set(cfg.freeze) <= set(FREEZABLE) and set(cfg.norm_eval) <= set(FREEZABLE)
     assert not set(cfg.freeze) >= set(FREEZABLE), "everything frozen: nothing would train"

@@ -16,6 +16,11 @@ state gives the same samples, which makes resumed training reproduce its data st
   split's rigged characters (``characters_pack`` file, or read from the shared folder) and
   stylized anny bodies, half and half (``character_fraction``); ``remesh``, ``mirror`` and
   ``heading`` as for ``anny``.
+- ``character_pairs``: rigged characters of the split posed by their own clips, with ground
+  truth: the ground-truth pairs of the split's groups (two characters of one skeleton in the same
+  clip and time, either direction) with probability ``cross``, else a character onto itself (a
+  self pair: the target is the source's own rest, its ground truth the source's pose). Needs the
+  shared folder (``shared_dir`` or $SFPT_SHARED_DIR); ``mirror`` and ``heading`` as for ``anny``.
 - ``toy``: procedural capsule characters (sfpt_warp.data.toy), for tests and smoke runs.
 
 Where the files come from: ``bank`` (the retargeted motion bank, ``benchmarks/build_motion_bank.py``;
@@ -195,6 +200,52 @@ class RestOnlySource:
         return out
 
 
+class CharacterPairSource:
+    """Paired rigged characters of a split: ground-truth pairs and self pairs (module docstring)."""
+
+    def __init__(self, split: str, seed: int, device: str, shared_dir: str | None = None, cross: float = 0.5,
+                 mirror: float = 0.0, heading: float = 0.0):
+        from .augment import PairAugment
+        from .characters import GtPair, get_group, pair_clips
+        from .splits import get_split
+
+        if not 0.0 <= float(cross) <= 1.0:
+            raise InputError(f"character_pairs: cross must be a probability in [0, 1], got {cross}")
+        self.shared_dir = shared_dir or os.environ.get("SFPT_SHARED_DIR")
+        if not self.shared_dir:
+            raise InputError("character_pairs needs the shared data folder: pass shared_dir or set $SFPT_SHARED_DIR")
+        groups = [get_group(g) for g in get_split(split, shared_dir=self.shared_dir).character_groups]
+        self.cross_pairs = [(p, swap) for g in groups for p in g.pairs for swap in (False, True)]
+        self.self_pairs = [(GtPair(f, f, "exact"), False) for g in groups for f in g.files]
+        self.clips = {}
+        for p, _ in self.cross_pairs + self.self_pairs:  # pairs no clip poses are dropped
+            if p not in self.clips:
+                self.clips[p] = pair_clips(p, self.shared_dir)
+        self.cross_pairs = [x for x in self.cross_pairs if self.clips[x[0]]]
+        self.self_pairs = [x for x in self.self_pairs if self.clips[x[0]]]
+        if not self.self_pairs:
+            raise InputError(f"character_pairs: no animated character in the {split} split")
+        self.cross = float(cross) if self.cross_pairs else 0.0
+        self.augment = PairAugment(mirror, heading)
+
+    def _one(self, rng: np.random.Generator) -> PairSample:
+        from .characters import clip_time_range, pair_sample
+
+        pool = self.cross_pairs if rng.uniform() < self.cross else self.self_pairs
+        pair, swap = pool[int(rng.integers(len(pool)))]
+        clips = self.clips[pair]
+        clip = clips[int(rng.integers(len(clips)))]
+        t0, t1 = clip_time_range(pair, clip, self.shared_dir)
+        t = float(rng.uniform(t0, t1)) if t1 > t0 else float(t0)
+        return pair_sample(pair, clip, t, self.shared_dir, swap=swap)
+
+    def sample(self, n: int, rng: np.random.Generator) -> list[PairSample]:
+        return self.augment([self._one(rng) for _ in range(n)], [rng] * n)
+
+    def sample_each(self, rngs: list[np.random.Generator]) -> list[PairSample]:
+        return self.augment([self._one(r) for r in rngs], rngs)
+
+
 def make_source(spec: dict, split: str = "train", seed: int = 0, device: str = "cpu"):
     """Build the source that ``spec`` describes for ``split`` (train / val / test)."""
     spec = dict(spec)
@@ -209,7 +260,9 @@ def make_source(spec: dict, split: str = "train", seed: int = 0, device: str = "
         return AnnySource(split, seed, device, **spec)
     if kind == "rest_only":
         return RestOnlySource(split, seed, device, **spec)
-    raise InputError(f"unknown data source kind {kind!r} (anny, rest_only, toy)")
+    if kind == "character_pairs":
+        return CharacterPairSource(split, seed, device, **spec)
+    raise InputError(f"unknown data source kind {kind!r} (anny, rest_only, character_pairs, toy)")
 
 
 def main(argv=None) -> int:
