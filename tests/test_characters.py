@@ -161,3 +161,13 @@ def test_character_pair_source(shared_dir):
     assert all(s.src.name == s.tgt.name for s in only_self.sample(4, np.random.default_rng(0)))
     with pytest.raises(InputError, match="cross"):
         make_source({"kind": "character_pairs", "cross": 1.5, "shared_dir": str(shared_dir)}, "train")
+
+
+def test_character_pair_source_needs_the_shared_folder(monkeypatch, tmp_path):
+    from sfpt_warp.data.sources import make_source
+
+    monkeypatch.delenv("SFPT_SHARED_DIR", raising=False)
+    with pytest.raises(InputError, match="shared data folder"):
+        make_source({"kind": "character_pairs"}, "train")
+    with pytest.raises(InputError, match="not found"):  # a folder without the data in it
+        make_source({"kind": "character_pairs", "shared_dir": str(tmp_path)}, "train")
