@@ -428,14 +428,18 @@ class EdgeConv(nn.Module):
         ``max_j bn(relu(z_j)) = bn(relu(max_j z_j))`` where s ≥ 0 and ``bn(relu(min_j z_j))`` where
         s < 0; the min is taken as the max of the exactly negated channel (weight rows × −1; the
         sign of s is the sign of the BatchNorm weight).
+
+        The last layer's bias is added after the max, on the N vertices instead of the M messages
+        (``max_j (a_j + b) = max_j a_j + b``; every valid vertex has a message, its self-loop), and
+        the ReLUs run in place on the messages, which nothing else holds: two fewer (M, C) passes.
         """
         norms = self.mlp.norms
-        for w, b in folded:
-            msg = F.linear(F.relu(msg), w, b)
+        for i, (w, b) in enumerate(folded):
+            msg = F.linear(msg.relu_(), w, b if i + 1 < len(folded) else None)
         out = msg.new_zeros(B * N, self.c_out)
         idx = mesh.nbr_dst.unsqueeze(-1).expand(-1, self.c_out)
-        out = out.scatter_reduce(0, idx, msg, reduce="amax", include_self=False) * sign
-        return norms[-1](F.relu(out), mesh.mask.reshape(B * N), mesh.valid_rows).reshape(B, N, self.c_out)
+        out = out.scatter_reduce_(0, idx, msg, reduce="amax", include_self=False).add_(folded[-1][1]).mul_(sign)
+        return norms[-1](out.relu_(), mesh.mask.reshape(B * N), mesh.valid_rows).reshape(B, N, self.c_out)
 
 
 class GCU(nn.Module):
