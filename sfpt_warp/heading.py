@@ -6,8 +6,9 @@ The network was trained on characters facing +Z at rest, and it is sensitive to 
 15° +25 %). A character's heading is read off its left-right mirror symmetry: the vertical plane
 through its vertex centroid across which the mesh best matches its mirror image (mean distance of
 each of ~500 mirrored vertices to its nearest vertex: a KD-tree on the CPU, a brute-force
-nearest search with torch on a GPU; a 5° grid over ±``MAX_DEG`` refined by golden-section search). Front and back share that plane, so the declared front (+Z) picks the
-side: only turns within ±``MAX_DEG`` are found. The correction is applied only where it is clear:
+nearest search with torch on a GPU; a 5° grid over ±``MAX_DEG``, its 13 angles in one
+evaluation, refined by golden-section search: 18 evaluations, on a GPU one host read each). Front
+and back share that plane, so the declared front (+Z) picks the side: only turns within ±``MAX_DEG`` are found. The correction is applied only where it is clear:
 a turn of at least ``DEADBAND_DEG`` (the estimate on characters that face +Z exactly is within
 ±2.7° on the shared characters and anny bodies, docs/results.md) and a symmetry score (the best
 mean distance over the median over the grid) of at most ``MAX_SCORE`` (an asymmetric mesh, e.g.
@@ -43,7 +44,8 @@ MAX_SCORE = 0.5
 
 _SAMPLES = 500  # vertices used by the estimate (evenly spaced in the mesh's order)
 _GRID_DEG = 5.0
-_CHUNK = 16384  # vertices per brute-force block on a GPU (S × _CHUNK float64: 64 MB)
+_CHUNK = 16384  # vertices per brute-force block on a GPU
+_BLOCK = 1 << 23  # float64 squared distances held at once by the brute force (64 MB)
 
 
 def rotation_about_y(deg: float) -> np.ndarray:
@@ -60,35 +62,41 @@ def _normal(deg: float) -> np.ndarray:
 
 
 def _kdtree_cost(v: np.ndarray, p: np.ndarray):
-    """cost(θ degrees) -> float: the mean distance of the samples ``p`` (S, 3) mirrored across the
-    plane of normal ``_normal(θ)`` through the origin to their nearest vertex of ``v`` (N, 3),
-    float64, with a KD-tree (CPU; ~0.3 ms a cost at S = 500)."""
+    """costs(θs degrees) -> (len(θs),) float64: for each angle, the mean distance of the samples
+    ``p`` (S, 3) mirrored across the plane of normal ``_normal(θ)`` through the origin to their
+    nearest vertex of ``v`` (N, 3), with a KD-tree (CPU; the angles in one query, ~0.3 ms an angle
+    at S = 500)."""
     from scipy.spatial import cKDTree
 
     tree = cKDTree(v)
 
-    def cost(deg: float) -> float:
-        n = _normal(deg)
-        return float(tree.query(p - 2.0 * np.outer(p @ n, n))[0].mean())
-    return cost
+    def costs(degs) -> np.ndarray:
+        n = np.stack([_normal(d) for d in degs])  # (A, 3)
+        q = p[None] - 2.0 * (p @ n.T).T[..., None] * n[:, None]  # (A, S, 3)
+        return tree.query(q.reshape(-1, 3))[0].reshape(len(degs), -1).mean(1)
+    return costs
 
 
 def _brute_cost(v: np.ndarray, p: np.ndarray, device):
-    """The same cost as :func:`_kdtree_cost`, by brute force with torch on ``device`` (a GPU:
-    S × N squared distances in blocks of ``_CHUNK`` vertices pick each sample's nearest vertex, its
-    distance then taken exactly; float64, one host read a cost)."""
+    """The same costs as :func:`_kdtree_cost`, by brute force with torch on ``device`` (a GPU:
+    squared distances to blocks of ``_CHUNK`` vertices pick each mirrored sample's nearest vertex,
+    its distance then taken exactly; float64, at most ``_BLOCK`` distances held at once, one host
+    read per call, whatever the angles)."""
     pt = torch.as_tensor(p, dtype=torch.float64, device=device)
     vt = torch.as_tensor(v, dtype=torch.float64, device=device)
     blocks = [(i, c, (c * c).sum(1)) for i, c in zip(range(0, len(vt), _CHUNK), vt.split(_CHUNK))]
 
-    def cost(deg: float) -> float:
-        n = pt.new_tensor(_normal(deg))
-        q = pt - 2.0 * (pt @ n)[:, None] * n
-        best = [(cc - 2.0 * (q @ c.T)).min(1) for _, c, cc in blocks]  # |q − v|² − |q|²
-        k = torch.stack([b.values for b in best]).argmin(0)  # (S,) each sample's block
-        idx = torch.stack([b.indices + i for (i, _, _), b in zip(blocks, best)]).gather(0, k[None])[0]
-        return float((q - vt[idx]).norm(dim=1).mean())
-    return cost
+    def costs(degs) -> np.ndarray:
+        n = pt.new_tensor(np.stack([_normal(d) for d in degs]))  # (A, 3)
+        q = (pt[None] - 2.0 * (n @ pt.T)[..., None] * n[:, None]).reshape(-1, 3)  # (A·S, 3)
+        dist = []
+        for qi in q.split(max(1, _BLOCK // min(len(vt), _CHUNK))):  # rows × block ≤ _BLOCK
+            best = [(cc - 2.0 * (qi @ c.T)).min(1) for _, c, cc in blocks]  # |q − v|² − |q|²
+            k = torch.stack([b.values for b in best]).argmin(0)  # each mirrored sample's block
+            idx = torch.stack([b.indices + i for (i, _, _), b in zip(blocks, best)]).gather(0, k[None])[0]
+            dist.append((qi - vt[idx]).norm(dim=1))
+        return torch.cat(dist).reshape(len(degs), -1).mean(1).cpu().numpy()
+    return costs
 
 
 def estimate_heading(vertices, device=None) -> tuple[float, float]:
@@ -102,10 +110,13 @@ def estimate_heading(vertices, device=None) -> tuple[float, float]:
     v = v - v.mean(0)
     p = v[np.linspace(0, len(v) - 1, _SAMPLES).astype(np.int64)] if len(v) > _SAMPLES else v
     on_cpu = device is None or torch.device(device).type == "cpu"
-    cost = _kdtree_cost(v, p) if on_cpu else _brute_cost(v, p, device)
+    costs_of = _kdtree_cost(v, p) if on_cpu else _brute_cost(v, p, device)
+
+    def cost(deg: float) -> float:
+        return float(costs_of([deg])[0])
 
     grid = np.arange(-MAX_DEG, MAX_DEG + 1e-9, _GRID_DEG)
-    costs = np.array([cost(g) for g in grid])
+    costs = costs_of(grid)  # the grid's angles in one evaluation
     i = int(costs.argmin())
     lo, hi = grid[max(i - 1, 0)], grid[min(i + 1, len(grid) - 1)]
     g = 0.5 * (math.sqrt(5.0) - 1.0)  # golden-section search on the bracket, one new cost a step

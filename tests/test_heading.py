@@ -52,9 +52,18 @@ def test_brute_force_distances_equal_the_kd_tree(device, monkeypatch):
     v = v - v.mean(0)
     p = v[::7]
     monkeypatch.setattr(heading, "_CHUNK", 1000)  # several blocks (4,910 vertices)
+    monkeypatch.setattr(heading, "_BLOCK", 1000 * 700)  # and several pieces of the mirrored samples
     tree, brute = heading._kdtree_cost(v, p), heading._brute_cost(v, p, device)
-    for deg in (-30.0, -3.3, 0.0, 10.7, 11.0, 29.0):
-        assert brute(deg) == pytest.approx(tree(deg), rel=1e-9, abs=1e-12)
+    degs = (-30.0, -3.3, 0.0, 10.7, 11.0, 29.0)
+    np.testing.assert_allclose(brute(degs), tree(degs), rtol=1e-9, atol=1e-12)
+    for deg in degs:  # one angle at a time: the same costs as in one evaluation
+        assert brute([deg])[0] == pytest.approx(brute(degs)[degs.index(deg)], rel=1e-12)
+        assert tree([deg])[0] == pytest.approx(tree(degs)[degs.index(deg)], rel=1e-12)
+    # against a direct computation: each mirrored sample's nearest vertex, by hand
+    n = np.array([np.cos(np.radians(10.7)), 0.0, -np.sin(np.radians(10.7))])
+    q = p - 2.0 * np.outer(p @ n, n)
+    d = np.sqrt(((q[:, None] - v[None]) ** 2).sum(-1)).min(1).mean()
+    assert tree([10.7])[0] == pytest.approx(d, rel=1e-12)
     est, score = estimate_heading(v, device)
     ref, ref_score = estimate_heading(v)
     assert abs(est - ref) < 1e-6 and score == pytest.approx(ref_score, rel=1e-6)
