@@ -9,10 +9,11 @@ each of ~500 mirrored vertices to its nearest vertex: a KD-tree on the CPU, a br
 nearest search with torch on a GPU; a 5° grid over ±``MAX_DEG``, its 13 angles in one
 evaluation, refined by golden-section search: 18 evaluations, on a GPU one host read each). Front
 and back share that plane, so the declared front (+Z) picks the side: only turns within
-±``MAX_DEG`` are found. The correction is applied only where it is clear: a turn of at least ``DEADBAND_DEG`` (the estimate on characters that face +Z exactly is within
-±2.7° on the shared characters and anny bodies, docs/results.md) and a symmetry score (the best
-mean distance over the median over the grid) of at most ``MAX_SCORE`` (an asymmetric mesh, e.g.
-a character with a weapon in one hand, has no reliable plane); elsewhere nothing changes.
+±``MAX_DEG`` are found. The correction is applied only where it is clear: a turn of at least
+``DEADBAND_DEG`` (the estimate on characters that face +Z exactly is within ±2.7° on the shared
+characters and anny bodies, docs/results.md) and a symmetry score (the best mean distance over
+the median over the grid) of at most ``MAX_SCORE`` (an asymmetric mesh, e.g. a character with a
+weapon in one hand, has no reliable plane); elsewhere nothing changes.
 
 Network space (+Y up, +Z front, rest bounding-box centre at the origin, height 1). A turn by θ is
 ``R_y(θ) = [[cos θ, 0, sin θ], [0, 1, 0], [−sin θ, 0, cos θ]]`` (+Z towards +X for θ > 0). A mesh
