@@ -120,6 +120,9 @@ def main(argv=None) -> int:
         predj = OPS.lbs(tgt.verts, W, C, R_net, t_j, n_verts=n)
         d_j = centroid(predj, m3) - centroid(tgt.verts, m3)
         rows.append(("  the same, shifted to the ground truth's whole-body displacement", pmd(R_net, t_j + (d_gt - d_j)[:, None])))
+        for lam in (1e-3, 1e-2, 1e-1):  # is articulation the right model even with the best rotations?
+            t_jf = joint_translations(tgt.verts, W, C, R_fit, t_fit, mask, lam)
+            rows.append((f"best-fit R* + joint-consistent t (prior λ {lam:g} to t*)", pmd(R_fit, t_jf)))
         mass = W.sum(1)
         cos = ((torch.einsum("bkij,bkij->bk", R_net, R_fit) - 1) / 2).clamp(-1, 1)
         ang = torch.rad2deg(torch.arccos(cos))
