@@ -434,11 +434,13 @@ class EdgeConv(nn.Module):
         the ReLUs run in place on the messages, which nothing else holds: two fewer (M, C) passes.
         """
         norms = self.mlp.norms
-        for i, (w, b) in enumerate(folded):
-            msg = F.linear(msg.relu_(), w, b if i + 1 < len(folded) else None)
+        *hidden, (w_last, b_last) = folded
+        for w, b in hidden:
+            msg = F.linear(msg.relu_(), w, b)
+        msg = F.linear(msg.relu_(), w_last)  # its bias after the max
         out = msg.new_zeros(B * N, self.c_out)
         idx = mesh.nbr_dst.unsqueeze(-1).expand(-1, self.c_out)
-        out = out.scatter_reduce_(0, idx, msg, reduce="amax", include_self=False).add_(folded[-1][1]).mul_(sign)
+        out = out.scatter_reduce_(0, idx, msg, reduce="amax", include_self=False).add_(b_last).mul_(sign)
         return norms[-1](out.relu_(), mesh.mask.reshape(B * N), mesh.valid_rows).reshape(B, N, self.c_out)
 
 
