@@ -18,6 +18,7 @@ from dataclasses import dataclass, replace
 import numpy as np
 
 from ..errors import InputError
+from ..mirror import mirror_points
 from .sample import Character, PairSample
 
 __all__ = ["PairAugment", "mirror_pair", "turn_pair"]
@@ -34,7 +35,7 @@ def _apply(s: PairSample, points, flip: bool) -> PairSample:
 
 def mirror_pair(s: PairSample) -> PairSample:
     """The pair mirrored left-right (x → −x, faces reversed), ground truth included."""
-    return _apply(s, lambda v: (v * np.array([-1.0, 1.0, 1.0], dtype=v.dtype)).astype(v.dtype), flip=True)
+    return _apply(s, mirror_points, flip=True)
 
 
 def turn_pair(s: PairSample, degrees: float) -> PairSample:
