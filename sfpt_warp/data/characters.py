@@ -238,14 +238,22 @@ def rest_characters(groups=None, shared_dir: str | Path | None = None, progress:
 
 
 def _clip_for(pair: GtPair, prep: PreparedCharacter, name: str, shared_dir) -> Clip:
-    """The clip ``name`` as it poses ``prep`` in ``pair``."""
+    """The clip ``name`` as it poses ``prep`` in ``pair`` (shared, like the rigs' own clips: not
+    to be modified)."""
     if pair.clips_from is None:
         return prep.rig.clip(name)
-    source = load_rig(pair.clips_from, shared_dir)
     if pair.clips_from == prep.file:
-        return source.clip(name)
-    scale = 1.0 if pair.match == "exact" else None  # exact: identical skeletons, copy as is
-    return retarget_clip(source.clip(name), source, prep.rig, translation_scale=scale)
+        return load_rig(pair.clips_from, shared_dir).clip(name)
+    return _copied_clip(pair.clips_from, prep.file, name, pair.match == "exact", shared_dir)
+
+
+@lru_cache(maxsize=512)
+def _copied_clip(from_file: str, to_file: str, name: str, exact: bool, shared_dir: str | None) -> Clip:
+    """Clip ``name`` of ``from_file`` copied onto ``to_file`` by joint name (cached: a training
+    source or the harness asks for the same (pair, clip) many times; ~6 ms each)."""
+    source, target = load_rig(from_file, shared_dir), load_rig(to_file, shared_dir)
+    scale = 1.0 if exact else None  # exact: identical skeletons, copy as is
+    return retarget_clip(source.clip(name), source, target, translation_scale=scale)
 
 
 def pair_clips(pair: GtPair, shared_dir: str | Path | None = None) -> list[str]:
