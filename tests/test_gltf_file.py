@@ -90,3 +90,75 @@ def test_node_local_matrix_and_trs():
     np.testing.assert_allclose(node_local(node), m, atol=1e-12)
     np.testing.assert_allclose(node_local({"matrix": m.T.ravel().tolist()}), m)  # column-major in the file
     np.testing.assert_array_equal(node_local({}), np.eye(4))
+
+
+def _skinned_doc(tmp_path, ibms: list[np.ndarray], skins: list[list[int]], mesh_skins: list[int]):
+    """Joints 0 (root: turned 30° about +Y, lifted 1) → 1 (child, 0.5 up, turned 40° about +Z),
+    then one mesh node per entry of ``mesh_skins``; skin s uses the inverse binds listed for it."""
+    blob = b"".join(m.T.astype(np.float32).tobytes() for m in ibms)  # column-major
+    accessors, views, start = [], [], 0
+    for s in skins:
+        views.append({"buffer": 0, "byteOffset": start * 64, "byteLength": len(s) * 64})
+        accessors.append({"bufferView": len(views) - 1, "componentType": 5126, "count": len(s), "type": "MAT4"})
+        start += len(s)
+    doc = _doc(len(blob), accessors, views)
+    s30, c30 = np.sin(np.radians(15)), np.cos(np.radians(15))  # half angles: quaternions (xyzw)
+    s40, c40 = np.sin(np.radians(20)), np.cos(np.radians(20))
+    doc["nodes"] = [{"translation": [0, 1, 0], "rotation": [0, s30, 0, c30], "children": [1]},
+                    {"translation": [0, 0.5, 0], "rotation": [0, 0, s40, c40]}]
+    doc["nodes"] += [{"mesh": 0, "skin": k} for k in mesh_skins]
+    doc["skins"] = [{"joints": s, "inverseBindMatrices": i} for i, s in enumerate(skins)]
+    doc["scenes"] = [{"nodes": [0] + list(range(2, 2 + len(mesh_skins)))}]
+    (tmp_path / "s.glb").write_bytes(_glb(doc, blob))
+    return read_gltf(tmp_path / "s.glb"), doc["nodes"]
+
+
+def test_skin_bind_frames_place_the_bind_pose_by_the_main_root(tmp_path):
+    """Hand-made skins: frames = world where the node TRS is the bind pose; otherwise the bind
+    shape follows the root rigidly (A = world(r) IBM_r, frames A IBM_j^-1); the first skin wins a
+    shared joint and the disagreement is measured; singular and missing skins are InputErrors."""
+    from sfpt_warp.mesh.gltf_file import skin_bind_frames
+
+    def worlds(nodes):
+        w0 = node_local(nodes[0])
+        return {0: w0, 1: w0 @ node_local(nodes[1])}
+
+    bind0 = np.eye(4)  # the bind pose: root at the origin, child 0.5 up, no turns
+    bind1 = np.eye(4)
+    bind1[1, 3] = 0.5
+    ibm = [np.linalg.inv(bind0), np.linalg.inv(bind1)]
+    doc, nodes = _skinned_doc(tmp_path, ibm, [[0, 1]], [0])
+    w = worlds(nodes)
+    placement, frames, worst = skin_bind_frames(doc, [0, 1, 2], {1: 0}, w.__getitem__)
+    a = w[0] @ ibm[0]
+    np.testing.assert_allclose(placement[2], a, atol=1e-7)
+    np.testing.assert_allclose(frames[0], w[0], atol=1e-7)  # the root: its world matrix
+    np.testing.assert_allclose(frames[1], a @ bind1, atol=1e-7)  # the child: rigid with the root
+    assert not np.allclose(frames[1], w[1], atol=1e-3)  # not the file's (turned) child pose
+    assert worst == 0.0
+
+    # node TRS = the bind pose: every frame is the joint's world matrix, A the identity
+    doc, nodes = _skinned_doc(tmp_path, [np.linalg.inv(m) for m in worlds(nodes).values()], [[0, 1]], [0])
+    placement, frames, _ = skin_bind_frames(doc, [0, 1, 2], {1: 0}, worlds(nodes).__getitem__)
+    np.testing.assert_allclose(placement[2], np.eye(4), atol=1e-6)
+    for j in (0, 1):
+        np.testing.assert_allclose(frames[j], worlds(nodes)[j], atol=1e-6)
+
+    # a second skin with another bind for joint 1: the first skin's frame is kept, the gap measured
+    other = bind1.copy()
+    other[1, 3] = 0.6
+    doc, nodes = _skinned_doc(tmp_path, ibm + [np.linalg.inv(bind0), np.linalg.inv(other)], [[0, 1], [0, 1]], [0, 1])
+    placement, frames, worst = skin_bind_frames(doc, [0, 1, 2, 3], {1: 0}, worlds(nodes).__getitem__)
+    assert sorted(placement) == [2, 3]
+    np.testing.assert_allclose(frames[1], w[0] @ ibm[0] @ bind1, atol=1e-6)
+    assert worst == pytest.approx(0.1, rel=1e-5)  # the 0.1 shift against a unit rotation block
+
+    singular = np.eye(4)
+    singular[0, 0] = 0.0
+    doc, nodes = _skinned_doc(tmp_path, [ibm[0], singular], [[0, 1]], [0])
+    with pytest.raises(InputError, match="inverse bind matrix 1 is singular") as e:
+        skin_bind_frames(doc, [0, 1, 2], {1: 0}, worlds(nodes).__getitem__)
+    assert "s.glb" in str(e.value)
+    doc, nodes = _skinned_doc(tmp_path, ibm, [[0, 1]], [3])
+    with pytest.raises(InputError, match="skin 3 does not exist"):
+        skin_bind_frames(doc, [0, 1, 2], {1: 0}, worlds(nodes).__getitem__)

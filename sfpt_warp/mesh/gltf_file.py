@@ -19,7 +19,8 @@ import numpy as np
 from sfpt_warp.errors import InputError
 from sfpt_warp.quaternions import quat_to_matrix
 
-__all__ = ["GltfDocument", "inverse_binds", "main_root", "node_local", "primitive_faces", "read_gltf", "skin_attributes", "trs_matrix"]
+__all__ = ["GltfDocument", "inverse_binds", "main_root", "node_local", "primitive_faces", "read_gltf", "skin_attributes",
+           "skin_bind_frames", "trs_matrix"]
 
 COMPONENT = {5120: np.int8, 5121: np.uint8, 5122: np.int16, 5123: np.uint16, 5125: np.uint32, 5126: np.float32}
 N_COMPONENTS = {"SCALAR": 1, "VEC2": 2, "VEC3": 3, "VEC4": 4, "MAT2": 4, "MAT3": 9, "MAT4": 16}
@@ -241,6 +242,57 @@ def main_root(skin_joints: list[int], parent: dict[int, int]) -> int:
         count[top] = count.get(top, 0) + 1
     best = max(count, key=lambda j: (count[j], -skin_joints.index(j)))
     return skin_joints.index(best)
+
+
+def skin_bind_frames(doc: GltfDocument, order, parent: dict[int, int], world
+                     ) -> tuple[dict[int, np.ndarray], dict[int, np.ndarray], float]:
+    """Where the bind pose sits in the world: each skinned mesh node's placement and its joints'
+    bind frames. Both readers (``sfpt_warp.mesh.io``, ``sfpt_warp.rig.gltf``) use this one rule.
+
+    glTF ignores a skinned mesh node's own transform, and a file's node TRS need not be its bind
+    pose (many Quaternius rigs store another pose), so a skin's bind shape is placed rigidly by
+    ``A = world(r) @ IBM_r`` of its main root joint r (:func:`main_root`): bind-shape vertices go to
+    ``A v``, joint j's bind frame is ``A @ IBM_j^-1``. When the node TRS is the bind pose, the
+    frames are the joints' world matrices.
+
+    Args:
+        order: the scene's nodes, parents first; skinned mesh nodes are taken in this order, and
+            the first skin to name a joint defines its frame.
+        parent: node -> parent node.
+        world: node -> (4, 4) world matrix of the file's node TRS (a callable).
+    Returns:
+        placement: {skinned mesh node: (4, 4) A}; frames: {joint node: (4, 4) bind frame};
+        disagreement: the largest difference between two skins' frames of one joint, relative to
+        its rotation-scale block (0.0 when no joint is shared).
+    Raises InputError (naming the file) for a missing skin or a singular transform.
+    """
+    nodes = doc.json.get("nodes", [])
+    skins = doc.json.get("skins", [])
+    placement: dict[int, np.ndarray] = {}
+    frames: dict[int, np.ndarray] = {}
+    worst = 0.0
+    for ni in order:
+        node = nodes[ni]
+        if "mesh" not in node or node.get("skin") is None:
+            continue
+        s_i = node["skin"]
+        if not isinstance(s_i, int) or not 0 <= s_i < len(skins):
+            raise InputError(f"node {ni}: skin {s_i} does not exist", doc.path)
+        joints = list(skins[s_i]["joints"])
+        ibm = inverse_binds(doc, s_i)
+        r = main_root(joints, parent)
+        a = world(joints[r]) @ ibm[r]
+        placement[ni] = a
+        for k, j in enumerate(joints):
+            if abs(np.linalg.det(ibm[k][:3, :3])) < 1e-18:
+                raise InputError(f"skin {s_i}: inverse bind matrix {k} is singular (zero scale?)", doc.path)
+            frame = a @ np.linalg.inv(ibm[k])
+            if j in frames:
+                ref = frames[j]
+                worst = max(worst, float(np.abs(frame - ref).max() / max(np.abs(ref[:3, :3]).max(), 1e-12)))
+            else:
+                frames[j] = frame
+    return placement, frames, worst
 
 
 def inverse_binds(doc: GltfDocument, skin_index: int) -> np.ndarray:

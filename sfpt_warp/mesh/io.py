@@ -34,8 +34,8 @@ import numpy as np
 
 from sfpt_warp.atomic import atomic_path
 from sfpt_warp.errors import InputError
-from sfpt_warp.mesh.gltf_file import (GltfDocument, inverse_binds, main_root, node_local, primitive_faces, read_gltf,
-                                      skin_attributes)
+from sfpt_warp.mesh.gltf_file import (GltfDocument, inverse_binds, node_local, primitive_faces, read_gltf,
+                                      skin_attributes, skin_bind_frames)
 
 MESH_EXTENSIONS = (".obj", ".off", ".ply", ".stl", ".gltf", ".glb")
 
@@ -323,6 +323,20 @@ def gltf_scene_nodes(doc: GltfDocument, scene: int | None = None) -> list[tuple[
 SKINNED_MODES = ("bind", "rest", "node", "raw")
 
 
+def _world_of(doc: GltfDocument, worlds: dict[int, np.ndarray]):
+    """node -> world matrix: ``worlds`` where given, else the node's own chain of file TRS."""
+    nodes = doc.json.get("nodes", [])
+    parent = {c: i for i, n in enumerate(nodes) for c in n.get("children", [])}
+
+    def world(j: int) -> np.ndarray:
+        if j in worlds:
+            return worlds[j]
+        m = node_local(nodes[j])
+        return world(parent[j]) @ m if j in parent else m
+
+    return world
+
+
 def gltf_skin_matrices(doc: GltfDocument, skin_index: int,
                        worlds: dict[int, np.ndarray] | None = None) -> np.ndarray:
     """(J, 4, 4) skinning matrices ``world(joint_j) @ inverseBind_j`` at the nodes' rest TRS.
@@ -330,18 +344,9 @@ def gltf_skin_matrices(doc: GltfDocument, skin_index: int,
     A skinned vertex is placed at ``sum_j w_j M_j v`` (glTF spec). ``worlds``: node -> world
     matrix (default: ``gltf_scene_nodes``; joints outside the scene use their own chain).
     """
-    js = doc.json
     ibm = inverse_binds(doc, skin_index)
-    joints = list(js["skins"][skin_index]["joints"])
-    worlds = dict(gltf_scene_nodes(doc)) if worlds is None else worlds
-    parent = {c: i for i, n in enumerate(js.get("nodes", [])) for c in n.get("children", [])}
-
-    def world(j: int) -> np.ndarray:
-        if j in worlds:
-            return worlds[j]
-        m = node_local(js["nodes"][j])
-        return world(parent[j]) @ m if j in parent else m
-
+    joints = list(doc.json["skins"][skin_index]["joints"])
+    world = _world_of(doc, dict(gltf_scene_nodes(doc)) if worlds is None else worlds)
     return np.stack([world(j) for j in joints]) @ ibm[: len(joints)]
 
 
@@ -349,39 +354,20 @@ def gltf_bind_pose(doc: GltfDocument, scene: int | None = None
                    ) -> tuple[dict[int, np.ndarray], dict[int, np.ndarray], dict[int, np.ndarray]]:
     """World matrices of the bind pose, with the placement of each skinned mesh node.
 
-    A skin's bind shape is placed rigidly by ``A = world(r) @ IBM_r`` of its main root joint
-    r (``gltf_file.main_root``); its joints' bind frames are ``A @ IBM_j^-1`` (first skin wins when two
-    skins share a joint); other nodes follow their parent with their file TRS. When the file's
-    node TRS is the bind pose, this equals the file's rest pose.
+    Skins are placed and joint bind frames derived by ``gltf_file.skin_bind_frames`` (the rule
+    ``sfpt_warp.rig.gltf`` uses too); other nodes follow their parent with their file TRS. When
+    the file's node TRS is the bind pose, this equals the file's rest pose.
 
     Returns:
         rest_worlds: {node: (4, 4)} world matrices of the file's node TRS (scene nodes);
         bind_worlds: {node: (4, 4)} world matrices of the bind pose;
         placement: {skinned mesh node: (4, 4) A}.
     """
-    js = doc.json
-    nodes = js.get("nodes", [])
+    nodes = doc.json.get("nodes", [])
     flat = gltf_scene_nodes(doc, scene)
     rest = dict(flat)
     parent = {c: i for i, n in enumerate(nodes) for c in n.get("children", [])}
-    placement: dict[int, np.ndarray] = {}
-    joint_bind: dict[int, np.ndarray] = {}
-    for ni, _ in flat:
-        node = nodes[ni]
-        if "mesh" not in node or node.get("skin") is None:
-            continue
-        mats = gltf_skin_matrices(doc, node["skin"], rest)  # world @ IBM
-        ibm = inverse_binds(doc, node["skin"])
-        joints = list(js["skins"][node["skin"]]["joints"])
-        a = mats[main_root(joints, parent)]
-        placement[ni] = a
-        for k, j in enumerate(joints):
-            if j not in joint_bind:
-                try:
-                    joint_bind[j] = a @ np.linalg.inv(ibm[k])
-                except np.linalg.LinAlgError:
-                    raise InputError(f"skin {node['skin']}: inverse bind matrix {k} is "
-                                     "singular", doc.path) from None
+    placement, joint_bind, _ = skin_bind_frames(doc, [ni for ni, _ in flat], parent, _world_of(doc, rest))
     bind: dict[int, np.ndarray] = {}
     for ni, _ in flat:  # parents come before children in depth-first order
         if ni in joint_bind:

@@ -33,8 +33,8 @@ from pathlib import Path
 import numpy as np
 
 from sfpt_warp.errors import InputError
-from sfpt_warp.mesh.gltf_file import (GltfDocument, inverse_binds, main_root, primitive_faces, read_gltf,
-                                      skin_attributes, trs_matrix)
+from sfpt_warp.mesh.gltf_file import (GltfDocument, inverse_binds, primitive_faces, read_gltf, skin_attributes,
+                                      skin_bind_frames, trs_matrix)
 from sfpt_warp.quaternions import matrix_to_quat, quat_mul, slerp
 
 _TRIANGLES, _TRIANGLE_STRIP, _TRIANGLE_FAN = 4, 5, 6
@@ -386,12 +386,11 @@ def _joint_tables(gltf: dict, parents: np.ndarray):
 def _bind_pose(gltf, acc, path, parents, local, order, joints, jpos, report):
     """World inverse-bind tables of the skinned mesh nodes and the bind-pose world matrices.
 
-    glTF ignores a skinned mesh node's transform: a vertex goes to ``sum_k w_k G_j IBM_j v``.
-    The file's node TRS need not be the bind pose (many Quaternius rigs store another pose), so
-    the bind pose is placed in world by ``A = G_r IBM_r`` of the skin's main root joint ``r``
-    (the root with the most joints below it): rest vertices ``A v``, world inverse binds
-    ``IBM_j A^-1``, joint bind frames ``A IBM_j^-1``. Joints in no skin follow their parent
-    rigidly from the file's node TRS.
+    glTF ignores a skinned mesh node's transform: a vertex goes to ``sum_k w_k G_j IBM_j v``. The
+    bind pose is placed in world by ``gltf_file.skin_bind_frames`` (the rule of
+    ``sfpt_warp.mesh.io`` too): ``A = G_r IBM_r`` of the skin's main root joint r, rest vertices
+    ``A v``, joint bind frames ``A IBM_j^-1``; here also each skin's world inverse binds
+    ``IBM_j A^-1``. Joints in no skin follow their parent rigidly from the file's node TRS.
 
     Returns:
         skin_tables: {mesh node: ((J, 4, 4) world inverse binds, (4, 4) A)}; world_rest,
@@ -399,38 +398,22 @@ def _bind_pose(gltf, acc, path, parents, local, order, joints, jpos, report):
     """
     nodes = gltf.get("nodes", [])
     skins = gltf.get("skins", [])
-    n_j = len(joints)
     world_rest = np.tile(np.eye(4), (len(nodes), 1, 1))
     for i in order:
         world_rest[i] = local[i] if parents[i] < 0 else world_rest[parents[i]] @ local[i]
-    skin_tables: dict[int, np.ndarray] = {}
-    bind_of_joint: dict[int, np.ndarray] = {}
-    worst = 0.0
-    for node_i in order:
-        node = nodes[node_i]
-        if "mesh" not in node or node.get("skin") is None:
-            continue
-        s_i = node["skin"]
-        if not 0 <= s_i < len(skins):
-            raise InputError(f"node {node_i}: skin {s_i} does not exist", path)
-        skin = skins[s_i]
-        ibms = inverse_binds(acc, s_i)
-        r = main_root(skin["joints"], {c: int(p) for c, p in enumerate(parents) if p >= 0})
-        a = world_rest[skin["joints"][r]] @ ibms[r]
-        a_inv = _invert(a, f"skin {s_i} root joint bind", path)
-        table = np.tile(np.eye(4), (n_j, 1, 1))
-        for k, j in enumerate(skin["joints"]):
-            table[jpos[j]] = ibms[k] @ a_inv
-            frame = _invert(table[jpos[j]], f"skin {s_i} joint {k} inverse bind", path)
-            if j in bind_of_joint:
-                ref = bind_of_joint[j]
-                worst = max(worst, np.abs(frame - ref).max() / max(np.abs(ref[:3, :3]).max(), 1e-12))
-            else:
-                bind_of_joint[j] = frame
-        skin_tables[node_i] = (table, a)
+    parent = {c: int(p) for c, p in enumerate(parents) if p >= 0}
+    placement, bind_of_joint, worst = skin_bind_frames(acc, order, parent, world_rest.__getitem__)
     if worst > 1e-4:
         report.append(f"skins disagree on bind frames (relative difference up to {worst:.3g}): "
                       "each mesh is skinned with its own skin; the first defines bind_matrices")
+    skin_tables: dict[int, tuple[np.ndarray, np.ndarray]] = {}
+    for node_i, a in placement.items():
+        s_i = nodes[node_i]["skin"]
+        a_inv = _invert(a, f"skin {s_i} root joint bind", path)
+        table = np.tile(np.eye(4), (len(joints), 1, 1))
+        for j, ibm in zip(skins[s_i]["joints"], inverse_binds(acc, s_i)):
+            table[jpos[j]] = ibm @ a_inv
+        skin_tables[node_i] = (table, a)
     world_bind = np.tile(np.eye(4), (len(nodes), 1, 1))
     for i in order:
         p = parents[i]
