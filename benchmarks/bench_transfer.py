@@ -1,6 +1,6 @@
 """Time one pose transfer onto a ~5k-vertex target, warm, with the stage breakdown.
 
-    python benchmarks/bench_transfer.py [--device cpu|cuda] [--reps 5] [--refine] [--mirror]
+    python benchmarks/bench_transfer.py [--device cpu|cuda] [--reps 5] [--refine] [--mirror] [--precision P]
 
 The target is a bundled demo body subdivided once (4,904 vertices, 9,816 faces), so the network
 sees it decimated to <= 5,000 faces; the source is the bundled source body (1,229 vertices).
@@ -9,7 +9,9 @@ First-use costs (Warp kernel compilation, model load) are reported separately. T
 same source rest as before (whose preparation and rest half are cached); a third the same source
 rest and target again with another pose, which ``PoseTransfer`` serves from its content-keyed
 caches (both preparations and rest halves). ``--mirror``: with the test-time mirror average
-(``PoseTransfer(..., mirror=True)``, a second network run on the mirrored pair). Prints a table.
+(``PoseTransfer(..., mirror=True)``, a second network run on the mirrored pair). ``--precision
+float32,bfloat16``: the network's message precision (``PoseTransfer(precision=)``), several side by
+side in one process, alternated rep by rep. Prints a table.
 """
 
 from __future__ import annotations
@@ -39,6 +41,9 @@ def main(argv=None) -> int:
     ap.add_argument("--refine", action="store_true")
     ap.add_argument("--mirror", action="store_true", help="with the mirror average (PoseTransfer mirror=True)")
     ap.add_argument("--weights", default=None, help="weights file (default: the shipped ones)")
+    ap.add_argument("--precision", default=None, metavar="P[,P2]",
+                    help="PoseTransfer's precision: auto, float32 or bfloat16 (default: its default, auto); "
+                         "two or more, comma-separated, are timed side by side, rep by rep alternated")
     ap.add_argument("--refine-steps", type=int, default=300, help="with --refine: also time this many steps, no early stop")
     ap.add_argument("--profile", type=int, default=0, metavar="ROWS",
                     help="also profile one warm new-target transfer (torch.profiler) and print the top ROWS ops")
@@ -51,60 +56,48 @@ def main(argv=None) -> int:
     src_pose = trimesh.load(ASSETS_DIR / "source_arms_up.ply", process=False)
     src_other = trimesh.load(ASSETS_DIR / "source_wave.ply", process=False)
     tgt = trimesh.load(ASSETS_DIR / "target_heavy.ply", process=False).subdivide()
-    t0 = time.perf_counter()
-    kw = {"mirror": True} if a.mirror else {}  # (an older PoseTransfer, benchmarked side by side, has no mirror)
-    pt = PoseTransfer.from_pretrained(weights=a.weights, device=a.device, **kw)
-    t_load = time.perf_counter() - t0
-    t0 = time.perf_counter()
-    pt.transfer(src_rest, src_pose, tgt, refine=a.refine)
-    _sync(a.device)
-    t_first = time.perf_counter() - t0
-    # warm: the target's preparation (weld, decimate, closest-point map back) is part of a transfer
-    warm, stages = [], {"prepare target": [], "network + LBS + map back": []}
-    for _ in range(a.reps):
-        pt.clear_cache()  # a new target every time: nothing reused but the model and kernels
+    labels = a.precision.split(",") if a.precision else [None]
+    pts, t_load, t_first = {}, {}, {}
+    for p in labels:
         t0 = time.perf_counter()
-        pt.transfer(src_rest, src_pose, tgt, refine=a.refine)
-        _sync(a.device)
-        warm.append(time.perf_counter() - t0)
-        pt.clear_cache()
-        t1 = time.perf_counter()
-        pt.prepare(tgt)
-        stages["prepare target"].append(time.perf_counter() - t1)
-    # a new target each time (its vertices scaled by 1 + 1e-9·i: new content), the same source rest:
-    # the source's preparation and rest half come from the caches
-    pt.clear_cache()
-    pt.transfer(src_rest, src_pose, tgt, refine=a.refine)
-    same_src = []
-    for i in range(a.reps):
-        new_tgt = trimesh.Trimesh(tgt.vertices * (1.0 + 1e-9 * (i + 1)), tgt.faces, process=False)
+        # (an older PoseTransfer, benchmarked side by side, may have neither option)
+        kw = ({"mirror": True} if a.mirror else {}) | ({"precision": p} if p else {})
+        pts[p] = PoseTransfer.from_pretrained(weights=a.weights, device=a.device, **kw)
+        t_load[p] = time.perf_counter() - t0
         t0 = time.perf_counter()
-        pt.transfer(src_rest, src_pose, new_tgt, refine=a.refine)
+        pts[p].transfer(src_rest, src_pose, tgt, refine=a.refine)
         _sync(a.device)
-        same_src.append(time.perf_counter() - t0)
-    # the same source rest and target again, other pose: served from PoseTransfer's caches
-    pt.transfer(src_rest, src_pose, tgt, refine=a.refine)
-    again = []
-    for i in range(a.reps):
-        t0 = time.perf_counter()
-        pt.transfer(src_rest, src_other if i % 2 else src_pose, tgt, refine=a.refine)
-        _sync(a.device)
-        again.append(time.perf_counter() - t0)
-    med = statistics.median(warm)
-    stages["network + LBS + map back"] = [w - p for w, p in zip(warm, stages["prepare target"])]
+        t_first[p] = time.perf_counter() - t0
+    rows = {p: {} for p in labels}
+    for i in range(a.reps):  # the precisions alternate rep by rep (the machine's drift hits both)
+        for p in labels:
+            for k, v in _one_rep(pts[p], src_rest, src_pose, src_other, tgt, i, a).items():
+                rows[p].setdefault(k, []).append(v)
+    pt = pts[labels[-1]]
     dev = torch.cuda.get_device_name() if a.device.startswith("cuda") else f"{platform.machine()} CPU ({torch.get_num_threads()} threads)"
     how = ("mirror average" if getattr(pt, "mirror", False) else "network alone") + (", refinement" if a.refine else "")
+    if len(labels) == 1:
+        how += f", {pt.precision} messages" if hasattr(pt, "precision") else ""
     print(f"## One transfer, {len(tgt.vertices)}-vertex target, on {dev} ({how})\n")
-    print("| what | ms |\n|---|---:|")
-    print(f"| model load (first use) | {1e3 * t_load:.0f} |")
-    print(f"| first transfer (kernel load included) | {1e3 * t_first:.0f} |")
-    print(f"| **warm transfer, new target, median of {a.reps}** | **{1e3 * med:.0f}** |")
-    for k, v in stages.items():
-        print(f"| ... of which {k} | {1e3 * statistics.median(v):.0f} |")
-    print(f"| warm transfer, new target, same source rest as before (its preparation and rest half cached), "
-          f"median of {a.reps} | {1e3 * statistics.median(same_src):.0f} |")
-    print(f"| warm transfer, same source rest and target again (cached preparation and rest halves; "
-          f"another pose), median of {a.reps} | {1e3 * statistics.median(again):.0f} |")
+    names = [getattr(pts[p], "precision", "ms") for p in labels]
+    print("| what | " + " | ".join(f"{n} ms" if len(labels) > 1 else "ms" for n in names) + " |")
+    print("|---|" + "---:|" * len(labels))
+
+    def row(what, values, bold=False):
+        cells = [f"**{1e3 * v:.0f}**" if bold else f"{1e3 * v:.0f}" for v in values]
+        print(f"| {'**' + what + '**' if bold else what} | " + " | ".join(cells) + " |")
+
+    med = {p: {k: statistics.median(v) for k, v in rows[p].items()} for p in labels}
+    for what, t in (("model load (first use)", t_load), ("first transfer (kernel load included)", t_first)):
+        print(f"| {what} | {1e3 * t[labels[0]]:.0f} |" + " – |" * (len(labels) - 1))  # first use: the first only
+    row(f"warm transfer, new target, median of {a.reps}", [med[p]["new"] for p in labels], bold=True)
+    row("... of which prepare target", [med[p]["prepare"] for p in labels])
+    row("... of which network + LBS + map back", [statistics.median(
+        [w - q for w, q in zip(rows[p]["new"], rows[p]["prepare"])]) for p in labels])
+    row(f"warm transfer, new target, same source rest as before (its preparation and rest half cached), "
+        f"median of {a.reps}", [med[p]["same_source"] for p in labels])
+    row(f"warm transfer, same source rest and target again (cached preparation and rest halves; "
+        f"another pose), median of {a.reps}", [med[p]["again"] for p in labels])
     if a.refine:
         graphs = (False, True) if a.device.startswith("cuda") else (False,)  # eager and CUDA graph side by side
         for graph in graphs:
@@ -116,6 +109,36 @@ def main(argv=None) -> int:
     if a.pyprofile:
         pyprofile_transfer(pt, src_rest, src_pose, tgt, a.device, a.pyprofile)
     return 0
+
+
+def _one_rep(pt, src_rest, src_pose, src_other, tgt, i: int, a) -> dict[str, float]:
+    """One rep of each timed row (seconds): a new target (nothing reused but the model and the
+    kernels; the target's preparation — weld, decimate, closest-point map back — timed apart too);
+    a new target (vertices scaled by 1 + 1e-9·(i + 1): new content) with the source rest cached;
+    the same source rest and target again with another pose (PoseTransfer's content-keyed caches)."""
+    out = {}
+    pt.clear_cache()
+    t0 = time.perf_counter()
+    pt.transfer(src_rest, src_pose, tgt, refine=a.refine)
+    _sync(a.device)
+    out["new"] = time.perf_counter() - t0
+    pt.clear_cache()
+    t0 = time.perf_counter()
+    pt.prepare(tgt)
+    out["prepare"] = time.perf_counter() - t0
+    pt.clear_cache()
+    pt.transfer(src_rest, src_pose, tgt, refine=a.refine)  # the source rest into the caches
+    new_tgt = trimesh.Trimesh(tgt.vertices * (1.0 + 1e-9 * (i + 1)), tgt.faces, process=False)
+    t0 = time.perf_counter()
+    pt.transfer(src_rest, src_pose, new_tgt, refine=a.refine)
+    _sync(a.device)
+    out["same_source"] = time.perf_counter() - t0
+    pt.transfer(src_rest, src_pose, tgt, refine=a.refine)  # this target into the caches
+    t0 = time.perf_counter()
+    pt.transfer(src_rest, src_other if i % 2 else src_pose, tgt, refine=a.refine)
+    _sync(a.device)
+    out["again"] = time.perf_counter() - t0
+    return out
 
 
 def pyprofile_transfer(pt, src_rest, src_pose, tgt, device: str, rows: int) -> None:

@@ -228,7 +228,7 @@ def run_demo(out_dir="sfpt_demo", device="cpu", refine: bool = False, assets_dir
     pt = PoseTransfer.from_pretrained(weights, device)
     report = DemoReport(out_dir=out, device=str(pt.device), refine=bool(refine))
     report.timings["load"] = time.perf_counter() - t_start
-    _say(f"model on {pt.device} ({'bundled weights' if weights is None else weights}); "
+    _say(f"model on {pt.device}, {pt.precision} ({'bundled weights' if weights is None else weights}); "
          f"{len(pose_names)} poses x {len(assets.targets)} targets"
          f"{' (refined)' if refine else ''}  [{report.timings['load']:.1f} s]", verbose)
 

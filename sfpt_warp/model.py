@@ -27,6 +27,7 @@ import torch.nn.functional as F
 
 from sfpt_warp import NUM_PARTS
 from sfpt_warp.batch import MeshBatch, PairBatch
+from sfpt_warp.errors import InputError
 from sfpt_warp.reference.rotations import quat_to_matrix
 
 __all__ = [
@@ -47,6 +48,9 @@ __all__ = [
     "TransformationDecoder",
     "SFPTOutput",
     "SFPT",
+    "PRECISIONS",
+    "cpu_has_amx",
+    "message_precision_for",
     "count_parameters",
     "with_optional_state",
 ]
@@ -362,6 +366,8 @@ class EdgeConv(nn.Module):
         self.mlp = MLP([2 * c_in, c_out, c_out])
         self.c_out = c_out
         self._folded = None  # (parameter versions, inference weights): see _inference_weights
+        # the inference pass's per-message product and max in bfloat16 (SFPT.set_message_precision)
+        self.bf16_messages = False
 
     def forward(self, x: torch.Tensor, mesh: MeshBatch) -> torch.Tensor:
         """x: (B, N, C_in) → (B, N, C_out)."""
@@ -432,15 +438,24 @@ class EdgeConv(nn.Module):
         The last layer's bias is added after the max, on the N vertices instead of the M messages
         (``max_j (a_j + b) = max_j a_j + b``; every valid vertex has a message, its self-loop), and
         the ReLUs run in place on the messages, which nothing else holds: two fewer (M, C) passes.
+
+        With ``bf16_messages`` (:meth:`SFPT.set_message_precision`) the last product and the
+        max run in bfloat16 — inputs and max rounded to 8 bits of mantissa, the product
+        summed in float32 by the CPU's matrix units — and the result returns to the input's dtype
+        before the bias; everything else runs in the input's dtype.
         """
         norms = self.mlp.norms
         *hidden, (w_last, b_last) = folded
         for w, b in hidden:
             msg = F.linear(msg.relu_(), w, b)
-        msg = F.linear(msg.relu_(), w_last)  # its bias after the max
+        msg = msg.relu_()
+        if self.bf16_messages:  # the (M, C) product and max in bfloat16 (float32 sums)
+            msg, w_last = msg.to(torch.bfloat16), w_last.to(torch.bfloat16)
+        msg = F.linear(msg, w_last)  # its bias after the max
         out = msg.new_zeros(B * N, self.c_out)
         idx = mesh.nbr_dst.unsqueeze(-1).expand(-1, self.c_out)
-        out = out.scatter_reduce_(0, idx, msg, reduce="amax", include_self=False).add_(b_last).mul_(sign)
+        out = out.scatter_reduce_(0, idx, msg, reduce="amax", include_self=False)
+        out = out.to(b_last.dtype).add_(b_last).mul_(sign)
         return norms[-1](out.relu_(), mesh.mask.reshape(B * N), mesh.valid_rows).reshape(B, N, self.c_out)
 
 
@@ -671,6 +686,31 @@ class SFPTOutput:
     cycle_src_pred: torch.Tensor | None = None
 
 
+PRECISIONS = ("auto", "float32", "bfloat16")
+
+
+def cpu_has_amx() -> bool:
+    """Whether this CPU has Intel AMX tiles (bfloat16 matrix units; Sapphire Rapids and later), as
+    torch's CPU check reports it (False where torch cannot tell)."""
+    check = getattr(torch.cpu, "_is_amx_tile_supported", None)
+    try:
+        return bool(check()) if check is not None else False
+    except RuntimeError:
+        return False
+
+
+def message_precision_for(precision: str, device) -> str:
+    """"float32" or "bfloat16" for ``precision`` on ``device``: "auto" is bfloat16 on a CPU with
+    AMX (the messages' product ~5× faster there, a transfer ~20 % faster, PMD within ±0.1 % of
+    float32 on the validation split: docs/benchmarks.md) and float32 elsewhere (CUDA, other CPUs);
+    "float32" and "bfloat16" are taken as they are."""
+    if precision not in PRECISIONS:
+        raise InputError(f"precision must be one of {', '.join(PRECISIONS)}, got {precision!r}")
+    if precision != "auto":
+        return precision
+    return "bfloat16" if torch.device(device).type == "cpu" and cpu_has_amx() else "float32"
+
+
 class SFPT(nn.Module):
     """Skeleton-free pose transfer: skinning predictor + mesh encoder + transformation decoder.
 
@@ -755,6 +795,25 @@ class SFPT(nn.Module):
             raise ValueError(f"upright: need 0 <= start <= full <= 180 (degrees), got {value}")
         self._upright = (start, full)
         self.upright.copy_(torch.tensor([start, full]))
+
+    @property
+    def message_precision(self) -> str:
+        """"float32" (default) or "bfloat16": the dtype of EdgeConv's per-message product and max
+        at inference (eval mode, no autograd; training is always float32)."""
+        flags = {m.bf16_messages for m in self.modules() if isinstance(m, EdgeConv)}
+        return "bfloat16" if flags == {True} else "float32"
+
+    def set_message_precision(self, precision: str, device=None) -> str:
+        """Set :attr:`message_precision` from ``precision`` ("auto", "float32", "bfloat16";
+        :func:`message_precision_for` resolves "auto" for ``device``, default this model's).
+        Returns the precision set."""
+        if device is None:
+            device = next(self.parameters()).device
+        chosen = message_precision_for(precision, device)
+        for m in self.modules():
+            if isinstance(m, EdgeConv):
+                m.bf16_messages = chosen == "bfloat16"
+        return chosen
 
     def _load_from_state_dict(self, state_dict, prefix, *args, **kwargs):
         super()._load_from_state_dict(state_dict, prefix, *args, **kwargs)

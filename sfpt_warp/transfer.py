@@ -323,6 +323,10 @@ class PoseTransfer:
             before the network, and the answer back (``sfpt_warp.heading``): the heading is read
             off the mesh's left-right symmetry; meshes that face +Z within 3°, or that are not
             clearly symmetric, are left as they are. On by default.
+        precision: the dtype of the network's per-message products (``SFPT.set_message_precision``):
+            "auto" (default) = bfloat16 on a CPU with AMX (Intel Sapphire Rapids and later: a
+            transfer ~20 % faster, PMD within ±0.1 % of float32 on the validation split;
+            docs/benchmarks.md), float32 elsewhere; or "float32" / "bfloat16". Sets it on ``model``.
     Example:
         >>> pt = PoseTransfer.from_pretrained()
         >>> res = pt.transfer("src_rest.obj", "src_pose.obj", "target.glb")
@@ -330,7 +334,8 @@ class PoseTransfer:
     """
 
     def __init__(self, model, device=None, max_faces: int = DEFAULT_MAX_FACES,
-                 batch_size: int = 8, cache: int = 8, mirror: bool = False, heading: bool = True):
+                 batch_size: int = 8, cache: int = 8, mirror: bool = False, heading: bool = True,
+                 precision: str = "auto"):
         from sfpt_warp.model import SFPT
 
         if not isinstance(model, SFPT):
@@ -341,6 +346,7 @@ class PoseTransfer:
                              f"{max_faces}, {batch_size}, {cache}")
         self.device = _pick_device(device)
         self.model = model.to(self.device).eval()
+        self.precision = self.model.set_message_precision(precision, self.device)
         self.max_faces = int(max_faces)
         self.batch_size = int(batch_size)
         self.cache_size = int(cache)

@@ -77,6 +77,26 @@ def test_one_pose_obj_and_glb(files, tmp_path, capsys):
     assert np.abs(skinned - api.vertices).max() < _top4_bound(api.weights, api.vertices - files["tv"])
 
 
+def test_precision_flag(files, tmp_path, capsys):
+    """--precision float32 / bfloat16 give the API's results with that precision (the model line
+    names it); bfloat16 differs from float32 by rounding only; a bad value is a usage error."""
+    results = {}
+    for p in ("float32", "bfloat16"):
+        assert _run(files, "--precision", p, out=tmp_path / f"{p}.obj") == 0
+        assert f"model on cpu, {p}" in capsys.readouterr().out
+        api = PoseTransfer(files["model"], "cpu", precision=p)
+        assert api.precision == p == files["model"].message_precision
+        results[p] = api.transfer(files["rest"], files["pose"], files["target"]).vertices
+        assert np.allclose(load_mesh(tmp_path / f"{p}.obj").vertices, results[p], atol=1e-9)
+    height = np.ptp(files["tv"][:, 1])
+    gap = np.linalg.norm(results["bfloat16"] - results["float32"], axis=1).mean() / height
+    assert 0 < gap < 5e-2, gap  # an untrained seeded model: ~1 % (the shipped weights: test_demo.py)
+    with pytest.raises(SystemExit) as e:
+        _run(files, "--precision", "fp16", out=tmp_path / "x.obj")
+    assert e.value.code == 2 and "invalid choice: 'fp16'" in capsys.readouterr().err
+    PoseTransfer(files["model"], "cpu")  # back to the default for the other tests
+
+
 def test_frames_folder_and_formats(files, tmp_path, capsys):
     """Several --source-posed files -> numbered OBJs; the same frames as a folder (sorted by name)
     -> numbered PLYs, identical; -> one animated GLB with one keyframe per frame."""

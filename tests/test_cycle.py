@@ -138,7 +138,8 @@ def test_api_sequence_and_warning(pt_cpu):
     seq = transfer_sequence(pt_cpu, REST, [POSE, POSE2, POSE], TARGET, smooth=1.0, check=True)
     assert seq.cycle_errors.shape == (3,)
     np.testing.assert_allclose(seq.cycle_errors[0], seq.cycle_errors[2], rtol=1e-5)  # same pose
-    np.testing.assert_allclose(seq.cycle_errors[0], res.cycle_error, rtol=1e-4)
+    # 1e-3: with bfloat16 messages (PoseTransfer's default on AMX CPUs) a 3-frame batch rounds a little differently
+    np.testing.assert_allclose(seq.cycle_errors[0], res.cycle_error, rtol=1e-3)
     assert seq.frame(1).cycle_error == pytest.approx(float(seq.cycle_errors[1]))
     assert transfer_sequence(pt_cpu, REST, [POSE, POSE2], TARGET).cycle_errors is None
 

@@ -224,6 +224,22 @@ def test_demo_transfer_beats_the_rest_baseline(demo_run, assets):
     assert set(cyc) == set(summary["pmd_pct_height"]) and all(0 < v < 2.0 for v in cyc.values()), cyc
 
 
+def test_bfloat16_messages_leave_the_shipped_transfers_as_they_are(assets):
+    """The shipped weights on every bundled case: bfloat16 messages (PoseTransfer's default on
+    AMX CPUs) move the vertices ~0.01–0.02 % of the height from float32 (the cases' PMD is ~1 %)
+    and change no PMD by more than 0.02."""
+    from sfpt_warp.transfer import PoseTransfer
+
+    runs = {p: PoseTransfer.from_pretrained(device="cpu", precision=p) for p in ("float32", "bfloat16")}
+    for (t, p), gt in assets.ground_truth.items():
+        rest = load_mesh(assets.targets[t]).vertices
+        v32, v16 = (runs[k].transfer(assets.source_rest, assets.poses[p], assets.targets[t]).vertices
+                    for k in ("float32", "bfloat16"))
+        gap = np.linalg.norm(v16 - v32, axis=1).mean() / np.ptp(rest[:, 1]) * 100
+        assert 0 < gap < 0.05, (t, p, gap)
+        assert abs(pmd(v16, gt, rest) - pmd(v32, gt, rest)) < 0.02, (t, p)
+
+
 # ---------------------------------------------------------------------------------------------
 # errors
 

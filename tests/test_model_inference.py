@@ -4,6 +4,7 @@ values of the autograd path, with negative BatchNorm scales, padding, and throug
 from __future__ import annotations
 
 import numpy as np
+import pytest
 import torch
 import trimesh
 
@@ -100,3 +101,46 @@ def test_edgeconv_inference_weights_follow_every_change_of_the_parameters():
     torch.testing.assert_close(check(conv, x), check(other.eval(), x), rtol=0, atol=0)
     conv.double()
     assert check(conv, x.double()).dtype == torch.float64
+
+
+def test_bfloat16_messages_stay_close_to_float32(device):
+    """``set_message_precision("bfloat16")``: EdgeConv's per-message product and max in bfloat16
+    change a GCU stack's output and the skinning weights by rounding only (not bitwise equal: the
+    switch acts), keep float32 outputs, and leave training (autograd) in float32; "float32" is
+    exact again."""
+    gen = torch.Generator().manual_seed(3)
+    net = SFPT()
+    _randomise_batchnorms(net, gen)
+    net.eval().to(device)
+    mb = collate_meshes(_meshes(), device)
+    with torch.inference_mode():
+        _, W32, _ = net.skinning(mb)
+    assert net.set_message_precision("bfloat16") == "bfloat16" and net.message_precision == "bfloat16"
+    with torch.inference_mode():
+        _, W16, _ = net.skinning(mb)
+    assert W16.dtype == torch.float32 and not torch.equal(W16, W32)
+    torch.testing.assert_close(W16, W32, rtol=0, atol=2e-3)  # weights in [0, 1]; ~1e-4 seen
+    conv = net.skinning.gcu.blocks[2].conv  # 128 → 256 channels
+    x = net.skinning.gcu(mb)[..., 64:192].detach()  # its real input: the second block's output
+    ref = conv(x, mb).detach()  # autograd path: float32 whatever the setting
+    with torch.no_grad():
+        fast = conv(x, mb)
+    assert fast.dtype == torch.float32
+    rel = (fast - ref).norm() / ref.norm()
+    assert 0 < rel < 4e-3, rel  # bfloat16 rounding: ~1e-3 seen
+    assert net.set_message_precision("float32") == "float32"
+    with torch.inference_mode():
+        _, W_again, _ = net.skinning(mb)
+    torch.testing.assert_close(W_again, W32, rtol=0, atol=0)
+
+
+def test_message_precision_choice():
+    from sfpt_warp.errors import InputError
+    from sfpt_warp.model import cpu_has_amx, message_precision_for
+
+    assert message_precision_for("auto", "cpu") == ("bfloat16" if cpu_has_amx() else "float32")
+    assert message_precision_for("auto", "cuda") == "float32"
+    assert message_precision_for("float32", "cpu") == "float32"
+    assert message_precision_for("bfloat16", "cuda:0") == "bfloat16"
+    with pytest.raises(InputError, match="precision must be one of auto, float32, bfloat16"):
+        message_precision_for("fp16", "cpu")

@@ -46,13 +46,16 @@ class SFPTMethod:
             part (``sfpt_warp.mirror``; twice the network time), before any refinement.
         heading: turn a source or target that faces a little away from +Z to face it before the
             network, and the answer back (``sfpt_warp.heading``; a no-op on meshes that face +Z).
+        precision: "float32" (default: the same numbers on every machine), "bfloat16" or "auto"
+            (what ``PoseTransfer`` uses: bfloat16 on a CPU with AMX): the dtype of the network's
+            per-message products (``SFPT.set_message_precision``).
     Raises:
         InputError: missing / unreadable weights, or weights that do not fit the network.
     """
 
     def __init__(self, weights=None, device="cpu", batch_size: int = 8, name: str = "sfpt", model=None,
                  refine: bool = False, refine_options: dict | None = None, mirror: bool = False,
-                 heading: bool = False):
+                 heading: bool = False, precision: str = "float32"):
         from sfpt_warp.transfer import _pick_device, load_model
 
         if batch_size < 1:
@@ -73,6 +76,7 @@ class SFPTMethod:
                 raise InputError(f"SFPT weights not found: {path} (pass a .safetensors file)")
             self.weights = path
             self.model = load_model(path, self.device)
+        self.precision = self.model.set_message_precision(precision, self.device)
 
     def predict(self, sample: PairSample) -> Prediction:
         """One case: target posed (Nt, 3) in the target's network space + weights (Nt, K)."""
