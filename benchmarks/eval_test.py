@@ -243,6 +243,8 @@ def main(argv=None) -> int:
                    help="also score sfpt_heading (the network with the heading correction, sfpt_warp.heading)")
     p.add_argument("--mirror", action="store_true",
                    help="also score sfpt_mirror (the network averaged with its run on the mirrored pair)")
+    p.add_argument("--bf16", action="store_true",
+                   help="also score sfpt_bf16 (the network with bfloat16 messages: PoseTransfer's default on AMX CPUs)")
     p.add_argument("--refine-w-edge", type=float, default=None, help="with --refine: the edge weight (default: refine's)")
     p.add_argument("--seed", type=int, default=0)
     a = p.parse_args(argv)
@@ -261,6 +263,9 @@ def main(argv=None) -> int:
         methods.append(SFPTMethod(a.weights, device=a.device, batch_size=a.batch_size, name="sfpt_mirror", mirror=True))
     if a.heading:
         methods.append(SFPTMethod(a.weights, device=a.device, batch_size=a.batch_size, name="sfpt_heading", heading=True))
+    if a.bf16:
+        methods.append(SFPTMethod(a.weights, device=a.device, batch_size=a.batch_size, name="sfpt_bf16",
+                                  precision="bfloat16"))
     res = evaluate(methods, sets, out, batch_size=a.batch_size)
     targets = check_targets(res)
     names = [m.name for m in methods]

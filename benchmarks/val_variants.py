@@ -61,6 +61,9 @@ def main(argv=None) -> int:
                    help="test-time mirror average (sfpt_warp.mirror; SFPTMethod(mirror=True))")
     p.add_argument("--heading", choices=["off", "on", "both"], default="off",
                    help="test-time heading correction (sfpt_warp.heading; SFPTMethod(heading=True))")
+    p.add_argument("--precision", choices=["float32", "bfloat16", "both"], default="float32",
+                   help="the network's message precision (SFPTMethod(precision=); PoseTransfer's default on AMX "
+                        "CPUs is bfloat16)")
     p.add_argument("--turn", nargs="*", default=None, metavar="SRC,TGT", type=number_pair(float, float, "SRC,TGT"),
                    help="every pair turned about +Y: the source (rest and posed) by SRC degrees, the target "
                         "(rest and ground truth) by TGT; one table row per value")
@@ -87,18 +90,20 @@ def main(argv=None) -> int:
         sets["val-chars-rest-self"] = rest_self_pairs(chars, len(chars))
     switch = {"off": [False], "on": [True], "both": [False, True]}  # --anchor / --mirror values
     anchors, mirrors, headings = switch[a.anchor], switch[a.mirror], switch[a.heading]
+    precisions = ["float32", "bfloat16"] if a.precision == "both" else [a.precision]
     turns = [(0.0, 0.0)] if a.turn is None else [tuple(map(float, v)) for v in a.turn]
     corrections, fits, uprights = ([None] if v is None else v for v in (a.correction, a.source_fit, a.upright))
     wholes = ["own"] if a.fit_whole is None else a.fit_whole  # "own": leave the weights' setting
     labelled_sets = [n for n in sets if n.startswith("anny")]
-    print("| weights | anchor | self-correction | source fit | fit whole | upright | mirror | heading | turn | "
+    print("| weights | anchor | self-correction | source fit | fit whole | upright | mirror | heading | precision | turn | "
           + " | ".join(sets) + "".join(f" | {n} P→G / G→P" for n in labelled_sets) + " |")
-    print("|---|---|---|---|---|---|---|---|---|" + "---|" * (len(sets) + len(labelled_sets)))
+    print("|---|---|---|---|---|---|---|---|---|---|" + "---|" * (len(sets) + len(labelled_sets)))
     for w in a.weights:
         m = SFPTMethod(weights=w, device="cpu")
-        for anchor, corr, fit, whole, up, mirror, heading, turn in itertools.product(
-                anchors, corrections, fits, wholes, uprights, mirrors, headings, turns):
+        for anchor, corr, fit, whole, up, mirror, heading, precision, turn in itertools.product(
+                anchors, corrections, fits, wholes, uprights, mirrors, headings, precisions, turns):
             m.mirror, m.heading = mirror, heading
+            m.model.set_message_precision(precision)
             if whole != "own":
                 m.model.source_fit_whole = whole
             m.model.decoder.anchor = anchor
@@ -122,7 +127,7 @@ def main(argv=None) -> int:
                     sem.append(f"{c['pred_to_gt']:.3f} / {c['gt_to_pred']:.3f}")
             print(f"| {w or 'shipped'} | {anchor} | {m.model.decoder.correction} | {m.model.source_fit_setting} | "
                   f"{m.model.source_fit_whole} | "
-                  f"{m.model.upright_setting} | {'on' if mirror else 'off'} | {'on' if heading else 'off'} | "
+                  f"{m.model.upright_setting} | {'on' if mirror else 'off'} | {'on' if heading else 'off'} | {precision} | "
                   f"{turn[0]:g}, {turn[1]:g} | "
                   + " | ".join(row + sem) + f" |  ({time.time() - t0:.0f} s)")
     return 0

@@ -306,33 +306,24 @@ def _register_builtins() -> None:
     register_dataset("anny-test", anny("ordinary"), "test-split anny bodies x 4 test clips (needs the shared folder)")
     register_dataset("anny-test-stylized", anny("stylized"), "the same with cartoon-proportioned bodies")
 
-    def sfpt():  # the trained network (shipped weights), CUDA when present
-        from sfpt_warp.evaluate.network import SFPTMethod
+    # the trained network (shipped weights, CUDA when present) and its test-time variants
+    variants = {
+        "sfpt": {},
+        "sfpt_refine": {"refine": True},  # + test-time refinement (sfpt_warp.refine, defaults)
+        "sfpt_mirror": {"mirror": True},  # averaged with its run on the mirrored pair (sfpt_warp.mirror)
+        "sfpt_heading": {"heading": True},  # + the heading correction (sfpt_warp.heading), as PoseTransfer runs it
+        "sfpt_bf16": {"precision": "bfloat16"},  # bfloat16 messages, PoseTransfer's default on AMX CPUs
+    }
 
-        return SFPTMethod(device="auto")
+    def sfpt(name, options):
+        def make():
+            from sfpt_warp.evaluate.network import SFPTMethod
 
-    register_method("sfpt", sfpt)
+            return SFPTMethod(device="auto", name=name, **options)
+        return make
 
-    def sfpt_refine():  # the same followed by test-time refinement (sfpt_warp.refine, defaults)
-        from sfpt_warp.evaluate.network import SFPTMethod
-
-        return SFPTMethod(device="auto", name="sfpt_refine", refine=True)
-
-    register_method("sfpt_refine", sfpt_refine)
-
-    def sfpt_mirror():  # the network averaged with its run on the mirrored pair (sfpt_warp.mirror)
-        from sfpt_warp.evaluate.network import SFPTMethod
-
-        return SFPTMethod(device="auto", name="sfpt_mirror", mirror=True)
-
-    register_method("sfpt_mirror", sfpt_mirror)
-
-    def sfpt_heading():  # the network with the heading correction (sfpt_warp.heading), as PoseTransfer runs it
-        from sfpt_warp.evaluate.network import SFPTMethod
-
-        return SFPTMethod(device="auto", name="sfpt_heading", heading=True)
-
-    register_method("sfpt_heading", sfpt_heading)
+    for name, options in variants.items():
+        register_method(name, sfpt(name, options))
 
     def characters(groups):
         def make(args):
