@@ -84,7 +84,7 @@ frames are given: name_0000.obj, ...) or .glb (a skinned, animated glTF 2.0 asse
     p.add_argument("--device", default=None, help="cpu or cuda (default: cuda if available)")
     p.add_argument("--precision", default="auto", choices=("auto", "float32", "bfloat16"),
                    help="dtype of the network's largest products: auto (default) = bfloat16 on a CPU with "
-                        "Intel AMX (~20%% faster, results within 0.1%%), float32 elsewhere")
+                        "Intel AMX (~15%% faster, PMD within 0.002), float32 elsewhere")
     p.add_argument("--weights", default=None, help="model weights (.safetensors); default: bundled")
     p.add_argument("--smooth", type=float, default=None, help="animations: Gaussian sigma, in frames, of the temporal smoothing of the part "
                         "transforms (1 helps on held-out mocap, >= 2 flattens fast motion; default: none)")

@@ -325,7 +325,7 @@ class PoseTransfer:
             clearly symmetric, are left as they are. On by default.
         precision: the dtype of the network's per-message products (``SFPT.set_message_precision``):
             "auto" (default) = bfloat16 on a CPU with AMX (Intel Sapphire Rapids and later: a
-            transfer ~20 % faster, PMD within ±0.1 % of float32 on the validation split;
+            transfer 12–21 % faster, PMD within 0.002 of float32 on the test and validation splits;
             docs/benchmarks.md), float32 elsewhere; or "float32" / "bfloat16". Sets it on ``model``.
     Example:
         >>> pt = PoseTransfer.from_pretrained()
