@@ -702,7 +702,7 @@ def cpu_has_amx() -> bool:
 def message_precision_for(precision: str, device) -> str:
     """"float32" or "bfloat16" for ``precision`` on ``device``: "auto" is bfloat16 on a CPU with
     AMX (the messages' product ~5× faster there, a transfer 12–21 % faster, PMD within 0.002 of
-    float32 on the validation split: docs/benchmarks.md) and float32 elsewhere (CUDA, other CPUs);
+    float32 on the test and validation splits: docs/usage.md) and float32 elsewhere (CUDA, other CPUs);
     "float32" and "bfloat16" are taken as they are."""
     if precision not in PRECISIONS:
         raise InputError(f"precision must be one of {', '.join(PRECISIONS)}, got {precision!r}")
