@@ -11,8 +11,10 @@ sfpt_lease_setup  # wheels, anny, data, CUDA-only tests, $out (paths.sh)
 timeout 120 python3 -m pytest -q -p no:cacheprovider tests/test_kernels_segment_max.py tests/test_kernels_relu_batchnorm.py \
   tests/test_heading.py tests/test_source_fit.py tests/test_model_inference.py -k cuda --tb=short 2>&1 | grep -v '^Module' > "$out/cuda_tests_quick_full.txt"
 grep -E "^E |FAILED|passed|failed" "$out/cuda_tests_quick_full.txt" | cut -c1-300 | tail -30 | tee "$out/cuda_tests_quick.txt"
-timeout 150 python3 benchmarks/bench_transfer.py --device cuda --reps 5 --precision float32,bfloat16 --pyprofile 25 2>&1 \
+timeout 100 python3 benchmarks/bench_transfer.py --device cuda --reps 5 --pyprofile 25 2>&1 \
   | grep -v "^Module" | tee "$out/transfer_cuda.txt"
+timeout 60 python3 benchmarks/bench_transfer.py --device cuda --reps 5 --precision float32,bfloat16 2>&1 \
+  | grep -v "^Module" | tee "$out/transfer_cuda_precisions.txt"
 if [ "$minutes" != 0 ]; then
   STEP_BENCH=0 bash benchmarks/device/throughput.sh "$minutes"
 fi
