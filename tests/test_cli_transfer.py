@@ -94,7 +94,7 @@ def test_precision_flag(files, tmp_path, capsys):
     with pytest.raises(SystemExit) as e:
         _run(files, "--precision", "fp16", out=tmp_path / "x.obj")
     assert e.value.code == 2 and "invalid choice: 'fp16'" in capsys.readouterr().err
-    PoseTransfer(files["model"], "cpu")  # back to the default for the other tests
+    files["model"].set_message_precision("auto")  # the shared model back to PoseTransfer's default
 
 
 def test_frames_folder_and_formats(files, tmp_path, capsys):
