@@ -134,11 +134,17 @@ def test_bfloat16_messages_stay_close_to_float32(device):
     torch.testing.assert_close(W_again, W32, rtol=0, atol=0)
 
 
-def test_message_precision_choice():
+def test_message_precision_choice(monkeypatch):
     from sfpt_warp.errors import InputError
     from sfpt_warp.model import cpu_has_amx, message_precision_for
 
     assert message_precision_for("auto", "cpu") == ("bfloat16" if cpu_has_amx() else "float32")
+    monkeypatch.setattr(torch.cpu, "_is_amx_tile_supported", lambda: True, raising=False)
+    assert cpu_has_amx() and message_precision_for("auto", "cpu") == "bfloat16"
+    monkeypatch.setattr(torch.cpu, "_is_amx_tile_supported", lambda: False)
+    assert message_precision_for("auto", "cpu") == "float32"  # a CPU without AMX keeps float32
+    monkeypatch.delattr(torch.cpu, "_is_amx_tile_supported")
+    assert not cpu_has_amx()  # a torch without the check: float32
     assert message_precision_for("auto", "cuda") == "float32"
     assert message_precision_for("float32", "cpu") == "float32"
     assert message_precision_for("bfloat16", "cuda:0") == "bfloat16"
