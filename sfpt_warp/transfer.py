@@ -313,7 +313,8 @@ class PoseTransfer:
             in the same role (source rest or target) skips its preparation and its rest half, so
             one source posed onto many targets runs the source's rest half once, and a repeated
             transfer onto the same target skips both (0 = no cache). The cached rest halves
-            assume ``model`` does not change: call :meth:`clear_cache` after changing its weights.
+            assume ``model`` does not change: call :meth:`clear_cache` after changing its weights
+            or its message precision.
         mirror: also run the network on the pair mirrored left-right and average the two
             predictions part by part (``sfpt_warp.mirror``; the result is still one set of K
             parts). 1.5–1.7 % lower PMD on the anny test sets, 0.6–0.8 % higher on the rigged
