@@ -347,7 +347,7 @@ class PoseTransfer:
                              f"{max_faces}, {batch_size}, {cache}")
         self.device = _pick_device(device)
         self.model = model.to(self.device).eval()
-        self.precision = self.model.set_message_precision(precision, self.device)
+        self.model.set_message_precision(precision, self.device)
         self.max_faces = int(max_faces)
         self.batch_size = int(batch_size)
         self.cache_size = int(cache)
@@ -356,6 +356,11 @@ class PoseTransfer:
         self._prepared: OrderedDict[str, Prepared] = OrderedDict()
         self._halves: OrderedDict[str, MeshHalf] = OrderedDict()
         self._batches: OrderedDict[str, Any] = OrderedDict()
+
+    @property
+    def precision(self) -> str:
+        """The network's message precision now in use ("float32" or "bfloat16"; the model's own)."""
+        return self.model.message_precision
 
     def clear_cache(self) -> None:
         """Forget the prepared meshes, their collated batches and rest halves kept for repeated transfers."""

@@ -76,7 +76,12 @@ class SFPTMethod:
                 raise InputError(f"SFPT weights not found: {path} (pass a .safetensors file)")
             self.weights = path
             self.model = load_model(path, self.device)
-        self.precision = self.model.set_message_precision(precision, self.device)
+        self.model.set_message_precision(precision, self.device)
+
+    @property
+    def precision(self) -> str:
+        """The network's message precision now in use ("float32" or "bfloat16"; the model's own)."""
+        return self.model.message_precision
 
     def predict(self, sample: PairSample) -> Prediction:
         """One case: target posed (Nt, 3) in the target's network space + weights (Nt, K)."""
