@@ -158,3 +158,25 @@ def test_torch_inputs_match_numpy():
     a = render_views([(v, f, col, "np")], None, size=64)
     b = render_views([(torch.tensor(v, dtype=torch.float64), torch.tensor(f), torch.tensor(col), "np")], None, size=64)
     np.testing.assert_array_equal(a, b)
+
+
+def test_long_titles_stay_in_their_panel():
+    """A title wider than its panel is drawn smaller, then cut short, never into the next panel."""
+    from sfpt_warp.render import _draw_titles
+
+    w, h, band = 160, 120, 12
+    blank = np.full((h, 2 * w, 3), 255, np.uint8)
+    long = "source, frame 13: round trip 2.4 % and much more text than fits"
+    img = _draw_titles(blank.copy(), [long, ""], ["front"], w, h, band)
+    ink = (img[:band + 6] != 255).any(-1)
+    assert ink[:, :w].sum() > 50  # the first title is drawn
+    cols = np.nonzero(ink[:, :w].any(0))[0]
+    assert cols.max() <= w - 4  # ... inside its own panel (4 px margin)
+    # the second panel's title is just "front": its ink starts at the panel's own margin
+    second = np.nonzero(ink[:, w:].any(0))[0]
+    assert second.min() >= 4 - 1
+    alone = _draw_titles(blank.copy(), ["", ""], ["front"], w, h, band)
+    np.testing.assert_array_equal(img[:, w:], alone[:, w:])
+    # a short title is drawn at full size and whole: wider ink than the cut long one's "front"
+    short = _draw_titles(blank.copy(), ["a", ""], ["front"], w, h, band)
+    assert (short[:band + 6, :w] != 255).any(-1).any(0).sum() < cols.size
