@@ -60,6 +60,8 @@ examples:
   sfpt transfer --source-rest r.obj --source-posed pose.obj --target t.obj --out out.obj --check
   # and look at it: source | target at rest | result, coloured by part
   sfpt transfer --source-rest r.obj --source-posed pose.obj --target t.obj --out out.obj --preview out.png
+  # one clip ("Run", or its index) of a character's animated glTF, at 24 fps, onto a target
+  sfpt transfer --source-rest hero.glb --source-posed hero.glb --clip Run --fps 24 --target t.glb --out run.glb
 
 The output format follows the extension of --out: .obj, .ply (one file per frame when several
 frames are given: name_0000.obj, ...) or .glb (a skinned, animated glTF 2.0 asset).
@@ -86,6 +88,12 @@ frames are given: name_0000.obj, ...) or .glb (a skinned, animated glTF 2.0 asse
                    help="dtype of the network's largest products: auto (default) = bfloat16 on a CPU with "
                         "Intel AMX (~15%% faster, PMD within 0.002), float32 elsewhere")
     p.add_argument("--weights", default=None, help="model weights (.safetensors); default: bundled")
+    p.add_argument("--clip", default=None, metavar="NAME|INDEX",
+                   help="an animated glTF --source-posed: which of its clips (name, or 0-based index; "
+                        "default: the first); a wrong one lists the file's clips")
+    p.add_argument("--fps", type=float, default=None,
+                   help="animations: frames per second (an animated glTF: its sampling rate, default "
+                        "the file's keyframe rate; mesh frames: the output's rate, default 30)")
     p.add_argument("--smooth", type=float, default=None, help="animations: Gaussian sigma, in frames, of the temporal smoothing of the part "
                         "transforms (1 helps on held-out mocap, >= 2 flattens fast motion; default: none)")
     p.add_argument("--check", action="store_true",

@@ -153,19 +153,23 @@ def orientation_warnings(vertices: np.ndarray, name: str = "target") -> list[str
     return out
 
 
-def clip_frames(path, fps: float | None = None) -> tuple[list[np.ndarray], float, str]:
-    """Sample the first clip of an animated glTF: (frames (N, 3) in the file's axes, fps, name).
+def clip_frames(path, fps: float | None = None, clip=None) -> tuple[list[np.ndarray], float, str]:
+    """Sample one clip of an animated glTF: (frames (N, 3) in the file's axes, fps, name).
 
-    Frames at the file's keyframe rate when its keys are evenly spaced (else 30 fps, or ``fps``),
-    from the clip's start to its end, vertices in the order ``load_mesh`` gives (bind pose).
+    ``clip``: None = the file's first clip, an index (0-based) or a name (``RiggedCharacter.clip``).
+    Frames at ``fps`` if given, else at the file's keyframe rate when its keys are evenly spaced
+    (else 30 fps), from the clip's start to its end, vertices in the order ``load_mesh`` gives
+    (bind pose). An unknown clip or a bad ``fps`` raises :class:`InputError` (the clips listed).
     """
     from sfpt_warp.rig.gltf import load_rigged
 
     path = Path(path)
+    if fps is not None and not (np.isfinite(fps) and 0 < fps <= 1000):
+        raise InputError(f"the frame rate must be a number in (0, 1000] frames per second, got {fps}", path)
     rig = load_rigged(path)
     if not rig.clips:
         raise InputError("the glTF file has no animation clip", path)
-    clip = rig.clips[0]
+    clip = rig.clip(0 if clip is None else clip)
     if fps is None:
         fps = 30.0
         longest = max(clip.channels, key=lambda c: len(c.times))

@@ -35,20 +35,28 @@ def _has_animation(path: Path) -> bool:
     return bool(read_gltf(path).json.get("animations"))
 
 
-def _source_inputs(items: Sequence[str], up: str, front: str):
-    """--source-posed values -> (list of frame inputs, fps or None, description)."""
+def _source_inputs(items: Sequence[str], clip=None, fps: float | None = None):
+    """--source-posed values -> (list of frame inputs, fps or None, description); ``clip`` and
+    ``fps`` (--clip, --fps) pick and sample the clip of an animated glTF source."""
     paths = [Path(p) for p in items]
     if len(paths) == 1 and paths[0].is_dir():
         files = _frame_files(paths[0])
-        return [str(f) for f in files], None, f"{len(files)} frames from {paths[0]}"
-    if len(paths) == 1 and paths[0].suffix.lower() in (".glb", ".gltf") and paths[0].is_file():
-        if _has_animation(paths[0]):
-            frames, fps, name = clip_frames(paths[0])  # (N, 3) arrays in the file's axes
-            return frames, fps, f"clip {name!r} of {paths[0]} ({len(frames)} frames at {fps:g} fps)"
-    for p in paths:
-        if p.is_dir():
-            raise InputError("a folder of frames must be the only --source-posed value", p)
-    return [str(p) for p in paths], None, f"{len(paths)} frame{'s' if len(paths) > 1 else ''}"
+        what = f"{len(files)} frames from {paths[0]}"
+    elif len(paths) == 1 and paths[0].suffix.lower() in (".glb", ".gltf") and paths[0].is_file() \
+            and _has_animation(paths[0]):
+        frames, fps, name = clip_frames(paths[0], fps, clip)  # (N, 3) arrays in the file's axes
+        return frames, fps, f"clip {name!r} of {paths[0]} ({len(frames)} frames at {fps:g} fps)"
+    else:
+        for p in paths:
+            if p.is_dir():
+                raise InputError("a folder of frames must be the only --source-posed value", p)
+        files = paths
+        what = f"{len(paths)} frame{'s' if len(paths) > 1 else ''}"
+    if clip is not None:
+        raise InputError("--clip picks a clip of an animated glTF source, but --source-posed is "
+                         f"{'an unanimated glTF' if paths[0].suffix.lower() in ('.glb', '.gltf') else 'mesh frames'}"
+                         ": drop --clip", paths[0])
+    return [str(f) for f in files], fps, what
 
 
 def _verdict(err: float) -> str:
@@ -82,6 +90,9 @@ def transfer_cli(args) -> int:
         raise InputError("the output folder does not exist: create it first", out.parent)
     if args.smooth is not None and not (np.isfinite(args.smooth) and args.smooth >= 0):
         raise InputError(f"--smooth must be a number >= 0 (Gaussian sigma in frames), got {args.smooth}")
+    fps = getattr(args, "fps", None)
+    if fps is not None and not (np.isfinite(fps) and 0 < fps <= 1000):
+        raise InputError(f"--fps must be a number in (0, 1000] (frames per second), got {fps}")
     preview = None if getattr(args, "preview", None) is None else Path(args.preview)
     if preview is not None:
         if preview.suffix.lower() != ".png":
@@ -106,13 +117,16 @@ def transfer_cli(args) -> int:
         pt = PoseTransfer.from_pretrained(args.weights, args.device, mirror=getattr(args, "mirror", False),
                                           heading=not getattr(args, "no_heading", False),
                                           precision=getattr(args, "precision", "auto"))
-        frames, fps, what = _source_inputs(args.source_posed, up, front)
+        frames, fps, what = _source_inputs(args.source_posed, getattr(args, "clip", None),
+                                           getattr(args, "fps", None))
         t_load = time.perf_counter() - t0
         _say(f"model on {pt.device}, {pt.precision} ({'bundled weights' if args.weights is None else args.weights}), "
              f"source: {what}  [{t_load:.1f} s]")
         if len(frames) == 1:
             if args.smooth:
                 _say("--smooth ignored: a single frame")
+            if getattr(args, "fps", None) is not None:
+                _say("--fps ignored: a single frame")
             res = pt.transfer(args.source_rest, frames[0], args.target, refine=args.refine,
                               up=up, front=front, check=args.check)
             t1 = time.perf_counter()

@@ -218,3 +218,85 @@ def test_process_exit_code(files, tmp_path):
                        capture_output=True, text=True, timeout=300)
     assert r.returncode == 2
     assert r.stderr.strip().splitlines()[-1] == f"sfpt: error: {missing}: file not found"
+
+
+def _two_clip_glb(path, sv, sf):
+    """A GLB of the source body with two clips: "Bend" (4 frames at 12 fps, the upper half bending
+    about +X) and "Twist" (3 frames at 10 fps, the upper half turning about +Y), written by the
+    exporter as two files and merged (the second file's animation accessors appended)."""
+    import json
+    from sfpt_warp.export import _glb_bytes
+    from sfpt_warp.mesh.gltf_file import read_gltf
+
+    K = 2
+    w = np.zeros((len(sv), K))
+    w[np.arange(len(sv)), (sv[:, 1] > np.median(sv[:, 1])).astype(int)] = 1.0
+    centres = np.array([sv[w[:, 0] > 0].mean(0), sv[w[:, 1] > 0].mean(0)])
+    docs = []
+    for n, fps, axis in ((4, 12.0, 0), (3, 10.0, 1)):
+        ang = np.linspace(0.0, 0.6, n)
+        q = np.zeros((n, K, 4))
+        q[..., 3] = 1.0
+        q[:, 1, axis], q[:, 1, 3] = np.sin(ang / 2), np.cos(ang / 2)
+        p = path.with_name(f"{path.stem}_{axis}.glb")
+        export_rigged_glb(p, sv, sf, w, centres, q, np.zeros((n, K, 3)), fps=fps)
+        docs.append(read_gltf(p))
+    a, b = json.loads(json.dumps(docs[0].json)), docs[1].json
+    bin_a = docs[0].buffers[0] + b"\0" * (-len(docs[0].buffers[0]) % 4)
+    anim = json.loads(json.dumps(b["animations"][0]))
+    remap = {}
+    for s in anim["samplers"]:
+        for key in ("input", "output"):
+            old = s[key]
+            if old not in remap:
+                acc = dict(b["accessors"][old])
+                view = dict(b["bufferViews"][acc["bufferView"]])
+                view["byteOffset"] = view.get("byteOffset", 0) + len(bin_a)
+                a["bufferViews"].append(view)
+                acc["bufferView"] = len(a["bufferViews"]) - 1
+                a["accessors"].append(acc)
+                remap[old] = len(a["accessors"]) - 1
+            s[key] = remap[old]
+    a["animations"][0]["name"], anim["name"] = "Bend", "Twist"
+    a["animations"].append(anim)
+    data = bin_a + docs[1].buffers[0]
+    a["buffers"] = [{"byteLength": len(data)}]
+    path.write_bytes(_glb_bytes(a, data))
+    return path
+
+
+def test_clip_and_fps_flags(files, tmp_path, capsys):
+    """--clip picks an animated glTF's clip by name or index, --fps resamples it; a clip the file
+    lacks lists the file's clips (exit 2); --clip on mesh frames and a bad --fps are usage errors."""
+    anim = _two_clip_glb(tmp_path / "two.glb", files["sv"], files["sf"])
+    from sfpt_warp.rig.gltf import load_rigged
+
+    rig = load_rigged(anim)
+    assert rig.clip_names == ["Bend", "Twist"] and rig.clip("1") is rig.clips[1]
+    base = ["transfer", "--source-rest", str(anim), "--source-posed", str(anim), "--target",
+            files["target"], "--weights", files["weights"], "--device", "cpu"]
+    cases = [([], "Bend", 4, 12.0), (["--clip", "Twist"], "Twist", 3, 10.0), (["--clip", "1"], "Twist", 3, 10.0),
+             (["--clip", "Bend", "--fps", "24"], "Bend", 7, 24.0)]  # 0.25 s at 24 fps: 7 frames
+    for i, (extra, name, n, fps) in enumerate(cases):
+        out = tmp_path / f"o{i}.glb"
+        assert main(base + ["--out", str(out), *extra]) == 0, extra
+        text = capsys.readouterr().out
+        assert f"clip {name!r}" in text and f"{n} frames at {fps:g} fps" in text, (extra, text)
+        times = next(iter(load_rigged_glb(out).tracks.values()))[0]
+        assert np.allclose(times, np.arange(n) / fps)
+    # the clip by name equals the clip by index, frame for frame, and differs from the first clip
+    bend, twist, by_index = (skin_glb(load_rigged_glb(tmp_path / f"o{i}.glb")) for i in range(3))
+    np.testing.assert_array_equal(twist, by_index)
+    assert np.abs(twist[-1] - bend[2]).max() > 1e-3
+    bad = [(["--clip", "Run"], "no clip named 'Run'; the file's clips (index: name): 0: 'Bend'; 1: 'Twist'"),
+           (["--clip", "5"], "clip index 5 out of range: the file has 2 clips"),
+           (["--fps", "0"], "--fps must be a number in (0, 1000]")]
+    for extra, msg in bad:
+        assert main(base + ["--out", str(tmp_path / "x.glb"), *extra]) == 2, extra
+        err = capsys.readouterr().err.strip().splitlines()
+        assert err[-1].startswith("sfpt: error: ") and msg in err[-1], err
+    assert _run(files, "--clip", "Run", out=tmp_path / "x.obj") == 2
+    assert "--clip picks a clip of an animated glTF source" in capsys.readouterr().err
+    # --fps on mesh frames: the output animation's rate
+    assert _run(files, "--fps", "8", posed=[str(files["dir"] / "frames")], out=tmp_path / "f.glb") == 0
+    assert "3 frames at 8 fps" in capsys.readouterr().out

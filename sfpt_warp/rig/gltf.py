@@ -185,17 +185,23 @@ class RiggedCharacter:
         return [c.name for c in self.clips]
 
     def clip(self, which: str | int | Clip) -> Clip:
-        """A clip by name, index or the Clip itself; InputError naming the file if absent."""
+        """A clip by name, index (0-based; also a string of digits that is no clip's name) or the
+        Clip itself; InputError naming the file and listing its clips if absent."""
         if isinstance(which, Clip):
             return which
+        names = self.clip_names
+        if isinstance(which, str) and which not in names and which.strip().isdigit():
+            which = int(which)
+        listing = "; ".join(f"{i}: {n!r}" for i, n in enumerate(names[:40])) + (" ..." if len(names) > 40 else "")
         if isinstance(which, (int, np.integer)):
             if not 0 <= which < len(self.clips):
-                raise InputError(f"clip index {which} out of range (file has {len(self.clips)} clips)", self.path)
+                raise InputError(f"clip index {which} out of range: the file has {len(self.clips)} clip"
+                                 f"{'' if len(self.clips) == 1 else 's'} (index: name) {listing or 'none'}", self.path)
             return self.clips[int(which)]
         for c in self.clips:
             if c.name == which:
                 return c
-        raise InputError(f"no clip named {which!r}; clips: {', '.join(self.clip_names) or 'none'}", self.path)
+        raise InputError(f"no clip named {which!r}; the file's clips (index: name): {listing or 'none'}", self.path)
 
     @property
     def bound(self) -> np.ndarray:
