@@ -201,9 +201,10 @@ class RestOnlySource:
 
 
 class CharacterPairSource:
-    """Paired rigged characters of a split: ground-truth pairs and self pairs (module docstring)."""
+    """Paired rigged characters of a split: ground-truth pairs and self pairs (module docstring).
+    Numpy on the CPU throughout; its randomness is the generator each ``sample`` call is given."""
 
-    def __init__(self, split: str, seed: int, device: str, shared_dir: str | None = None, cross: float = 0.5,
+    def __init__(self, split: str, shared_dir: str | None = None, cross: float = 0.5,
                  mirror: float = 0.0, heading: float = 0.0):
         from .augment import PairAugment
         from .characters import GtPair, get_group, pair_clips
@@ -261,7 +262,7 @@ def make_source(spec: dict, split: str = "train", seed: int = 0, device: str = "
     if kind == "rest_only":
         return RestOnlySource(split, seed, device, **spec)
     if kind == "character_pairs":
-        return CharacterPairSource(split, seed, device, **spec)
+        return CharacterPairSource(split, **spec)
     raise InputError(f"unknown data source kind {kind!r} (anny, rest_only, character_pairs, toy)")
 
 
