@@ -88,6 +88,13 @@ class MeshBatch:
         over the B · N rows): made on first use, on the batch's device, and kept with the batch."""
         return group_by_row(self.nbr_dst, self.batch_size * self.max_verts)
 
+    @functools.cached_property
+    def pair_index(self) -> torch.Tensor:
+        """(M, 2) int64 ``[2 · nbr_dst, 2 · nbr_src + 1]``: each message's two rows in EdgeConv's
+        inference table (its receiver's and its sender's term, interleaved per vertex; see
+        ``EdgeConv.forward``). Made on first use, on the batch's device, and kept with the batch."""
+        return torch.stack([2 * self.nbr_dst, 2 * self.nbr_src + 1], dim=1)
+
     def features(self) -> torch.Tensor:
         """(B, N, 6) network input: position then unit normal; padded rows zero."""
         return torch.cat([self.verts, self.normals], dim=-1)

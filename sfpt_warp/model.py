@@ -358,7 +358,10 @@ class EdgeConv(nn.Module):
 
     The first message layer is evaluated per vertex, not per edge: with its weight split as
     ``[A | B]``, ``A x_i + B (x_j − x_i) + b = ((A − B) x_i + b) + B x_j`` (same maths, ~7× fewer rows
-    on a triangle mesh, no (M, 2·C) concatenation).
+    on a triangle mesh, no (M, 2·C) concatenation). At inference both terms come from one product
+    with the stacked weight ``[A − B; B]`` and each message sums its two rows in one
+    ``embedding_bag`` pass (``MeshBatch.pair_index``) instead of two gathers and an add: the same
+    sums bitwise, 1–6 % off a CPU transfer (docs/benchmarks.md, session 22).
     """
 
     def __init__(self, c_in: int, c_out: int):
@@ -374,18 +377,18 @@ class EdgeConv(nn.Module):
         B, N, C = x.shape
         flat = x.reshape(B * N, C)
         first = self.mlp.linears[0]
-        inference = not self.training and not torch.is_grad_enabled()
-        if inference:
-            w_own, w_d, folded, sign = self._inference_weights()
-        else:
-            w_d = first.weight[:, C:]
-            w_own = first.weight[:, :C] - w_d
-        own = F.linear(flat, w_own, first.bias)  # (B·N, out): (A − B) x_i + b
+        if not self.training and not torch.is_grad_enabled():  # inference
+            w_pair, b_pair, folded, sign = self._inference_weights()
+            # both terms in one product, interleaved per vertex: row 2i (A − B) x_i + b, row 2i + 1 B x_i;
+            # then each message's two rows summed in one pass (the same sums as the gathers below)
+            table = F.linear(flat, w_pair, b_pair).view(2 * B * N, self.c_out)
+            msg = F.embedding_bag(mesh.pair_index, table, mode="sum")  # (M, out)
+            return self._inference(msg, mesh, B, N, folded, sign)
+        w_d = first.weight[:, C:]
+        own = F.linear(flat, first.weight[:, :C] - w_d, first.bias)  # (B·N, out): (A − B) x_i + b
         nbr = F.linear(flat, w_d)  # (B·N, out): B x_j
         # index_select, not own[idx]: the same gather, ~2.5x faster on the CPU
         msg = own.index_select(0, mesh.nbr_dst).add_(nbr.index_select(0, mesh.nbr_src))  # (M, out)
-        if inference:
-            return self._inference(msg, mesh, B, N, folded, sign)
         msg = self.mlp.norms[0].relu_forward(msg)  # bn(relu(·)), fused in training
         for lin, bn in zip(self.mlp.linears[1:], self.mlp.norms[1:]):
             msg = bn.relu_forward(lin(msg))
@@ -399,8 +402,8 @@ class EdgeConv(nn.Module):
         return out.reshape(B, N, self.c_out)
 
     def _inference_weights(self):
-        """The inference weights derived from the parameters: the first layer's split ``(A − B, B)``,
-        the later layers with the BatchNorms before them folded in (:func:`_fold_batchnorm`; the
+        """The inference weights derived from the parameters: the first layer's split ``(A − B, B)``
+        stacked into one (2·out, in) weight with the bias ``(b, 0)``, the later layers with the BatchNorms before them folded in (:func:`_fold_batchnorm`; the
         last one's rows signed) and the last BatchNorm's signs (see :meth:`_inference`). Made once
         and kept while no parameter or statistic changes (their version counters, storage, dtype
         and device are the key: an optimiser step, ``load_state_dict`` or ``.to()`` remakes them),
@@ -412,8 +415,9 @@ class EdgeConv(nn.Module):
         if self._folded is None or self._folded[0] != key:
             with torch.inference_mode(False), torch.no_grad():  # ordinary tensors, usable anywhere
                 C = lins[0].weight.shape[1] // 2
-                w_d = lins[0].weight[:, C:].contiguous()
-                w_own = lins[0].weight[:, :C] - w_d
+                w_d = lins[0].weight[:, C:]
+                w_pair = torch.cat([lins[0].weight[:, :C] - w_d, w_d])  # (2·out, in): [A − B; B]
+                b_pair = torch.cat([lins[0].bias, torch.zeros_like(lins[0].bias)])
                 sign = torch.where(norms[-1].weight < 0, -1.0, 1.0).to(lins[0].weight.dtype)
                 folded = []
                 for lin, bn in zip(lins[1:], norms[:-1]):
@@ -421,7 +425,7 @@ class EdgeConv(nn.Module):
                     if lin is lins[-1]:
                         w, b = w * sign[:, None], b * sign
                     folded.append((w, b))
-            self._folded = (key, (w_own, w_d, folded, sign))
+            self._folded = (key, (w_pair, b_pair, folded, sign))
         return self._folded[1]
 
     def _inference(self, msg: torch.Tensor, mesh: MeshBatch, B: int, N: int, folded, sign) -> torch.Tensor:
