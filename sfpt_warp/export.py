@@ -294,6 +294,14 @@ class _Bin:
         self.accessors.append(acc)
         return len(self.accessors) - 1
 
+    def add_bytes(self, raw: bytes) -> int:
+        """Append raw bytes (an image) as one 4-byte-aligned buffer view; its index."""
+        self.views.append({"buffer": 0, "byteOffset": self.offset, "byteLength": len(raw)})
+        pad = (-len(raw)) % 4
+        self.chunks.append(bytes(raw) + b"\x00" * pad)
+        self.offset += len(raw) + pad
+        return len(self.views) - 1
+
     def data(self) -> bytes:
         return b"".join(self.chunks)
 
@@ -329,6 +337,7 @@ def export_rigged_glb(
     min_weight: float = 0.0,
     influences: int = 4,
     node_pose: str = "rest",
+    look=None,
 ) -> RigSummary:
     """Write a target mesh with its part weights and per-frame part transforms as a skinned,
     animated GLB.
@@ -357,6 +366,11 @@ def export_rigged_glb(
         node_pose: the nodes' default transforms: ``"rest"`` (the bind pose: a viewer that does
             not play animations shows the rest mesh) or ``"first"`` (frame 0). Either way every
             frame, even a single one, is in the animation.
+        look: optional ``sfpt_warp.mesh.gltf_look.GltfLook`` of the target's glTF file (its rows
+            = these vertices): the asset then keeps the target's look — one primitive per piece
+            of the file with its own material, the file's materials, textures, samplers and
+            images (embedded), its ``TEXCOORD_n`` and ``COLOR_0`` (``colors``, if given, wins);
+            ``material`` is then ignored. All primitives share the vertex attributes.
     Returns:
         a :class:`RigSummary` (joint → part map, parents, root, frames, truncation).
     Raises:
@@ -440,6 +454,13 @@ def export_rigged_glb(
         nrm = vertex_normals(v, f).astype(np.float64)
         nrm[np.linalg.norm(nrm, axis=1) < 0.5] = (0.0, 1.0, 0.0)  # isolated vertices: any unit
         attrs["NORMAL"] = b.add(nrm, _FLOAT, "VEC3", _ARRAY_BUFFER)
+    if look is not None:
+        for s_, uv in sorted(look.uvs.items()):
+            if uv.shape != (n, 2):
+                raise InputError(f"look: TEXCOORD_{s_} must have shape ({n}, 2), got {tuple(uv.shape)}", path)
+            attrs[f"TEXCOORD_{s_}"] = b.add(uv, _FLOAT, "VEC2", _ARRAY_BUFFER)
+        if colors is None and look.colors is not None:
+            colors = look.colors
     if colors is not None:
         col = _np(colors)
         if col.ndim != 2 or col.shape[0] != n or col.shape[1] not in (3, 4):
@@ -450,13 +471,30 @@ def export_rigged_glb(
     for s in range(influences // 4):  # JOINTS_0/WEIGHTS_0 (and JOINTS_1/WEIGHTS_1 for 8)
         attrs[f"JOINTS_{s}"] = b.add(j_top[:, 4 * s:4 * s + 4], _USHORT, "VEC4", _ARRAY_BUFFER)
         attrs[f"WEIGHTS_{s}"] = b.add(w32[:, 4 * s:4 * s + 4], _FLOAT, "VEC4", _ARRAY_BUFFER)
-    prim = {"attributes": attrs, "mode": 4}
-    if len(f):
-        prim["indices"] = b.add(f.reshape(-1), _UINT, "SCALAR", _ELEMENT_ARRAY_BUFFER)
+    if look is not None:
+        if sum(c_ for _, c_, _ in look.primitives) != len(f):
+            raise InputError(f"look: its primitives own {sum(c_ for _, c_, _ in look.primitives)} faces, "
+                             f"the mesh has {len(f)}", path)
+        prims = []
+        for start, count, mat in look.primitives:  # one primitive per piece of the file
+            if count == 0:
+                continue
+            pr = {"attributes": attrs, "mode": 4,
+                  "indices": b.add(f[start:start + count].reshape(-1), _UINT, "SCALAR", _ELEMENT_ARRAY_BUFFER)}
+            if mat is not None:
+                pr["material"] = int(mat)
+            prims.append(pr)
+        if not prims:
+            prims = [{"attributes": attrs, "mode": 0}]  # points
     else:
-        prim["mode"] = 0  # points
-    if material:
-        prim["material"] = 0
+        prim = {"attributes": attrs, "mode": 4}
+        if len(f):
+            prim["indices"] = b.add(f.reshape(-1), _UINT, "SCALAR", _ELEMENT_ARRAY_BUFFER)
+        else:
+            prim["mode"] = 0  # points
+        if material:
+            prim["material"] = 0
+        prims = [prim]
 
     ibm = np.tile(np.eye(4), (len(joint_parts), 1, 1))
     ibm[:, :3, 3] = -jc
@@ -495,7 +533,7 @@ def export_rigged_glb(
         "scene": 0,
         "scenes": [{"nodes": [0, 1 + root]}],
         "nodes": nodes,
-        "meshes": [{"name": "target", "primitives": [prim]}],
+        "meshes": [{"name": "target", "primitives": prims}],
         "skins": [{"inverseBindMatrices": ibm_acc, "joints": [1 + jj for jj in range(len(joint_parts))],
                    "skeleton": 1 + root}],
         "animations": [{"name": "transfer", "samplers": samplers, "channels": channels}],
@@ -503,7 +541,19 @@ def export_rigged_glb(
         "bufferViews": b.views,
         "buffers": [{"byteLength": b.offset}],
     }
-    if material:
+    if look is not None:
+        for key in ("materials", "textures", "samplers"):
+            if getattr(look, key):
+                doc[key] = getattr(look, key)
+        if look.images:
+            doc["images"] = [{"bufferView": b.add_bytes(data), "mimeType": mime, **({"name": name} if name else {})}
+                             for data, mime, name in look.images]
+        if look.extensions_used:
+            doc["extensionsUsed"] = list(look.extensions_used)
+        if look.extensions_required:
+            doc["extensionsRequired"] = list(look.extensions_required)
+        doc["buffers"] = [{"byteLength": b.offset}]  # the images came after the first count
+    elif material:
         doc["materials"] = [{"name": "matte", "pbrMetallicRoughness": {
             "baseColorFactor": [0.8, 0.8, 0.8, 1.0], "metallicFactor": 0.0, "roughnessFactor": 0.9}}]
     write_atomic(path, _glb_bytes(doc, b.data()))
@@ -525,18 +575,22 @@ def load_rigged_glb(path) -> GlbRig:
     """Parse a single-mesh, single-skin GLB (as written by :func:`export_rigged_glb`).
 
     Returns:
-        a :class:`GlbRig` with the first primitive's geometry and skin, the node hierarchy with
-        rest TRS, and the first animation's tracks.
+        a :class:`GlbRig` with the mesh's geometry and skin (the faces of all its primitives, in
+        order: they share one set of vertex attributes, as the exporter writes them), the node
+        hierarchy with rest TRS, and the first animation's tracks.
     """
     path = Path(path)
     gltf = read_gltf(path)
     doc = gltf.json
     try:
-        prim = doc["meshes"][0]["primitives"][0]
+        prims = doc["meshes"][0]["primitives"]
+        prim = prims[0]
         attrs = prim["attributes"]
+        if any(p["attributes"]["POSITION"] != attrs["POSITION"] for p in prims):
+            raise ValueError("primitives with their own vertices")
         verts = gltf.accessor(attrs["POSITION"]).astype(np.float32)
-        faces = (gltf.accessor(prim["indices"]).reshape(-1, 3) if "indices" in prim
-                 else np.zeros((0, 3), np.int64))
+        blocks = [gltf.accessor(p["indices"]).reshape(-1, 3) for p in prims if "indices" in p]
+        faces = np.concatenate(blocks) if blocks else np.zeros((0, 3), np.int64)
         sets = [s for s in range(8) if f"JOINTS_{s}" in attrs and f"WEIGHTS_{s}" in attrs]
         joints = np.concatenate([gltf.accessor(attrs[f"JOINTS_{s}"]) for s in sets], 1)
         weights = np.concatenate([gltf.accessor(attrs[f"WEIGHTS_{s}"]) for s in sets], 1).astype(np.float32)

@@ -150,6 +150,8 @@ class SequenceResult:
         warnings, timings: as in ``TransferResult``.
         cycle_errors: (T,) the cycle check's per-frame errors (% of the source's height) of the
             per-frame, unsmoothed transforms (``check=True``; ``sfpt_warp.cycle``), else None.
+        target_mesh: the target ``Mesh`` as read (a ``.glb`` keeps a glTF target's look, as in
+            ``TransferResult``).
     """
 
     vertices: np.ndarray
@@ -171,6 +173,7 @@ class SequenceResult:
     timings: dict[str, float] = field(default_factory=dict)
     refine_info: Any = None
     cycle_errors: np.ndarray | None = None
+    target_mesh: Any = field(default=None, repr=False)
     _frame: Callable[[int], TransferResult] | None = field(default=None, repr=False)
 
     def __len__(self) -> int:
@@ -182,14 +185,16 @@ class SequenceResult:
             raise InputError(f"frame {i} out of range for {len(self)} frames")
         return self._frame(i % len(self))
 
-    def save(self, path, influences: int = 4) -> list[Path]:
-        """``.glb``: one animated rigged asset (T keyframes at ``fps``); ``.obj`` / ``.ply`` /
-        ``.off``: one file per frame, ``name_0000.obj`` ... beside ``path``. Returns the files."""
+    def save(self, path, influences: int = 4, look: bool = True) -> list[Path]:
+        """``.glb``: one animated rigged asset (T keyframes at ``fps``; with ``look`` a glTF
+        target's materials, textures and texture coordinates, as ``TransferResult.save``);
+        ``.obj`` / ``.ply`` / ``.off``: one file per frame, ``name_0000.obj`` ... beside ``path``.
+        Returns the files."""
         path = Path(path)
         ext = path.suffix.lower()
         if ext == ".glb":
             _save_rigged(path, self, self.quats, self.translations, self.fps, influences,
-                         node_pose="rest")
+                         node_pose="rest", look=look)
             return [path]
         if ext not in MESH_OUTPUTS:
             raise InputError(f"cannot write {ext or '(no extension)'!r}: use .glb or one of "
@@ -268,4 +273,4 @@ def transfer_sequence(pt: PoseTransfer, source_rest, frames: Sequence, target, s
         fps=float(fps), smooth=sigma, up=tgt.net.up, front=tgt.net.front,
         norm_centre=np.asarray(tgt.net.norm.centre, np.float64), norm_scale=float(tgt.net.norm.scale),
         warnings=warn, timings=timings, refine_info=pred.refine_info, cycle_errors=pred.cycle_errors,
-        _frame=make_frame)
+        target_mesh=tgt.mesh, _frame=make_frame)

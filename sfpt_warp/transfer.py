@@ -137,6 +137,8 @@ class TransferResult:
             the posed source; above ``sfpt_warp.cycle.UNRELIABLE_ABOVE`` the transfer is likely
             unreliable. None without the check. ``cycle_source``: (N_s,) the round trip's
             distance per source vertex (same units), shown by :meth:`preview`.
+        target_mesh: the target ``Mesh`` as read (its file and pieces): a ``.glb`` output keeps a
+            glTF target's materials, textures and texture coordinates (``sfpt_warp.mesh.gltf_look``).
     """
 
     vertices: np.ndarray
@@ -165,6 +167,7 @@ class TransferResult:
     refine_info: Any = None
     cycle_error: float | None = None
     cycle_source: np.ndarray | None = None
+    target_mesh: Any = field(default=None, repr=False)
 
     @property
     def n_verts(self) -> int:
@@ -174,12 +177,14 @@ class TransferResult:
         """(N, 3) the posed target in the project frame (+Y up, +Z front, file units)."""
         return to_project_frame(self.vertices, self.up, self.front)
 
-    def save(self, path, fps: float = 30.0, influences: int = 4) -> Path:
+    def save(self, path, fps: float = 30.0, influences: int = 4, look: bool = True) -> Path:
         """Write the result; the format follows the extension.
 
         ``.obj`` / ``.ply`` / ``.off``: exactly the target's vertices (file order, axes, units)
         and faces. ``.glb``: a rigged asset (one joint per part at its centre, skin weights,
-        a one-frame animation, nodes in the posed frame), +Y up as glTF requires, file units.
+        a one-frame animation, nodes in the posed frame), +Y up as glTF requires, file units;
+        with ``look`` a glTF target keeps its materials, textures and texture coordinates (one
+        primitive per piece of its file), else one matte material.
         """
         path = Path(path)
         ext = path.suffix.lower()
@@ -187,7 +192,7 @@ class TransferResult:
             save_mesh(path, self.project_vertices(), self.faces, up=self.up, front=self.front)
         elif ext == ".glb":
             _save_rigged(path, self, self.rotations[None], self.translations[None], fps,
-                         influences, node_pose="first")
+                         influences, node_pose="first", look=look)
         else:
             raise InputError(f"cannot write {ext or '(no extension)'!r}: use .obj, .ply, .off or "
                              ".glb", path)
@@ -233,15 +238,18 @@ def _file_space(R, C, t, prep: Prepared):
     return R_f, C_f, t_f
 
 
-def _save_rigged(path: Path, res, rotations, translations, fps, influences, node_pose="rest"):
-    """export_rigged_glb in the project frame (glTF: +Y up), file units, for 1 or T frames."""
+def _save_rigged(path: Path, res, rotations, translations, fps, influences, node_pose="rest", look=True):
+    """export_rigged_glb in the project frame (glTF: +Y up), file units, for 1 or T frames; with
+    ``look``, a glTF target's materials, textures and texture coordinates (``gltf_look``)."""
     from sfpt_warp.export import export_rigged_glb
+    from sfpt_warp.mesh.gltf_look import gltf_look
 
     rest = to_project_frame(res.rest_vertices, res.up, res.front)
     s, c = res.norm_scale, res.norm_centre
+    target = getattr(res, "target_mesh", None)
     export_rigged_glb(path, rest, res.faces, res.weights, res.centres * s + c, rotations,
                       np.asarray(translations) * s, fps=fps, influences=influences,
-                      node_pose=node_pose)
+                      node_pose=node_pose, look=gltf_look(target) if look and target is not None else None)
 
 
 # ----------------------------------------------------------------------------------------------
@@ -643,7 +651,8 @@ class PoseTransfer:
             source_posed=src_proj, source_faces=src.mesh.faces, warnings=list(warnings_),
             timings=tim, refine_info=pred.refine_info,
             cycle_error=None if pred.cycle_errors is None else float(pred.cycle_errors[frame]),
-            cycle_source=None if pred.cycle_source is None else pred.cycle_source[frame])
+            cycle_source=None if pred.cycle_source is None else pred.cycle_source[frame],
+            target_mesh=tgt.mesh)
 
     # -- the one call ----------------------------------------------------------------------
     def transfer(self, source_rest, source_posed, target, refine: bool = False,
