@@ -20,7 +20,7 @@ from sfpt_warp.errors import InputError
 from sfpt_warp.quaternions import quat_to_matrix
 
 __all__ = ["GltfDocument", "inverse_binds", "main_root", "node_local", "primitive_faces", "read_gltf", "skin_attributes",
-           "skin_bind_frames", "trs_matrix"]
+           "skin_bind_frames", "trs_matrix", "uri_bytes"]
 
 COMPONENT = {5120: np.int8, 5121: np.uint8, 5122: np.int16, 5123: np.uint16, 5125: np.uint32, 5126: np.float32}
 N_COMPONENTS = {"SCALAR": 1, "VEC2": 2, "VEC3": 3, "VEC4": 4, "MAT2": 4, "MAT3": 9, "MAT4": 16}
@@ -127,21 +127,28 @@ def _chunks(data: bytes, path: Path) -> tuple[bytes, bytes | None]:
     return doc, binary
 
 
+def uri_bytes(uri: str, path, what: str) -> bytes:
+    """The bytes a glTF ``uri`` names: a base64 data URI, or a file beside the glTF ``path``
+    (percent-escapes decoded); ``what`` ("buffer 0", "image 2") names it in the InputError."""
+    path = Path(path)
+    if uri.startswith("data:"):
+        try:
+            return base64.b64decode(uri.split(",", 1)[1])
+        except (IndexError, ValueError) as e:
+            raise InputError(f"{what}: invalid data URI", path) from e
+    try:
+        return (path.parent / unquote(uri)).read_bytes()
+    except OSError as e:
+        raise InputError(f"{what}: cannot read {uri!r} next to the .gltf ({e.strerror})", path) from e
+
+
 def _buffer(index: int, buf: dict, binary: bytes | None, path: Path) -> bytes:
     uri = buf.get("uri")
     if uri is None:
         if binary is None:
             raise InputError(f"buffer {index} has no uri and there is no GLB binary chunk", path)
         return binary
-    if uri.startswith("data:"):
-        try:
-            return base64.b64decode(uri.split(",", 1)[1])
-        except (IndexError, ValueError) as e:
-            raise InputError(f"buffer {index}: invalid data URI", path) from e
-    try:
-        return (path.parent / unquote(uri)).read_bytes()
-    except OSError as e:
-        raise InputError(f"buffer {index}: cannot read {uri!r} next to the .gltf ({e.strerror})", path) from e
+    return uri_bytes(uri, path, f"buffer {index}")
 
 
 def read_gltf(path) -> GltfDocument:

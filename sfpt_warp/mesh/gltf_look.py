@@ -10,15 +10,13 @@ that material and texture indices stay valid as they are.
 
 from __future__ import annotations
 
-import base64
 from dataclasses import dataclass, field
 from pathlib import Path
-from urllib.parse import unquote
 
 import numpy as np
 
 from sfpt_warp.errors import InputError
-from sfpt_warp.mesh.gltf_file import GltfDocument, read_gltf
+from sfpt_warp.mesh.gltf_file import GltfDocument, read_gltf, uri_bytes
 
 __all__ = ["GltfLook", "gltf_look", "image_mime"]
 
@@ -38,7 +36,6 @@ class GltfLook:
         materials, textures, samplers: the file's JSON objects, copied (indices unchanged).
         images: one ``(bytes, mime type, name or None)`` per image of the file.
         extensions_used, extensions_required: the extensions those objects use.
-        path: the file.
     """
 
     primitives: list[tuple[int, int, int | None]]
@@ -50,7 +47,6 @@ class GltfLook:
     images: list[tuple[bytes, str, str | None]] = field(default_factory=list)
     extensions_used: list[str] = field(default_factory=list)
     extensions_required: list[str] = field(default_factory=list)
-    path: str | None = None
 
 
 def image_mime(data: bytes, hint: str | None = None) -> str:
@@ -69,27 +65,23 @@ def image_mime(data: bytes, hint: str | None = None) -> str:
 
 
 def _image_bytes(doc: GltfDocument, index: int, image: dict) -> tuple[bytes, str, str | None]:
-    path = Path(doc.path)
+    what = f"image {index}"
     if "bufferView" in image:
-        view = doc.json["bufferViews"][image["bufferView"]]
-        buf = doc.buffers[view.get("buffer", 0)]
-        start = view.get("byteOffset", 0)
-        data = buf[start:start + view["byteLength"]]
-        if len(data) != view["byteLength"]:
-            raise InputError(f"image {index}: its bufferView runs past the buffer", path)
+        try:
+            view = doc.json["bufferViews"][image["bufferView"]]
+            buf = doc.buffers[view.get("buffer", 0)]
+            start, length = view.get("byteOffset", 0), view["byteLength"]
+        except (KeyError, IndexError, TypeError):
+            raise InputError(f"{what}: its bufferView {image['bufferView']!r} is missing or broken", doc.path) from None
+        data = buf[start:start + length]
+        if len(data) != length:
+            raise InputError(f"{what}: its bufferView runs past the buffer", doc.path)
     else:
-        uri = image.get("uri", "")
-        if uri.startswith("data:"):
-            data = base64.b64decode(uri.split(",", 1)[1])
-        else:
-            try:
-                data = (path.parent / unquote(uri)).read_bytes()
-            except OSError as e:
-                raise InputError(f"image {index}: cannot read {uri!r} next to the .gltf ({e.strerror})", path) from e
+        data = uri_bytes(str(image.get("uri", "")), doc.path, what)
     try:
         return data, image_mime(data, image.get("mimeType")), image.get("name")
     except ValueError:
-        raise InputError(f"image {index}: not a PNG, JPEG, WebP or KTX2 image and no mimeType", path) from None
+        raise InputError(f"{what}: not a PNG, JPEG, WebP or KTX2 image and no mimeType", doc.path) from None
 
 
 def _extension_names(obj, out: set[str]) -> None:
@@ -157,4 +149,4 @@ def gltf_look(mesh) -> GltfLook | None:
     _extension_names(list(copied.values()) + [js.get("images", [])], used)
     required = [e for e in js.get("extensionsRequired", []) if e in used]
     return GltfLook(out, uvs, colors, copied["materials"], copied["textures"], copied["samplers"],
-                    images, sorted(used), required, str(path))
+                    images, sorted(used), required)
