@@ -355,7 +355,8 @@ def export_rigged_glb(
         fps: keyframe rate; frame f is at time f / fps seconds.
         names: K joint names (default ``part_00`` ...).
         scale: metres per input unit (multiplies vertices, centres and translations).
-        normals: write rest-pose area-weighted vertex normals.
+        normals: write rest-pose vertex normals (area-weighted; with ``look``, the file's own
+            where it has them).
         colors: optional (N, 3|4) vertex colours in [0, 1] (COLOR_0), e.g. part colours.
         material: write a simple matte PBR material.
         keep_empty: keep a joint for every part; by default parts that influence no vertex after
@@ -369,7 +370,8 @@ def export_rigged_glb(
         look: optional ``sfpt_warp.mesh.gltf_look.GltfLook`` of the target's glTF file (its rows
             = these vertices): the asset then keeps the target's look — one primitive per piece
             of the file with its own material, the file's materials, textures, samplers and
-            images (embedded), its ``TEXCOORD_n`` and ``COLOR_0`` (``colors``, if given, wins);
+            images (embedded), its ``TEXCOORD_n``, ``COLOR_0`` (``colors``, if given, wins) and
+            ``NORMAL`` (rows it lacks: computed);
             ``material`` is then ignored. All primitives share the vertex attributes.
     Returns:
         a :class:`RigSummary` (joint → part map, parents, root, frames, truncation).
@@ -453,6 +455,9 @@ def export_rigged_glb(
     if normals:
         nrm = vertex_normals(v, f).astype(np.float64)
         nrm[np.linalg.norm(nrm, axis=1) < 0.5] = (0.0, 1.0, 0.0)  # isolated vertices: any unit
+        if look is not None and look.normals is not None:  # the file's own where it has them
+            known = np.isfinite(look.normals).all(axis=1)
+            nrm[known] = look.normals[known]
         attrs["NORMAL"] = b.add(nrm, _FLOAT, "VEC3", _ARRAY_BUFFER)
     if look is not None:
         for s_, uv in sorted(look.uvs.items()):

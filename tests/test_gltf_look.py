@@ -47,9 +47,11 @@ def textured(tmp_path):
     v1, f1 = _grid(3, 5, 0.0, 0.0)
     uv0 = rng.uniform(0, 1, (len(v0), 2))
     col1 = rng.uniform(0, 1, (len(v1), 4))
+    n0 = np.stack([0.3 * v0[:, 0], np.zeros(len(v0)), np.full(len(v0), 2.0)], 1)  # not unit length
     png = _png((200, 30, 10))
     b = _Bin()
-    p0 = {"attributes": {"POSITION": b.add(v0, _FLOAT, "VEC3", bounds=True), "TEXCOORD_0": b.add(uv0, _FLOAT, "VEC2")},
+    p0 = {"attributes": {"POSITION": b.add(v0, _FLOAT, "VEC3", bounds=True), "TEXCOORD_0": b.add(uv0, _FLOAT, "VEC2"),
+                         "NORMAL": b.add(n0, _FLOAT, "VEC3")},
           "indices": b.add(f0.reshape(-1), _UINT, "SCALAR"), "material": 0}
     p1 = {"attributes": {"POSITION": b.add(v1, _FLOAT, "VEC3", bounds=True), "COLOR_0": b.add(col1, _FLOAT, "VEC4")},
           "indices": b.add(f1.reshape(-1), _UINT, "SCALAR"), "material": 1}
@@ -62,7 +64,8 @@ def textured(tmp_path):
     ]
     doc = {
         "asset": {"version": "2.0"}, "scene": 0, "scenes": [{"nodes": [0, 1]}],
-        "nodes": [{"mesh": 0, "name": "body"}, {"mesh": 1, "name": "lamp", "translation": [0.5, 0.0, 0.0]}],
+        "nodes": [{"mesh": 0, "name": "body", "rotation": [0.0, np.sin(np.pi / 4), 0.0, np.cos(np.pi / 4)]},
+                  {"mesh": 1, "name": "lamp", "translation": [0.5, 0.0, 0.0]}],
         "meshes": [{"primitives": [p0]}, {"primitives": [p1]}],
         "materials": materials, "textures": [{"sampler": 0, "source": 0}],
         "samplers": [{"magFilter": 9728}], "images": [{"bufferView": image_view, "mimeType": "image/png", "name": "tex"}],
@@ -72,8 +75,9 @@ def textured(tmp_path):
     }
     path = tmp_path / "textured.glb"
     path.write_bytes(_glb_bytes(doc, b.data()))
+    turned = n0 @ np.array([[0.0, 0.0, -1.0], [0.0, 1.0, 0.0], [1.0, 0.0, 0.0]])  # R_y(90°) applied
     return {"path": path, "uv0": uv0, "col1": col1, "png": png, "f0": f0, "f1": f1, "n0": len(v0),
-            "materials": materials}
+            "materials": materials, "normals0": turned / np.linalg.norm(turned, axis=1, keepdims=True)}
 
 
 def test_look_on_the_loaded_rows(textured):
@@ -86,6 +90,14 @@ def test_look_on_the_loaded_rows(textured):
     assert not look.uvs[0][n0:].any()  # the second piece has none
     np.testing.assert_array_equal(look.colors[n0:], textured["col1"].astype(np.float32))
     assert (look.colors[:n0] == 1).all() and look.colors.shape == (n, 4)
+    # the first piece's normals turned with its node (90° about +Y) and made unit; none on the second
+    np.testing.assert_allclose(look.normals[:n0], textured["normals0"], atol=1e-6)
+    assert np.isnan(look.normals[n0:]).all()
+    # the same file read Z-up: the normals follow the axes like the positions
+    zup = gltf_look(load_mesh(textured["path"], up="+z", front="-y"))
+    from sfpt_warp.mesh.io import axis_rotation
+
+    np.testing.assert_allclose(zup.normals[:n0], textured["normals0"] @ axis_rotation("+z", "-y").T, atol=1e-6)
     assert look.images == [(textured["png"], "image/png", "tex")]
     assert look.materials == textured["materials"] and look.samplers == [{"magFilter": 9728}]
     assert look.extensions_used == ["KHR_materials_emissive_strength", "KHR_texture_transform"]
@@ -114,6 +126,11 @@ def test_export_keeps_the_look(textured, tmp_path):
     attrs = prims[0]["attributes"]
     np.testing.assert_array_equal(doc.accessor(attrs["TEXCOORD_0"]), look.uvs[0])
     np.testing.assert_array_equal(doc.accessor(attrs["COLOR_0"]), look.colors)
+    written = doc.accessor(attrs["NORMAL"])
+    np.testing.assert_allclose(written[:textured["n0"]], textured["normals0"], atol=1e-6)  # the file's
+    from sfpt_warp.mesh.topology import vertex_normals
+
+    np.testing.assert_allclose(written[textured["n0"]:], vertex_normals(v, f)[textured["n0"]:], atol=1e-6)  # computed
     assert js["materials"] == textured["materials"] and js["textures"] == [{"sampler": 0, "source": 0}]
     image = js["images"][0]
     view = js["bufferViews"][image["bufferView"]]

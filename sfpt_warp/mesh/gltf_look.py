@@ -33,6 +33,9 @@ class GltfLook:
         uvs: {set n: (N, 2) float32 ``TEXCOORD_n`` per vertex}; rows of pieces without that set 0.
         colors: (N, 4) float32 ``COLOR_0`` (RGBA, linear) where any piece has one (others white),
             else None.
+        normals: (N, 3) float32 the file's ``NORMAL`` in the mesh's frame (placed like the
+            positions: the placement's inverse transpose, then the axes), NaN rows where a piece
+            has none (or unit-less ones); None when no piece has normals.
         materials, textures, samplers: the file's JSON objects, copied (indices unchanged).
         images: one ``(bytes, mime type, name or None)`` per image of the file.
         extensions_used, extensions_required: the extensions those objects use.
@@ -41,6 +44,7 @@ class GltfLook:
     primitives: list[tuple[int, int, int | None]]
     uvs: dict[int, np.ndarray] = field(default_factory=dict)
     colors: np.ndarray | None = None
+    normals: np.ndarray | None = None
     materials: list[dict] = field(default_factory=list)
     textures: list[dict] = field(default_factory=list)
     samplers: list[dict] = field(default_factory=list)
@@ -138,7 +142,8 @@ def gltf_look(mesh) -> GltfLook | None:
                 if colors is None:
                     colors = np.ones((n, 4), np.float32)
                 colors[rows, :c.shape[1]] = c
-    if not uvs and colors is None and all(m is None for _, _, m in out):
+    normals = _normals(doc, mesh, pieces, prims)
+    if not uvs and colors is None and normals is None and all(m is None for _, _, m in out):
         return None
     for uv in uvs.values():
         if not np.isfinite(uv).all():
@@ -148,5 +153,37 @@ def gltf_look(mesh) -> GltfLook | None:
     used: set[str] = set()
     _extension_names(list(copied.values()) + [js.get("images", [])], used)
     required = [e for e in js.get("extensionsRequired", []) if e in used]
-    return GltfLook(out, uvs, colors, copied["materials"], copied["textures"], copied["samplers"],
+    return GltfLook(out, uvs, colors, normals, copied["materials"], copied["textures"], copied["samplers"],
                     images, sorted(used), required)
+
+
+def _normals(doc: GltfDocument, mesh, pieces, prims) -> np.ndarray | None:
+    """The file's NORMAL attributes on the mesh's rows (see ``GltfLook.normals``). The pieces'
+    placements are the loader's (``load_gltf_primitives`` in its default "bind" mode), used only
+    where its positions are the mesh's rows (a mesh loaded another way keeps NaN there)."""
+    from sfpt_warp.mesh.io import axis_rotation, load_gltf_primitives
+
+    if not any("NORMAL" in pr.get("attributes", {}) for pr in prims):
+        return None
+    placed = load_gltf_primitives(doc)
+    if [(g.node, g.mesh, g.primitive) for g in placed] != [(p.node, p.mesh, p.primitive) for p in pieces]:
+        return None
+    rot = axis_rotation(mesh.up, mesh.front)
+    out = np.full((len(mesh.vertices), 3), np.nan, np.float32)
+    for p, pr, g in zip(pieces, prims, placed):
+        rows = slice(p.vertex_start, p.vertex_start + p.vertex_count)
+        if "NORMAL" not in pr.get("attributes", {}) or g.placement is None:
+            continue
+        here = g.positions @ rot.T
+        scale = max(float(np.abs(here).max(initial=0.0)), 1e-12)
+        if here.shape != (p.vertex_count, 3) or np.abs(here - mesh.vertices[rows]).max(initial=0.0) > 1e-9 * scale:
+            continue  # not placed the way this mesh was loaded
+        n = doc.accessor(pr["attributes"]["NORMAL"])
+        lin = g.placement[:3, :3]
+        if n.shape != (p.vertex_count, 3) or abs(np.linalg.det(lin)) < 1e-12:
+            continue
+        n = n @ np.linalg.inv(lin) @ rot.T  # (inverse transpose of the placement) then the axes
+        length = np.linalg.norm(n, axis=1, keepdims=True)
+        with np.errstate(invalid="ignore", divide="ignore"):
+            out[rows] = np.where(length > 1e-8, n / length, np.nan)
+    return None if np.isnan(out).all() else out

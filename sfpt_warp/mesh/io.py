@@ -272,6 +272,8 @@ class GltfPrimitive:
         faces: (f, 3) int64 local triangle indices (strips and fans converted).
         position_accessor: index of the POSITION accessor (to fetch matching attributes,
             e.g. JOINTS_0 / WEIGHTS_0, with ``GltfDocument.accessor``).
+        placement: (4, 4) the matrix that placed ``positions`` (normals follow its inverse
+            transpose), or None where they were skinned (``skinned="rest"``).
     """
 
     node: int
@@ -283,6 +285,7 @@ class GltfPrimitive:
     positions: np.ndarray
     faces: np.ndarray
     position_accessor: int
+    placement: np.ndarray | None = None
 
 
 def gltf_scene_nodes(doc: GltfDocument, scene: int | None = None) -> list[tuple[int, np.ndarray]]:
@@ -441,7 +444,7 @@ def load_gltf_primitives(doc: GltfDocument, scene: int | None = None,
                 if np.linalg.det(place[:3, :3]) < 0:  # mirrored: keep outward winding
                     f = f[:, [0, 2, 1]]
             name = f"{node.get('name', f'node{ni}')}/{pi}"
-            out.append(GltfPrimitive(ni, mi, pi, name, rest[ni], has_skin, p, f, pa))
+            out.append(GltfPrimitive(ni, mi, pi, name, rest[ni], has_skin, p, f, pa, place))
     return out
 
 
