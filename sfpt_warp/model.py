@@ -403,11 +403,12 @@ class EdgeConv(nn.Module):
 
     def _inference_weights(self):
         """The inference weights derived from the parameters: the first layer's split ``(A − B, B)``
-        stacked into one (2·out, in) weight with the bias ``(b, 0)``, the later layers with the BatchNorms before them folded in (:func:`_fold_batchnorm`; the
-        last one's rows signed) and the last BatchNorm's signs (see :meth:`_inference`). Made once
-        and kept while no parameter or statistic changes (their version counters, storage, dtype
-        and device are the key: an optimiser step, ``load_state_dict`` or ``.to()`` remakes them),
-        so an inference pass issues none of these ~13 small operations."""
+        stacked into one (2·out, in) weight with the bias ``(b, 0)``, the later layers with the
+        BatchNorms before them folded in (:func:`_fold_batchnorm`; the last one's rows signed) and
+        the last BatchNorm's signs (see :meth:`_inference`). Made once and kept while no parameter
+        or statistic changes (their version counters, storage, dtype and device are the key: an
+        optimiser step, ``load_state_dict`` or ``.to()`` remakes them), so an inference pass
+        issues none of these ~13 small operations."""
         lins, norms = self.mlp.linears, self.mlp.norms
         tensors = [t for lin in lins for t in (lin.weight, lin.bias)]
         tensors += [t for bn in norms for t in (bn.weight, bn.bias, bn.running_mean, bn.running_var)]

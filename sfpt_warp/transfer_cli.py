@@ -117,8 +117,7 @@ def transfer_cli(args) -> int:
         pt = PoseTransfer.from_pretrained(args.weights, args.device, mirror=getattr(args, "mirror", False),
                                           heading=not getattr(args, "no_heading", False),
                                           precision=getattr(args, "precision", "auto"))
-        frames, fps, what = _source_inputs(args.source_posed, getattr(args, "clip", None),
-                                           getattr(args, "fps", None))
+        frames, fps, what = _source_inputs(args.source_posed, getattr(args, "clip", None), fps)
         t_load = time.perf_counter() - t0
         _say(f"model on {pt.device}, {pt.precision} ({'bundled weights' if args.weights is None else args.weights}), "
              f"source: {what}  [{t_load:.1f} s]")

@@ -192,15 +192,14 @@ class RiggedCharacter:
         names = self.clip_names
         if isinstance(which, str) and which not in names and which.strip().isdigit():
             which = int(which)
+        if isinstance(which, (int, np.integer)) and 0 <= which < len(self.clips):
+            return self.clips[int(which)]
+        if which in names:
+            return self.clips[names.index(which)]
         listing = "; ".join(f"{i}: {n!r}" for i, n in enumerate(names[:40])) + (" ..." if len(names) > 40 else "")
         if isinstance(which, (int, np.integer)):
-            if not 0 <= which < len(self.clips):
-                raise InputError(f"clip index {which} out of range: the file has {len(self.clips)} clip"
-                                 f"{'' if len(self.clips) == 1 else 's'} (index: name) {listing or 'none'}", self.path)
-            return self.clips[int(which)]
-        for c in self.clips:
-            if c.name == which:
-                return c
+            raise InputError(f"clip index {which} out of range: the file has {len(self.clips)} clip"
+                             f"{'' if len(self.clips) == 1 else 's'} (index: name) {listing or 'none'}", self.path)
         raise InputError(f"no clip named {which!r}; the file's clips (index: name): {listing or 'none'}", self.path)
 
     @property
