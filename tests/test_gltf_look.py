@@ -199,3 +199,21 @@ def test_transfer_result_keeps_the_target_look(textured, tmp_path):
     js = read_gltf(tmp_path / "r_plain.glb").json
     assert len(js["meshes"][0]["primitives"]) == 1 and "images" not in js
     assert [m["name"] for m in js["materials"]] == ["matte"]
+
+
+def test_animation_keeps_the_target_look(textured, tmp_path):
+    """``transfer_sequence`` onto the textured GLB: the animated .glb keeps its materials and
+    image, and its skin reproduces the sequence's frames."""
+    from _transfer_meshes import seeded_model
+    from sfpt_warp.motion import transfer_sequence
+    from sfpt_warp.transfer import PoseTransfer
+
+    src = load_mesh(textured["path"])
+    frames = [src.vertices + np.array([0.0, 0.0, a]) * src.vertices[:, 1:2] for a in (0.02, 0.05, 0.08)]
+    seq = transfer_sequence(PoseTransfer(seeded_model(1), "cpu"), textured["path"], frames, textured["path"], fps=10.0)
+    out = seq.save(tmp_path / "anim.glb")[0]
+    js = read_gltf(out).json
+    assert [p["material"] for p in js["meshes"][0]["primitives"]] == [0, 1] and len(js["images"]) == 1
+    rig = load_rigged_glb(out)
+    h = np.ptp(src.vertices[:, 1])
+    assert np.abs(skin_glb(rig) - seq.vertices).max() < 0.01 * h  # top-4 skin within 1 % of the height
