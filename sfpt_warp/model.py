@@ -627,13 +627,14 @@ class TransformationDecoder(nn.Module):
         error depends on the pose more than on the target, this cancels it; a source posed onto
         itself becomes exact for α = (1, 1).
         """
-        t, q = self._decode(dz_src, z_tgt, t_src)
         a_rot, a_trans = self._correction
         if a_rot == 0.0 and a_trans == 0.0:
-            return t, q
+            return self._decode(dz_src, z_tgt, t_src)
         if z_src is None:
             raise ValueError("TransformationDecoder: the self-correction needs z_src (the source's rest code)")
-        t_s, q_s = self._decode(dz_src, z_src, t_src)
+        # the target and the source itself in one pass of the MLP (stacked on the batch axis)
+        t2, q2 = self._decode(torch.cat([dz_src, dz_src]), torch.cat([z_tgt, z_src]), torch.cat([t_src, t_src]))
+        (t, t_s), (q, q_s) = t2.chunk(2), q2.chunk(2)
         true_t, true_q = t_src[..., :3], F.normalize(t_src[..., 3:], dim=-1, eps=1e-8)
         return correct_by_error(t, q, true_t, true_q, t_s, q_s, a_rot, a_trans)
 
