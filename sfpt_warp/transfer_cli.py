@@ -59,6 +59,21 @@ def _source_inputs(items: Sequence[str], clip=None, fps: float | None = None):
     return [str(f) for f in files], fps, what
 
 
+def _look_note(path: Path) -> str:
+    """For a written .glb: what of the target's look it kept (read back from the file), or ""."""
+    if path.suffix.lower() != ".glb":
+        return ""
+    from sfpt_warp.mesh.io import read_gltf
+
+    js = read_gltf(path).json
+    mats = js.get("materials", [])
+    if not js.get("images") and [m.get("name") for m in mats] in ([], ["matte"]):
+        return ""
+    n_img, n_prim = len(js.get("images", [])), len(js["meshes"][0]["primitives"])
+    return (f"the target's look kept: {len(mats)} material{'s' * (len(mats) != 1)}, {n_img} "
+            f"image{'s' * (n_img != 1)}, {n_prim} primitive{'s' * (n_prim != 1)}")
+
+
 def _verdict(err: float) -> str:
     from sfpt_warp.cycle import UNRELIABLE_ABOVE
 
@@ -132,7 +147,7 @@ def transfer_cli(args) -> int:
             res.save(out, fps=fps or 30.0)
             tim = ", ".join(f"{k[:-2]} {v:.1f} s" for k, v in res.timings.items())
             _say(f"wrote {out} ({res.n_verts} vertices, {len(res.faces)} faces, 1 pose; {tim}; "
-                 f"write {time.perf_counter() - t1:.1f} s)")
+                 f"write {time.perf_counter() - t1:.1f} s{'; ' + note if (note := _look_note(out)) else ''})")
             if res.cycle_error is not None:
                 _say(f"cycle check: {res.cycle_error:.2f} % of the source's height ({_verdict(res.cycle_error)})")
             if preview is not None:
@@ -147,7 +162,8 @@ def transfer_cli(args) -> int:
             written = seq.save(out)
             dt_write = time.perf_counter() - t1
             for p in written:
-                _say(f"wrote {p}")
+                note = _look_note(p)
+                _say(f"wrote {p}" + (f" ({note})" if note else ""))
             tim = ", ".join(f"{k[:-2]} {v:.1f} s" for k, v in seq.timings.items())
             _say(f"{len(seq)} frames at {seq.fps:g} fps, {seq.vertices.shape[1]} vertices "
                  f"each ({tim}; write {dt_write:.1f} s)")

@@ -217,3 +217,23 @@ def test_animation_keeps_the_target_look(textured, tmp_path):
     rig = load_rigged_glb(out)
     h = np.ptp(src.vertices[:, 1])
     assert np.abs(skin_glb(rig) - seq.vertices).max() < 0.01 * h  # top-4 skin within 1 % of the height
+
+
+def test_cli_says_the_look_was_kept(textured, tmp_path, capsys):
+    """``sfpt transfer --out X.glb`` onto a textured glTF says what it kept; onto an OBJ it does not."""
+    from _transfer_meshes import save_weights, seeded_model
+    from sfpt_warp.cli import main
+    from sfpt_warp.mesh.io import save_mesh
+
+    src = load_mesh(textured["path"])
+    posed = tmp_path / "posed.obj"
+    save_mesh(posed, src.vertices + np.array([0.0, 0.0, 0.05]) * src.vertices[:, 1:2], src.faces)
+    weights = save_weights(seeded_model(1), tmp_path / "w.safetensors")
+    base = ["transfer", "--source-rest", str(textured["path"]), "--source-posed", str(posed),
+            "--weights", weights, "--device", "cpu"]
+    assert main(base + ["--target", str(textured["path"]), "--out", str(tmp_path / "o.glb")]) == 0
+    assert "the target's look kept: 2 materials, 1 image, 2 primitives" in capsys.readouterr().out
+    obj = tmp_path / "t.obj"
+    save_mesh(obj, src.vertices, src.faces)
+    assert main(base + ["--target", str(obj), "--out", str(tmp_path / "o2.glb")]) == 0
+    assert "look kept" not in capsys.readouterr().out
