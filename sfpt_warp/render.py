@@ -255,33 +255,40 @@ def _projected_box(v: np.ndarray, cam: np.ndarray):
     return (lo + hi) / 2, hi - lo
 
 
+def _font(px: int):
+    from PIL import ImageFont
+
+    try:
+        return ImageFont.load_default(size=px)
+    except TypeError:  # Pillow < 10.1: fixed bitmap font
+        return ImageFont.load_default()
+
+
+def _fit_title(draw, title: str, view: str, room: int, band: int):
+    """(text, font size) of "title (view)" that fits ``room`` pixels: the largest of 100 / 80 /
+    60 % of the band's size (at least 8 px) at which it fits, then the title cut short with "…"
+    (the view name kept)."""
+    full = max(8, int(band * 0.7))
+    text = f"{title} ({view})" if title else view
+    for px in sorted({full, max(8, int(full * 0.8)), max(8, int(full * 0.6))}, reverse=True):
+        if draw.textlength(text, font=_font(px)) <= room:
+            return text, px
+    head = str(title)
+    while head and draw.textlength(text, font=_font(px)) > room:
+        head = head[:-1]
+        text = f"{head}… ({view})"
+    return text, px
+
+
 def _draw_titles(img: np.ndarray, titles, views, w_px: int, h_px: int, band: int) -> np.ndarray:
-    """Write "title (view)" at the top-left of each panel, in dark grey, inside the panel: a title
-    too wide for it is drawn smaller (down to 60 % of the band's size), then its title cut short with "…"."""
-    from PIL import Image, ImageDraw, ImageFont
+    """Write "title (view)" at the top-left of each panel, in dark grey, inside the panel
+    (:func:`_fit_title`: smaller, then cut short, where it is too wide)."""
+    from PIL import Image, ImageDraw
 
     pil = Image.fromarray(img)
     draw = ImageDraw.Draw(pil)
-
-    def font_of(px: int):
-        try:
-            return ImageFont.load_default(size=px)
-        except TypeError:  # Pillow < 10.1: fixed bitmap font
-            return ImageFont.load_default()
-
-    room = w_px - 8  # 4 px margin either side
-    full = max(8, int(band * 0.7))
-    sizes = sorted({full, max(8, int(full * 0.8)), max(8, int(full * 0.6))}, reverse=True)
     for r, vw in enumerate(views):
         for col, title in enumerate(titles):
-            text = f"{title} ({vw})" if title else vw
-            for px in sizes:  # the largest size at which the text fits
-                font = font_of(px)
-                if draw.textlength(text, font=font) <= room:
-                    break
-            head = str(title)
-            while head and draw.textlength(text, font=font) > room:  # cut the title, keep the view
-                head = head[:-1]
-                text = f"{head}… ({vw})"
-            draw.text((col * w_px + 4, r * h_px + 2), text, fill=(40, 40, 40), font=font)
+            text, px = _fit_title(draw, title, vw, w_px - 8, band)  # 4 px margin either side
+            draw.text((col * w_px + 4, r * h_px + 2), text, fill=(40, 40, 40), font=_font(px))
     return np.asarray(pil)

@@ -161,22 +161,25 @@ def test_torch_inputs_match_numpy():
 
 
 def test_long_titles_stay_in_their_panel():
-    """A title wider than its panel is drawn smaller, then cut short, never into the next panel."""
-    from sfpt_warp.render import _draw_titles
+    """A title wider than its panel is drawn smaller, then cut short (the view name kept), never
+    into the next panel; a short one keeps the full size."""
+    from PIL import Image, ImageDraw
 
-    w, h, band = 160, 120, 12
-    blank = np.full((h, 2 * w, 3), 255, np.uint8)
+    from sfpt_warp.render import _draw_titles, _fit_title, _font
+
+    w, h, band = 160, 240, 30  # full size 21 px, then 16, then 12
+    draw = ImageDraw.Draw(Image.new("RGB", (w, h)))
     long = "source, frame 13: round trip 2.4 % and much more text than fits"
+    assert _fit_title(draw, "a", "front", w - 8, band) == ("a (front)", 21)
+    text, px = _fit_title(draw, long, "front", w - 8, band)
+    assert px == 12 and text.endswith("… (front)") and long.startswith(text[:-len("… (front)")])
+    assert draw.textlength(text, font=_font(px)) <= w - 8
+    mid = "round trip 2.4 % (x)"  # fits at a smaller size without cutting
+    text, px = _fit_title(draw, mid, "front", 150, band)
+    assert text == f"{mid} (front)" and px in (16, 12)
+    blank = np.full((h, 2 * w, 3), 255, np.uint8)
     img = _draw_titles(blank.copy(), [long, ""], ["front"], w, h, band)
     ink = (img[:band + 6] != 255).any(-1)
-    assert ink[:, :w].sum() > 50  # the first title is drawn
-    cols = np.nonzero(ink[:, :w].any(0))[0]
-    assert cols.max() <= w - 4  # ... inside its own panel (4 px margin)
-    # the second panel's title is just "front": its ink starts at the panel's own margin
-    second = np.nonzero(ink[:, w:].any(0))[0]
-    assert second.min() >= 4 - 1
+    assert ink[:, :w].sum() > 50 and np.nonzero(ink[:, :w].any(0))[0].max() <= w - 4
     alone = _draw_titles(blank.copy(), ["", ""], ["front"], w, h, band)
-    np.testing.assert_array_equal(img[:, w:], alone[:, w:])
-    # a short title is drawn at full size and whole: wider ink than the cut long one's "front"
-    short = _draw_titles(blank.copy(), ["a", ""], ["front"], w, h, band)
-    assert (short[:band + 6, :w] != 255).any(-1).any(0).sum() < cols.size
+    np.testing.assert_array_equal(img[:, w:], alone[:, w:])  # the next panel untouched
