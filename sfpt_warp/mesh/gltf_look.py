@@ -135,7 +135,9 @@ def gltf_look(mesh) -> GltfLook | None:
             if f"TEXCOORD_{s}" in attrs:
                 uv = doc.accessor(attrs[f"TEXCOORD_{s}"])
                 if uv.shape == (p.vertex_count, 2):
-                    uvs.setdefault(s, np.zeros((n, 2), np.float32))[rows] = uv
+                    if s not in uvs:
+                        uvs[s] = np.zeros((n, 2), np.float32)
+                    uvs[s][rows] = uv
         if "COLOR_0" in attrs:
             c = doc.accessor(attrs["COLOR_0"])
             if c.shape[0] == p.vertex_count and c.shape[1] in (3, 4):
@@ -158,32 +160,21 @@ def gltf_look(mesh) -> GltfLook | None:
 
 
 def _normals(doc: GltfDocument, mesh, pieces, prims) -> np.ndarray | None:
-    """The file's NORMAL attributes on the mesh's rows (see ``GltfLook.normals``). The pieces'
-    placements are the loader's (``load_gltf_primitives`` in its default "bind" mode), used only
-    where its positions are the mesh's rows (a mesh loaded another way keeps NaN there)."""
-    from sfpt_warp.mesh.io import axis_rotation, load_gltf_primitives
+    """The file's NORMAL attributes on the mesh's rows (see ``GltfLook.normals``), placed by each
+    piece's recorded placement (``MeshPiece.placement``; NaN rows where it has none)."""
+    from sfpt_warp.mesh.io import axis_rotation
 
-    if not any("NORMAL" in pr.get("attributes", {}) for pr in prims):
-        return None
-    placed = load_gltf_primitives(doc)
-    if [(g.node, g.mesh, g.primitive) for g in placed] != [(p.node, p.mesh, p.primitive) for p in pieces]:
-        return None
     rot = axis_rotation(mesh.up, mesh.front)
     out = np.full((len(mesh.vertices), 3), np.nan, np.float32)
-    for p, pr, g in zip(pieces, prims, placed):
-        rows = slice(p.vertex_start, p.vertex_start + p.vertex_count)
-        if "NORMAL" not in pr.get("attributes", {}) or g.placement is None:
+    for p, pr in zip(pieces, prims):
+        if "NORMAL" not in pr.get("attributes", {}) or p.placement is None:
             continue
-        here = g.positions @ rot.T
-        scale = max(float(np.abs(here).max(initial=0.0)), 1e-12)
-        if here.shape != (p.vertex_count, 3) or np.abs(here - mesh.vertices[rows]).max(initial=0.0) > 1e-9 * scale:
-            continue  # not placed the way this mesh was loaded
         n = doc.accessor(pr["attributes"]["NORMAL"])
-        lin = g.placement[:3, :3]
+        lin = p.placement[:3, :3]
         if n.shape != (p.vertex_count, 3) or abs(np.linalg.det(lin)) < 1e-12:
             continue
         n = n @ np.linalg.inv(lin) @ rot.T  # (inverse transpose of the placement) then the axes
         length = np.linalg.norm(n, axis=1, keepdims=True)
         with np.errstate(invalid="ignore", divide="ignore"):
-            out[rows] = np.where(length > 1e-8, n / length, np.nan)
+            out[p.vertex_start:p.vertex_start + p.vertex_count] = np.where(length > 1e-8, n / length, np.nan)
     return None if np.isnan(out).all() else out

@@ -93,6 +93,8 @@ class MeshPiece:
         mesh: glTF mesh index (-1 for other formats).
         primitive: glTF primitive index within the mesh (-1 for other formats).
         skinned: True when the glTF node has a skin (placed as ``load_gltf_primitives`` says).
+        placement: glTF only: (4, 4) the matrix that placed the block's file positions (before
+            the axes; ``GltfPrimitive.placement``), None where they were skinned or not glTF.
     """
 
     name: str
@@ -104,6 +106,7 @@ class MeshPiece:
     mesh: int = -1
     primitive: int = -1
     skinned: bool = False
+    placement: np.ndarray | None = None
 
 
 @dataclass
@@ -466,7 +469,7 @@ def _read_gltf_mesh(path: Path, skinned: str) -> tuple[np.ndarray, np.ndarray, l
         vs.append(p.positions)
         fs.append(p.faces + nv)
         pieces.append(MeshPiece(p.name, nv, len(p.positions), nf, len(p.faces), p.node, p.mesh,
-                                p.primitive, p.skinned))
+                                p.primitive, p.skinned, p.placement))
         nv += len(p.positions)
         nf += len(p.faces)
     v = np.concatenate(vs) if vs else np.zeros((0, 3))
