@@ -529,6 +529,8 @@ def export_rigged_glb(
             samplers.append({"input": time_acc, "output": out_acc, "interpolation": "LINEAR"})
             channels.append({"sampler": len(samplers) - 1, "target": {"node": 1 + jj, "path": prop}})
 
+    images = [{"bufferView": b.add_bytes(data), "mimeType": mime, **({"name": name} if name else {})}
+              for data, mime, name in (look.images if look is not None else [])]  # before the buffer's length
     doc = {
         "asset": {
             "version": "2.0",
@@ -550,14 +552,12 @@ def export_rigged_glb(
         for key in ("materials", "textures", "samplers"):
             if getattr(look, key):
                 doc[key] = getattr(look, key)
-        if look.images:
-            doc["images"] = [{"bufferView": b.add_bytes(data), "mimeType": mime, **({"name": name} if name else {})}
-                             for data, mime, name in look.images]
+        if images:
+            doc["images"] = images
         if look.extensions_used:
             doc["extensionsUsed"] = list(look.extensions_used)
         if look.extensions_required:
             doc["extensionsRequired"] = list(look.extensions_required)
-        doc["buffers"] = [{"byteLength": b.offset}]  # the images came after the first count
     elif material:
         doc["materials"] = [{"name": "matte", "pbrMetallicRoughness": {
             "baseColorFactor": [0.8, 0.8, 0.8, 1.0], "metallicFactor": 0.0, "roughnessFactor": 0.9}}]

@@ -10,6 +10,7 @@ the character's face (+Z towards the camera, +X to the image's right).
 from __future__ import annotations
 
 import colorsys
+import functools
 from pathlib import Path
 
 import numpy as np
@@ -255,7 +256,9 @@ def _projected_box(v: np.ndarray, cam: np.ndarray):
     return (lo + hi) / 2, hi - lo
 
 
+@functools.lru_cache(maxsize=16)
 def _font(px: int):
+    """Pillow's default font at ``px`` pixels (loaded once per size)."""
     from PIL import ImageFont
 
     try:

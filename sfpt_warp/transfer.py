@@ -246,10 +246,9 @@ def _save_rigged(path: Path, res, rotations, translations, fps, influences, node
 
     rest = to_project_frame(res.rest_vertices, res.up, res.front)
     s, c = res.norm_scale, res.norm_centre
-    target = getattr(res, "target_mesh", None)
     export_rigged_glb(path, rest, res.faces, res.weights, res.centres * s + c, rotations,
-                      np.asarray(translations) * s, fps=fps, influences=influences,
-                      node_pose=node_pose, look=gltf_look(target) if look and target is not None else None)
+                      np.asarray(translations) * s, fps=fps, influences=influences, node_pose=node_pose,
+                      look=gltf_look(res.target_mesh) if look and res.target_mesh is not None else None)
 
 
 # ----------------------------------------------------------------------------------------------
