@@ -14,7 +14,7 @@ import torch
 from sfpt_warp.errors import InputError
 from sfpt_warp.mesh import Mesh, axis_rotation, check_pair, load_mesh, to_project_frame
 
-__all__ = ["TransferWarning", "as_mesh", "clip_frames", "orientation_warnings", "posed_points"]
+__all__ = ["MAX_FPS", "TransferWarning", "as_mesh", "check_fps", "clip_frames", "orientation_warnings", "posed_points"]
 
 
 class TransferWarning(UserWarning):
@@ -153,6 +153,16 @@ def orientation_warnings(vertices: np.ndarray, name: str = "target") -> list[str
     return out
 
 
+MAX_FPS = 1000.0
+"""Highest frame rate accepted for sampling or writing an animation."""
+
+
+def check_fps(fps, what: str = "the frame rate", path=None) -> None:
+    """InputError unless ``fps`` is None or a number in (0, MAX_FPS]; ``what`` names it ("--fps")."""
+    if fps is not None and not (np.isfinite(fps) and 0 < fps <= MAX_FPS):
+        raise InputError(f"{what} must be a number in (0, {MAX_FPS:g}] (frames per second), got {fps}", path)
+
+
 def clip_frames(path, fps: float | None = None, clip=None) -> tuple[list[np.ndarray], float, str]:
     """Sample one clip of an animated glTF: (frames (N, 3) in the file's axes, fps, name).
 
@@ -164,8 +174,7 @@ def clip_frames(path, fps: float | None = None, clip=None) -> tuple[list[np.ndar
     from sfpt_warp.rig.gltf import load_rigged
 
     path = Path(path)
-    if fps is not None and not (np.isfinite(fps) and 0 < fps <= 1000):
-        raise InputError(f"the frame rate must be a number in (0, 1000] frames per second, got {fps}", path)
+    check_fps(fps, path=path)
     rig = load_rigged(path)
     if not rig.clips:
         raise InputError("the glTF file has no animation clip", path)

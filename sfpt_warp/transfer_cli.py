@@ -12,7 +12,7 @@ from typing import Sequence
 import numpy as np
 
 from sfpt_warp.errors import InputError
-from sfpt_warp.inputs import TransferWarning, clip_frames
+from sfpt_warp.inputs import TransferWarning, check_fps, clip_frames
 from sfpt_warp.mesh import axis_rotation
 from sfpt_warp.transfer import MESH_OUTPUTS, PoseTransfer
 
@@ -106,8 +106,7 @@ def transfer_cli(args) -> int:
     if args.smooth is not None and not (np.isfinite(args.smooth) and args.smooth >= 0):
         raise InputError(f"--smooth must be a number >= 0 (Gaussian sigma in frames), got {args.smooth}")
     fps = getattr(args, "fps", None)
-    if fps is not None and not (np.isfinite(fps) and 0 < fps <= 1000):
-        raise InputError(f"--fps must be a number in (0, 1000] (frames per second), got {fps}")
+    check_fps(fps, "--fps")
     preview = None if getattr(args, "preview", None) is None else Path(args.preview)
     if preview is not None:
         if preview.suffix.lower() != ".png":
