@@ -245,6 +245,8 @@ def main(argv=None) -> int:
                    help="also score sfpt_mirror (the network averaged with its run on the mirrored pair)")
     p.add_argument("--bf16", action="store_true",
                    help="also score sfpt_bf16 (the network with bfloat16 messages: PoseTransfer's default on AMX CPUs)")
+    p.add_argument("--travel", action="store_true",
+                   help="also score sfpt_travel (the source's travel taken out and put back, sfpt_warp.travel)")
     p.add_argument("--refine-w-edge", type=float, default=None, help="with --refine: the edge weight (default: refine's)")
     p.add_argument("--seed", type=int, default=0)
     a = p.parse_args(argv)
@@ -266,6 +268,8 @@ def main(argv=None) -> int:
     if a.bf16:
         methods.append(SFPTMethod(a.weights, device=a.device, batch_size=a.batch_size, name="sfpt_bf16",
                                   precision="bfloat16"))
+    if a.travel:
+        methods.append(SFPTMethod(a.weights, device=a.device, batch_size=a.batch_size, name="sfpt_travel", travel=True))
     res = evaluate(methods, sets, out, batch_size=a.batch_size)
     targets = check_targets(res)
     names = [m.name for m in methods]

@@ -7,7 +7,7 @@ Used to choose between inference / architecture variants before anything touches
 
     python benchmarks/val_variants.py --shared-dir ../shared [--weights W ...] [--anchor both]
         [--correction 0,0 1,1 0.5,1] [--source-fit 0,0 3,0 3,1] [--fit-whole off 0.03] [--upright 0,0 40,80]
-        [--mirror both] [--heading both --turn 0,0 10,10 15,-15]
+        [--mirror both] [--heading both --turn 0,0 10,10 15,-15] [--travel both --root-motion]
 """
 
 from __future__ import annotations
@@ -61,6 +61,11 @@ def main(argv=None) -> int:
                    help="test-time mirror average (sfpt_warp.mirror; SFPTMethod(mirror=True))")
     p.add_argument("--heading", choices=["off", "on", "both"], default="off",
                    help="test-time heading correction (sfpt_warp.heading; SFPTMethod(heading=True))")
+    p.add_argument("--travel", choices=["off", "on", "both"], default="off",
+                   help="the source's travel taken out and put back on the target (sfpt_warp.travel; "
+                        "SFPTMethod(travel=True))")
+    p.add_argument("--root-motion", action="store_true",
+                   help="also score the two anny sets with the clips' horizontal root motion kept (-rm)")
     p.add_argument("--precision", choices=["float32", "bfloat16", "both"], default="float32",
                    help="the network's message precision (SFPTMethod(precision=); PoseTransfer's default on AMX "
                         "CPUs is bfloat16)")
@@ -70,6 +75,8 @@ def main(argv=None) -> int:
     p.add_argument("--n-anny", type=int, default=48)
     p.add_argument("--n-char", type=int, default=24)
     p.add_argument("--rest-self", action="store_true", help="also score each val character at rest onto itself")
+    p.add_argument("--centred", action="store_true",
+                   help="score centred PMD (each mesh's vertex mean subtracted: the pose, not where it stands)")
     p.add_argument("--digits", type=int, default=2, help="decimals of the PMD columns (4 to break ties)")
     a = p.parse_args(argv)
 
@@ -82,6 +89,10 @@ def main(argv=None) -> int:
     sets = {
         "anny-val": anny_split_pairs(a.n_anny, "val", "ordinary", shared_dir=a.shared_dir, bank=a.bank),
         "anny-val-stylized": anny_split_pairs(a.n_anny, "val", "stylized", shared_dir=a.shared_dir, bank=a.bank),
+        **({"anny-val-rm": anny_split_pairs(a.n_anny, "val", "ordinary", shared_dir=a.shared_dir, bank=a.bank,
+                                            root_motion=True),
+            "anny-val-stylized-rm": anny_split_pairs(a.n_anny, "val", "stylized", shared_dir=a.shared_dir,
+                                                     bank=a.bank, root_motion=True)} if a.root_motion else {}),
         "val-cyberpunk": character_pairs(("quaternius/cyberpunk",), a.n_char, a.shared_dir),
         "val-fox": character_pairs(("mesh2motion/fox",), min(a.n_char, 12), a.shared_dir),
     }
@@ -89,20 +100,20 @@ def main(argv=None) -> int:
         chars = sets["val-cyberpunk"] + sets["val-fox"]
         sets["val-chars-rest-self"] = rest_self_pairs(chars, len(chars))
     switch = {"off": [False], "on": [True], "both": [False, True]}  # --anchor / --mirror values
-    anchors, mirrors, headings = switch[a.anchor], switch[a.mirror], switch[a.heading]
+    anchors, mirrors, headings, travels = switch[a.anchor], switch[a.mirror], switch[a.heading], switch[a.travel]
     precisions = ["float32", "bfloat16"] if a.precision == "both" else [a.precision]
     turns = [(0.0, 0.0)] if a.turn is None else [tuple(map(float, v)) for v in a.turn]
     corrections, fits, uprights = ([None] if v is None else v for v in (a.correction, a.source_fit, a.upright))
     wholes = ["own"] if a.fit_whole is None else a.fit_whole  # "own": leave the weights' setting
-    labelled_sets = [n for n in sets if n.startswith("anny")]
-    print("| weights | anchor | self-correction | source fit | fit whole | upright | mirror | heading | precision | turn | "
+    labelled_sets = [n for n in sets if n.startswith("anny") and not n.endswith("-rm")]
+    print("| weights | anchor | self-correction | source fit | fit whole | upright | mirror | heading | travel | precision | turn | "
           + " | ".join(sets) + "".join(f" | {n} P→G / G→P" for n in labelled_sets) + " |")
-    print("|---|---|---|---|---|---|---|---|---|---|" + "---|" * (len(sets) + len(labelled_sets)))
+    print("|---|---|---|---|---|---|---|---|---|---|---|" + "---|" * (len(sets) + len(labelled_sets)))
     for w in a.weights:
         m = SFPTMethod(weights=w, device="cpu")
-        for anchor, corr, fit, whole, up, mirror, heading, precision, turn in itertools.product(
-                anchors, corrections, fits, wholes, uprights, mirrors, headings, precisions, turns):
-            m.mirror, m.heading = mirror, heading
+        for anchor, corr, fit, whole, up, mirror, heading, travel, precision, turn in itertools.product(
+                anchors, corrections, fits, wholes, uprights, mirrors, headings, travels, precisions, turns):
+            m.mirror, m.heading, m.travel = mirror, heading, travel
             m.model.set_message_precision(precision)
             if whole != "own":
                 m.model.source_fit_whole = whole
@@ -118,7 +129,7 @@ def main(argv=None) -> int:
             for name, data in sets.items():
                 data = [turned(s, *turn) for s in data] if turn != (0.0, 0.0) else data
                 preds = m.predict_batch(data)
-                row.append(f"{np.mean([pmd(pr.verts, s.tgt_posed, s.tgt.rest) for s, pr in zip(data, preds)]):.{a.digits}f}")
+                row.append(f"{np.mean([pmd(pr.verts, s.tgt_posed, s.tgt.rest, centred=a.centred) for s, pr in zip(data, preds)]):.{a.digits}f}")
                 if name in labelled_sets:  # each distinct body once (its first prediction), as the harness does
                     first = {}
                     for s, pr in zip(data, preds):
@@ -127,7 +138,8 @@ def main(argv=None) -> int:
                     sem.append(f"{c['pred_to_gt']:.3f} / {c['gt_to_pred']:.3f}")
             print(f"| {w or 'shipped'} | {anchor} | {m.model.decoder.correction} | {m.model.source_fit_setting} | "
                   f"{m.model.source_fit_whole} | "
-                  f"{m.model.upright_setting} | {'on' if mirror else 'off'} | {'on' if heading else 'off'} | {precision} | "
+                  f"{m.model.upright_setting} | {'on' if mirror else 'off'} | {'on' if heading else 'off'} | "
+                  f"{'on' if travel else 'off'} | {precision} | "
                   f"{turn[0]:g}, {turn[1]:g} | "
                   + " | ".join(row + sem) + f" |  ({time.time() - t0:.0f} s)")
     return 0

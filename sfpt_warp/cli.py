@@ -83,6 +83,10 @@ frames are given: name_0000.obj, ...) or .glb (a skinned, animated glTF 2.0 asse
                    help="do not correct the heading: by default a source or target turned up to 30 degrees away "
                         "from the front axis (read off its left-right symmetry) is turned to face it for the "
                         "network, and the result back")
+    p.add_argument("--no-travel", action="store_true",
+                   help="give the network the source as it is: by default a source that travels across the "
+                        "floor (a walk) is transferred in place and its travel put back on the target, "
+                        "scaled by the two hip heights")
     p.add_argument("--device", default=None, help="cpu or cuda (default: cuda if available)")
     p.add_argument("--precision", default="auto", choices=("auto", "float32", "bfloat16"),
                    help="dtype of the network's largest products: auto (default) = bfloat16 on a CPU with "

@@ -30,6 +30,8 @@ class Prediction:
         cycle_errors: (T,) cycle-check errors (% of the source's height), or None.
         cycle_source: (T, N_s) the round-trip distances on the source file's vertices (same
             units; the preview's colours), or None.
+        src_centres: (K, 3) the source's part centres in the frame the network saw it in (its
+            heading turn's canonical frame where ``PoseTransfer`` turned it), or None.
     """
 
     weights: torch.Tensor
@@ -41,6 +43,7 @@ class Prediction:
     refine_info: Any = None
     cycle_errors: np.ndarray | None = None
     cycle_source: np.ndarray | None = None
+    src_centres: torch.Tensor | None = None
 
     @property
     def rotations(self) -> torch.Tensor:
@@ -168,7 +171,7 @@ def predict_transforms(model, src_rest, src_frames: Sequence[np.ndarray], src_fa
     if bar is not None:
         bar.close()
     return Prediction(h.Wt[0], h.centres[0], torch.cat(quats), torch.cat(trans), torch.cat(s_rot),
-                      torch.cat(s_trans))
+                      torch.cat(s_trans), src_centres=src_c[0])
 
 
 def lbs_frames(verts: torch.Tensor, weights: torch.Tensor, centres: torch.Tensor,

@@ -335,6 +335,13 @@ class PoseTransfer:
             "auto" (default) = bfloat16 on a CPU with AMX (Intel Sapphire Rapids and later: a
             transfer 12–21 % faster, PMD within 0.002 of float32 on the test and validation splits;
             docs/benchmarks.md), float32 elsewhere; or "float32" / "bfloat16". Sets it on ``model``.
+        travel: a source that travels across the floor (root motion: a walk, a dodge) is given
+            to the network in place and its horizontal travel put back on the target, scaled by
+            the ratio of the two hip heights (``sfpt_warp.travel``); a source within 0.2 of its
+            height of its rest place, or falling / lying down, is left as it is. The network
+            alone distorts a source moved far from its rest place: on anny validation pairs with
+            the clips' root motion, centred PMD (the pose, wherever it stands) 2.31 → 1.58 (1.54
+            in place), PMD 6.62 → 4.79 (docs/usage.md, "Root travel"). On by default.
     Example:
         >>> pt = PoseTransfer.from_pretrained()
         >>> res = pt.transfer("src_rest.obj", "src_pose.obj", "target.glb")
@@ -343,7 +350,7 @@ class PoseTransfer:
 
     def __init__(self, model, device=None, max_faces: int = DEFAULT_MAX_FACES,
                  batch_size: int = 8, cache: int = 8, mirror: bool = False, heading: bool = True,
-                 precision: str = "auto"):
+                 precision: str = "auto", travel: bool = True):
         from sfpt_warp.model import SFPT
 
         if not isinstance(model, SFPT):
@@ -360,6 +367,7 @@ class PoseTransfer:
         self.cache_size = int(cache)
         self.mirror = bool(mirror)
         self.heading = bool(heading)
+        self.travel = bool(travel)
         self._prepared: OrderedDict[str, Prepared] = OrderedDict()
         self._halves: OrderedDict[str, MeshHalf] = OrderedDict()
         self._batches: OrderedDict[str, Any] = OrderedDict()
@@ -693,6 +701,9 @@ class PoseTransfer:
         src = self.prepare(source_rest, "source rest", up, front)
         tgt = self.prepare(target, "target", up, front)
         proj, net = self.source_frames(src, list(frames), up, front)
+        shift = self._travel_shift(src, net)
+        if shift is not None:  # the network sees the source in place (sfpt_warp.travel)
+            net = [f - s.astype(f.dtype) for f, s in zip(net, shift)]
         t1 = time.perf_counter()
         batches = self._batch(src), self._batch(tgt)  # collated once for the network and the check
         pred = self.predict(src, net, tgt, batches=batches)
@@ -709,4 +720,36 @@ class PoseTransfer:
                            cycle_source=np.asarray(src.net.values_to_file(dist[..., None]))[..., 0])
             timings["check_s"] = time.perf_counter() - t3
             _warn_cycle(errs, tgt)
+        if shift is not None:
+            pred = self._travelled(pred, src, tgt, shift)
         return src, tgt, proj, pred, timings
+
+    def _travel_shift(self, src: Prepared, net: Sequence[np.ndarray]) -> np.ndarray | None:
+        """(T, 3) float64 horizontal travel to take off the source's network frames
+        (``sfpt_warp.travel.travel_shift``), or None when ``travel`` is off or no frame travels."""
+        if not self.travel:
+            return None
+        from sfpt_warp.travel import travel_shift
+
+        rest = torch.as_tensor(src.net.vertices, dtype=torch.float64)[None]
+        shift = travel_shift(rest, torch.as_tensor(np.stack(net), dtype=torch.float64)).numpy()
+        return shift if shift.any() else None
+
+    @staticmethod
+    def _travelled(pred: Prediction, src: Prepared, tgt: Prepared, shift: np.ndarray) -> Prediction:
+        """``pred`` with the source's travel ``shift`` (T, 3) put back on the target's part
+        translations: turned from the source's heading to the target's, scaled by the hip heights
+        (``sfpt_warp.travel.travel_scale``; the source's centres are in the frame the network saw)."""
+        from sfpt_warp.travel import travel_scale
+
+        src_v = src.net.vertices if src.turn is None else src.turn.apply(src.net.vertices)
+        as64 = lambda a: torch.as_tensor(np.asarray(a), dtype=torch.float64)[None]  # noqa: E731
+        scale = float(travel_scale(as64(src_v), None, as64(_np(pred.src_centres)), as64(tgt.net.vertices),
+                                   None, as64(_np(pred.centres)))[0])
+        turn = np.eye(3)
+        for prep, back in ((src, False), (tgt, True)):
+            if prep.turn is not None:
+                turn = (prep.turn.Q.T if back else prep.turn.Q) @ turn
+        moved = torch.as_tensor(scale * shift @ turn.T, dtype=pred.translations.dtype,
+                                device=pred.translations.device)
+        return replace(pred, translations=pred.translations + moved[:, None, :])

@@ -130,6 +130,7 @@ def transfer_cli(args) -> int:
         warnings.showwarning = show
         pt = PoseTransfer.from_pretrained(args.weights, args.device, mirror=getattr(args, "mirror", False),
                                           heading=not getattr(args, "no_heading", False),
+                                          travel=not getattr(args, "no_travel", False),
                                           precision=getattr(args, "precision", "auto"))
         frames, fps, what = _source_inputs(args.source_posed, getattr(args, "clip", None), fps)
         t_load = time.perf_counter() - t0

@@ -62,7 +62,7 @@ def load_bank(clips: list[str], bank=None, shared_dir=None, progress: bool | Non
 
 def anny_split_pairs(n: int, split: str = "test", kind: str = "ordinary", shared_dir=None, bank=None,
                      seed: int = 0, n_clips: int | None = None, model=None,
-                     progress: bool | None = None) -> list[PairSample]:
+                     progress: bool | None = None, root_motion: bool = False) -> list[PairSample]:
     """``n`` paired anny samples of ``split``: bodies from its ``kind`` seed pool, poses from its clips.
 
     Args:
@@ -73,6 +73,8 @@ def anny_split_pairs(n: int, split: str = "test", kind: str = "ordinary", shared
         seed: the sampler's seed (which bodies, clips, frames).
         n_clips: only the split's first ``n_clips`` clips (sorted names); None = all of them.
         model: an anny model to reuse (default: loaded on the CPU).
+        root_motion: keep the clips' horizontal root motion (the hips' travel from the clip's
+            first frame, in each body's leg lengths; default: the hips stay above their rest place).
     Returns:
         PairSamples with ``meta['id'] = "i:clip#frame"`` and the bodies' parameters in meta.
     """
@@ -87,7 +89,7 @@ def anny_split_pairs(n: int, split: str = "test", kind: str = "ordinary", shared
         raise InputError(f"the {split} split has no motion clips (is the shared folder's data/motion there?)")
     b = load_bank(clips, bank, shared_dir, progress)
     sampler = AnnyPairSampler(b, sp.body_seed_range(kind), stylize=0.0 if kind == "ordinary" else 1.0,
-                              seed=seed, model=model)
+                              seed=seed, model=model, root_motion=root_motion)
     pairs = sampler.sample(n)
     for i, p in enumerate(pairs):
         p.meta["id"] = f"{i}:{p.meta['clip']}#{p.meta['frame']}"

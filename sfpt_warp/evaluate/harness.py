@@ -313,6 +313,7 @@ def _register_builtins() -> None:
         "sfpt_mirror": {"mirror": True},  # averaged with its run on the mirrored pair (sfpt_warp.mirror)
         "sfpt_heading": {"heading": True},  # + the heading correction (sfpt_warp.heading), as PoseTransfer runs it
         "sfpt_bf16": {"precision": "bfloat16"},  # bfloat16 messages, PoseTransfer's default on AMX CPUs
+        "sfpt_travel": {"travel": True},  # + the source's travel taken out and put back (sfpt_warp.travel)
     }
 
     def sfpt(name, options):

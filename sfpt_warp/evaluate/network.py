@@ -49,13 +49,16 @@ class SFPTMethod:
         precision: "float32" (default: the same numbers on every machine), "bfloat16" or "auto"
             (what ``PoseTransfer`` uses: bfloat16 on a CPU with AMX): the dtype of the network's
             per-message products (``SFPT.set_message_precision``).
+        travel: give the network each source in place and put its horizontal travel back on the
+            target, scaled by the hip heights (``sfpt_warp.travel``, as ``PoseTransfer`` runs it;
+            a no-op for sources within 0.1 of their height of their rest place).
     Raises:
         InputError: missing / unreadable weights, or weights that do not fit the network.
     """
 
     def __init__(self, weights=None, device="cpu", batch_size: int = 8, name: str = "sfpt", model=None,
                  refine: bool = False, refine_options: dict | None = None, mirror: bool = False,
-                 heading: bool = False, precision: str = "float32"):
+                 heading: bool = False, precision: str = "float32", travel: bool = False):
         from sfpt_warp.transfer import _pick_device, load_model
 
         if batch_size < 1:
@@ -64,6 +67,7 @@ class SFPTMethod:
         self.refine = bool(refine)
         self.mirror = bool(mirror)
         self.heading = bool(heading)
+        self.travel = bool(travel)
         self.refine_options = dict(refine_options or {})
         self.batch_size = int(batch_size)
         self.device = _pick_device(device)
@@ -99,11 +103,12 @@ class SFPTMethod:
 
         blind = [replace(s, tgt_posed=None) for s in samples]  # the network never sees the GT
         batch = collate_pairs(blind, self.device)
-        net_batch, turns = batch, None
+        net_batch, shift = self._in_place(batch)
+        src_turns = turns = None
         if self.heading:
             from sfpt_warp.heading import turn_pair_batch, turn_parts
 
-            net_batch, _, turns = turn_pair_batch(batch)
+            net_batch, src_turns, turns = turn_pair_batch(net_batch)
         with torch.no_grad():
             out = self.model(net_batch, cycle=False)
             parts = out.tgt_weights, out.tgt_centres, out.tgt_quat, out.tgt_trans
@@ -122,6 +127,9 @@ class SFPTMethod:
 
             with torch.no_grad():
                 pred = OPS.lbs(tgt.verts, *parts, n_verts=tgt.n_verts)
+        if shift is not None:  # the source's travel, put back on the target (every vertex: Σ_k w_k = 1)
+            move = self._target_travel(shift, net_batch, out.src_centres, tgt, parts[1], src_turns, turns)
+            pred = (pred + move[:, None].to(pred.dtype)) * tgt.mask[..., None].to(pred.dtype)
         verts = pred.detach().to("cpu", torch.float64).numpy()
         weights = parts[0].detach().to("cpu", torch.float64).numpy()
         preds = []
@@ -130,6 +138,36 @@ class SFPTMethod:
             preds.append(Prediction(verts=np.ascontiguousarray(verts[b, :n]),
                                     weights=np.ascontiguousarray(weights[b, :n])))
         return preds
+
+    def _in_place(self, batch):
+        """(batch with each posed source's horizontal travel taken off, (B, 3) the travel) where
+        ``travel`` is on and some source travels (``sfpt_warp.travel.travel_shift``), else (batch, None)."""
+        if not self.travel:
+            return batch, None
+        from sfpt_warp.travel import travel_shift
+
+        sp = batch.src_posed
+        shift = travel_shift(batch.src_rest.verts, sp.verts, batch.src_rest.n_verts)
+        if not bool(shift.any()):
+            return batch, None
+        moved = (sp.verts - shift[:, None]) * sp.mask[..., None].to(sp.verts.dtype)
+        return replace(batch, src_posed=replace(sp, verts=moved)), shift
+
+    @staticmethod
+    def _target_travel(shift, net_batch, src_centres, tgt, tgt_centres, src_turns, tgt_turns):
+        """(B, 3) the target's travel: ``shift`` scaled by the hip heights
+        (``sfpt_warp.travel.travel_scale``; the source as the network saw it, the target in its own
+        frame) and turned from the source's heading to the target's."""
+        from sfpt_warp.travel import travel_scale
+
+        sr = net_batch.src_rest
+        scale = travel_scale(sr.verts, sr.n_verts, src_centres, tgt.verts, tgt.n_verts, tgt_centres)
+        move = shift * scale[:, None].to(shift.dtype)
+        for turns, back in ((src_turns, False), (tgt_turns, True)):
+            if turns is not None:
+                Q = torch.as_tensor(np.stack([t.Q for t in turns]), dtype=move.dtype, device=move.device)
+                move = torch.einsum("bji,bj->bi" if back else "bij,bj->bi", Q, move)
+        return move
 
     def _mirror_averaged(self, batch, parts):
         """(weights, centres, quats, trans) of the direct run averaged with the mirrored run's
