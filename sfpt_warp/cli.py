@@ -62,15 +62,19 @@ examples:
   sfpt transfer --source-rest r.obj --source-posed pose.obj --target t.obj --out out.obj --preview out.png
   # one clip ("Run", or its index) of a character's animated glTF, at 24 fps, onto a target
   sfpt transfer --source-rest hero.glb --source-posed hero.glb --clip Run --fps 24 --target t.glb --out run.glb
+  # motion capture (BVH) onto a character: the clip is posed on anny's reference body first
+  sfpt transfer --source-posed walk.bvh --target t.glb --out walk.glb
 
 The output format follows the extension of --out: .obj, .ply (one file per frame when several
 frames are given: name_0000.obj, ...) or .glb (a skinned, animated glTF 2.0 asset).
 """,
     )
-    p.add_argument("--source-rest", required=True, help="source character at rest (mesh file)")
+    p.add_argument("--source-rest", default=None,
+                   help="source character at rest (mesh file); not with a BVH --source-posed")
     p.add_argument(
         "--source-posed", required=True, nargs="+",
-        help="source in the pose(s) to transfer: mesh file(s), a folder of frames, or an animated glTF",
+        help="source in the pose(s) to transfer: mesh file(s), a folder of frames, an animated glTF, or a "
+             "BVH clip (CMU or Bandai Namco skeleton: posed on anny's reference body; needs the data extra)",
     )
     p.add_argument("--target", required=True, help="target character at rest (mesh file)")
     p.add_argument("--out", required=True, help="output file (.obj, .ply, .glb)")

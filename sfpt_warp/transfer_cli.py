@@ -35,17 +35,35 @@ def _has_animation(path: Path) -> bool:
     return bool(read_gltf(path).json.get("animations"))
 
 
-def _source_inputs(items: Sequence[str], clip=None, fps: float | None = None):
-    """--source-posed values -> (list of frame inputs, fps or None, description); ``clip`` and
-    ``fps`` (--clip, --fps) pick and sample the clip of an animated glTF source."""
+def _source_inputs(items: Sequence[str], clip=None, fps: float | None = None, source_rest=None):
+    """--source-rest and --source-posed values -> (source rest, list of frame inputs, fps or None,
+    description); ``clip`` and ``fps`` (--clip, --fps) pick and sample the clip of an animated
+    glTF source. A BVH clip brings its own source (anny's reference body, ``sfpt_warp.bvh_source``)."""
     paths = [Path(p) for p in items]
+    bvh = [p for p in paths if p.suffix.lower() == ".bvh"]
+    if bvh:
+        if len(paths) > 1:
+            raise InputError("a BVH clip must be the only --source-posed value", bvh[0])
+        if source_rest is not None:
+            raise InputError("a BVH clip brings its own source body (anny's reference body, posed with "
+                             "the clip): drop --source-rest", bvh[0])
+        if clip is not None:
+            raise InputError("--clip picks a clip of an animated glTF source; a BVH file holds one: drop --clip",
+                             bvh[0])
+        from sfpt_warp.bvh_source import bvh_source
+
+        src = bvh_source(bvh[0], fps)
+        return (src.rest, src.faces), list(src.frames), src.fps, src.describe()
+    if source_rest is None:
+        raise InputError("--source-rest is needed: the source character at rest, with the vertices of "
+                         "--source-posed (only a BVH clip as --source-posed brings its own body)")
     if len(paths) == 1 and paths[0].is_dir():
         files = _frame_files(paths[0])
         what = f"{len(files)} frames from {paths[0]}"
     elif len(paths) == 1 and paths[0].suffix.lower() in (".glb", ".gltf") and paths[0].is_file() \
             and _has_animation(paths[0]):
         frames, fps, name = clip_frames(paths[0], fps, clip)  # (N, 3) arrays in the file's axes
-        return frames, fps, f"clip {name!r} of {paths[0]} ({len(frames)} frames at {fps:g} fps)"
+        return source_rest, frames, fps, f"clip {name!r} of {paths[0]} ({len(frames)} frames at {fps:g} fps)"
     else:
         for p in paths:
             if p.is_dir():
@@ -56,7 +74,7 @@ def _source_inputs(items: Sequence[str], clip=None, fps: float | None = None):
         raise InputError("--clip picks a clip of an animated glTF source, but --source-posed is "
                          f"{'an unanimated glTF' if paths[0].suffix.lower() in ('.glb', '.gltf') else 'mesh frames'}"
                          ": drop --clip", paths[0])
-    return [str(f) for f in files], fps, what
+    return source_rest, [str(f) for f in files], fps, what
 
 
 def _look_note(path: Path) -> str:
@@ -132,7 +150,8 @@ def transfer_cli(args) -> int:
                                           heading=not getattr(args, "no_heading", False),
                                           travel=not getattr(args, "no_travel", False),
                                           precision=getattr(args, "precision", "auto"))
-        frames, fps, what = _source_inputs(args.source_posed, getattr(args, "clip", None), fps)
+        source_rest, frames, fps, what = _source_inputs(args.source_posed, getattr(args, "clip", None), fps,
+                                                        args.source_rest)
         t_load = time.perf_counter() - t0
         _say(f"model on {pt.device}, {pt.precision} ({'bundled weights' if args.weights is None else args.weights}), "
              f"source: {what}  [{t_load:.1f} s]")
@@ -141,7 +160,7 @@ def transfer_cli(args) -> int:
                 _say("--smooth ignored: a single frame")
             if getattr(args, "fps", None) is not None:
                 _say("--fps ignored: a single frame")
-            res = pt.transfer(args.source_rest, frames[0], args.target, refine=args.refine,
+            res = pt.transfer(source_rest, frames[0], args.target, refine=args.refine,
                               up=up, front=front, check=args.check)
             t1 = time.perf_counter()
             res.save(out, fps=fps or 30.0)
@@ -155,7 +174,7 @@ def transfer_cli(args) -> int:
         else:
             from sfpt_warp.motion import transfer_sequence
 
-            seq = transfer_sequence(pt, args.source_rest, frames, args.target,
+            seq = transfer_sequence(pt, source_rest, frames, args.target,
                                     smooth=args.smooth, refine=args.refine, fps=fps or 30.0,
                                     up=up, front=front, check=args.check)
             t1 = time.perf_counter()
