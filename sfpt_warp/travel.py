@@ -30,15 +30,40 @@ from __future__ import annotations
 
 import torch
 
-from sfpt_warp.upright import global_motion, undo_fraction, vertex_centroid
+from sfpt_warp.upright import undo_fraction
 
-__all__ = ["FREE_RADIUS", "FULL_RADIUS", "UPRIGHT_DEG", "MIN_HIP", "travel_shift", "hip_heights", "travel_scale"]
+__all__ = ["FREE_RADIUS", "FULL_RADIUS", "UPRIGHT_DEG", "MIN_HIP", "travel_shift", "rigid_angle", "hip_heights", "travel_scale"]
 
 FREE_RADIUS = 0.2  # of the source's height: travel within it is left to the network
 FULL_RADIUS = 0.4  # beyond it, all of the travel is taken off
 UPRIGHT_DEG = (30.0, 60.0)  # a source turned (as a whole) past these is falling or lying, not travelling
 MIN_HIP = 0.05  # hip heights below this (of the height) do not give a stride ratio
 MAX_RATIO = 4.0
+
+
+def _mean(v: torch.Tensor, n_verts: torch.Tensor | None) -> torch.Tensor:
+    """(B, N, 3) padded → (B, 3) mean of the valid rows (plain torch: any device, no Warp)."""
+    if n_verts is None:
+        return v.mean(dim=1)
+    valid = (torch.arange(v.shape[1], device=v.device)[None] < n_verts[:, None]).to(v.dtype)
+    return (v * valid[..., None]).sum(dim=1) / valid.sum(dim=1, keepdim=True).clamp_min(1.0)
+
+
+def rigid_angle(rest: torch.Tensor, posed: torch.Tensor, n_verts: torch.Tensor | None = None) -> torch.Tensor:
+    """(B,) angle (radians) of the best proper rotation taking rest onto posed about their vertex
+    means (Procrustes over all valid vertices, equal weights: ``sfpt_warp.upright``'s fit)."""
+    a = rest - _mean(rest, n_verts)[:, None]
+    b = posed - _mean(posed, n_verts)[:, None]
+    if n_verts is not None:
+        valid = (torch.arange(rest.shape[1], device=rest.device)[None] < n_verts[:, None]).to(rest.dtype)
+        a = a * valid[..., None]
+    H = torch.einsum("bni,bnj->bij", a.double(), b.double())  # Σ x yᵀ
+    U, _, Vh = torch.linalg.svd(H)
+    d = torch.sign(torch.linalg.det(Vh.transpose(-1, -2) @ U.transpose(-1, -2)))
+    D = torch.diag_embed(torch.stack([torch.ones_like(d), torch.ones_like(d), d], -1))
+    R = Vh.transpose(-1, -2) @ D @ U.transpose(-1, -2)
+    cos = ((R.diagonal(dim1=-2, dim2=-1).sum(-1) - 1.0) / 2.0).clamp(-1.0, 1.0)
+    return torch.arccos(cos).to(rest.dtype)
 
 
 def travel_shift(rest: torch.Tensor, posed: torch.Tensor, n_verts: torch.Tensor | None = None,
@@ -53,22 +78,21 @@ def travel_shift(rest: torch.Tensor, posed: torch.Tensor, n_verts: torch.Tensor 
         n_verts: (B,) or (1,) valid rows (None: all).
         start, full: the radii (of the source's height) where taking the travel off starts and
             where it is complete; need 0 <= start < full.
-        upright_deg: (a, b) degrees: a source whose best rigid fit (one Procrustes over all its
-            vertices, ``sfpt_warp.upright.global_motion``) turns it by more than a is falling or
-            lying down, not walking: its displacement is part of the pose and is left alone,
-            fully from b on.
+        upright_deg: (a, b) degrees: a source whose best rigid fit (:func:`rigid_angle`) turns it
+            by more than a is falling or lying down, not walking: its displacement is part of the
+            pose and is left alone, fully from b on.
     """
     if not 0 <= start < full:
         raise ValueError(f"travel: need 0 <= start < full (radii), got {start}, {full}")
-    n_rest = None if n_verts is None else n_verts[:1] if rest.shape[0] == 1 else n_verts
-    d = vertex_centroid(posed, n_verts) - vertex_centroid(rest, n_rest)
+    B = posed.shape[0]
+    rest = rest.expand(B, -1, -1) if rest.shape[0] == 1 else rest
+    n_verts = None if n_verts is None else n_verts.expand(B)
+    d = _mean(posed, n_verts) - _mean(rest, n_verts)
     d = d * torch.tensor([1.0, 0.0, 1.0], dtype=d.dtype, device=d.device)
     x = ((d.norm(dim=-1, keepdim=True) - start) / (full - start)).clamp(0.0, 1.0)
     share = x * x * (3.0 - 2.0 * x)
     if bool((share > 0).any()):
-        rest_b = rest.expand(posed.shape[0], -1, -1) if rest.shape[0] == 1 else rest
-        n_b = None if n_verts is None else n_verts.expand(posed.shape[0])
-        lying = undo_fraction(global_motion(rest_b, posed, n_b, 0.0, 0.0).angle, *upright_deg)
+        lying = undo_fraction(rigid_angle(rest, posed, n_verts), *upright_deg)
         share = share * (1.0 - lying[:, None].to(share.dtype))
     return d * share
 
@@ -96,7 +120,7 @@ def travel_scale(src_rest: torch.Tensor, src_n: torch.Tensor | None, src_centres
     Args: src_rest (B, Ns, 3), tgt_rest (B, Nt, 3) padded rests with (B,) counts (None: all);
     src_centres, tgt_centres (B, K, 3) their part centres.
     """
-    com = vertex_centroid(src_rest, src_n)
+    com = _mean(src_rest, src_n)
     part = (src_centres - com[:, None]).norm(dim=-1).argmin(dim=1)
     hs = hip_heights(src_rest, src_n, src_centres, part)
     ht = hip_heights(tgt_rest, tgt_n, tgt_centres.to(hs.dtype), part)

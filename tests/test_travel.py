@@ -217,3 +217,27 @@ def test_cli_walks_the_target_and_no_travel_gives_the_network_the_source_as_it_i
     assert on.mean(0)[2] - tgt.vertices.mean(0)[2] > 0.5 * Ht  # it walked
     spread = np.linalg.norm((on - off) - (on - off).mean(0), axis=1).mean()
     assert spread > 0.005 * Ht  # not just another placement: the network's pose differs
+
+
+def test_rigid_angle_is_the_upright_fit_in_plain_torch():
+    """The lying-down gate's angle equals sfpt_warp.upright's Warp Procrustes fit (float64), on
+    random rigid motions plus noise, padded rows included; identity → 0, 180° → π."""
+    from sfpt_warp.travel import rigid_angle
+    from sfpt_warp.upright import global_motion
+
+    g = torch.Generator().manual_seed(1)
+    rest = torch.rand(4, 30, 3, generator=g, dtype=torch.float64)
+    axes = torch.nn.functional.normalize(torch.randn(4, 3, generator=g, dtype=torch.float64), dim=-1)
+    ang = torch.tensor([0.3, 1.2, 2.5, 3.0], dtype=torch.float64)
+    K = torch.zeros(4, 3, 3, dtype=torch.float64)
+    K[:, 0, 1], K[:, 0, 2], K[:, 1, 2] = -axes[:, 2], axes[:, 1], -axes[:, 0]
+    K = K - K.transpose(1, 2)
+    R = torch.linalg.matrix_exp(K * ang[:, None, None])
+    posed = rest @ R.transpose(1, 2) + 0.01 * torch.randn(4, 30, 3, generator=g, dtype=torch.float64) + 2.0
+    n = torch.tensor([30, 25, 30, 20])
+    posed = posed * (torch.arange(30)[None, :, None] < n[:, None, None])
+    want = global_motion(rest, posed, n, 0.0, 0.0).angle
+    torch.testing.assert_close(rigid_angle(rest, posed, n), want, rtol=0, atol=1e-6)
+    assert rigid_angle(rest, rest)[0].abs().item() < 1e-6
+    flip = rest * torch.tensor([-1.0, 1.0, -1.0], dtype=torch.float64)  # 180° about Y
+    assert abs(rigid_angle(rest, flip)[0].item() - math.pi) < 1e-6
