@@ -49,6 +49,14 @@ class BvhSource:
     path: Path
     skeleton: str
 
+    @property
+    def rest_mesh(self):
+        """The rest as a ``Mesh`` that declares its own axes (+Y up, +Z front), so that
+        ``PoseTransfer``'s ``up`` / ``front`` (the other inputs' axes) never apply to it."""
+        from sfpt_warp.mesh import Mesh
+
+        return Mesh(self.rest, self.faces, path=str(self.path), up="+y", front="+z")
+
     def describe(self) -> str:
         return (f"{len(self.frames)} frame{'s' * (len(self.frames) != 1)} of {self.path} at {self.fps:g} fps "
                 f"({self.skeleton} skeleton) on anny's reference body")

@@ -53,7 +53,7 @@ def _source_inputs(items: Sequence[str], clip=None, fps: float | None = None, so
         from sfpt_warp.bvh_source import bvh_source
 
         src = bvh_source(bvh[0], fps)
-        return (src.rest, src.faces), list(src.frames), src.fps, src.describe()
+        return src.rest_mesh, list(src.frames), src.fps, src.describe()  # its own axes, whatever --up
     if source_rest is None:
         raise InputError("--source-rest is needed: the source character at rest, with the vertices of "
                          "--source-posed (only a BVH clip as --source-posed brings its own body)")

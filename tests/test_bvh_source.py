@@ -121,6 +121,20 @@ def test_cli_transfers_the_walk_and_refuses_what_does_not_fit(walk, anny, tmp_pa
     assert last.shape == tgt.vertices.shape
     assert (last.mean(0) - first.mean(0))[2] > 0.3 * np.ptp(tgt.vertices[:, 1])
 
+    # a Z-up target (--up +z applies to the target; the BVH body keeps its own +Y up): the same
+    # result, in the target file's axes
+    from sfpt_warp.mesh import save_mesh
+
+    zup = tmp_path / "child_zup.obj"
+    save_mesh(zup, tgt.vertices, tgt.faces, up="+z", front="-y")  # written in Z-up axes (Blender's)
+    with warnings.catch_warnings():
+        warnings.simplefilter("ignore")
+        assert main(["transfer", "--source-posed", str(walk), "--target", str(zup), "--up", "+z", "--front=-y",
+                     "--out", str(tmp_path / "z.obj"), "--device", "cpu"]) == 0
+    capsys.readouterr()
+    z_last = load_mesh(tmp_path / "z_0023.obj", up="+z", front="-y").vertices  # back in the project frame
+    np.testing.assert_allclose(z_last, last, atol=1e-4 * np.ptp(tgt.vertices[:, 1]))
+
     bad = tmp_path / "pelvis.bvh"
     bad.write_text("HIERARCHY\nROOT Pelvis\n{\nOFFSET 0 0 0\nCHANNELS 3 Xposition Yposition Zposition\n}\n"
                    "MOTION\nFrames: 1\nFrame Time: 0.1\n0 0 0\n")
