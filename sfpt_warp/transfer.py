@@ -740,16 +740,14 @@ class PoseTransfer:
         """``pred`` with the source's travel ``shift`` (T, 3) put back on the target's part
         translations: turned from the source's heading to the target's, scaled by the hip heights
         (``sfpt_warp.travel.travel_scale``; the source's centres are in the frame the network saw)."""
-        from sfpt_warp.travel import travel_scale
+        from sfpt_warp.travel import target_travel, travel_scale
 
         src_v = src.net.vertices if src.turn is None else src.turn.apply(src.net.vertices)
         as64 = lambda a: torch.as_tensor(np.asarray(a), dtype=torch.float64)[None]  # noqa: E731
-        scale = float(travel_scale(as64(src_v), None, as64(_np(pred.src_centres)), as64(tgt.net.vertices),
-                                   None, as64(_np(pred.centres)))[0])
-        turn = np.eye(3)
-        for prep, back in ((src, False), (tgt, True)):
-            if prep.turn is not None:
-                turn = (prep.turn.Q.T if back else prep.turn.Q) @ turn
-        moved = torch.as_tensor(scale * shift @ turn.T, dtype=pred.translations.dtype,
-                                device=pred.translations.device)
+        scale = travel_scale(as64(src_v), None, as64(_np(pred.src_centres)), as64(tgt.net.vertices),
+                             None, as64(_np(pred.centres)))
+        T = len(shift)
+        qs, qt = (None if p.turn is None else as64(p.turn.Q).expand(T, -1, -1) for p in (src, tgt))
+        moved = target_travel(torch.as_tensor(shift), scale.expand(T), qs, qt).to(
+            dtype=pred.translations.dtype, device=pred.translations.device)
         return replace(pred, translations=pred.translations + moved[:, None, :])

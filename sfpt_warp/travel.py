@@ -32,7 +32,7 @@ import torch
 
 from sfpt_warp.upright import undo_fraction
 
-__all__ = ["FREE_RADIUS", "FULL_RADIUS", "UPRIGHT_DEG", "MIN_HIP", "travel_shift", "rigid_angle", "hip_heights", "travel_scale"]
+__all__ = ["FREE_RADIUS", "FULL_RADIUS", "UPRIGHT_DEG", "MIN_HIP", "travel_shift", "rigid_angle", "hip_heights", "travel_scale", "target_travel"]
 
 FREE_RADIUS = 0.2  # of the source's height: travel within it is left to the network
 FULL_RADIUS = 0.4  # beyond it, all of the travel is taken off
@@ -127,3 +127,17 @@ def travel_scale(src_rest: torch.Tensor, src_n: torch.Tensor | None, src_centres
     ok = (hs > MIN_HIP) & (ht > MIN_HIP)
     ratio = torch.where(ok, ht / torch.where(ok, hs, torch.ones_like(hs)), torch.ones_like(hs))
     return ratio.clamp(1.0 / MAX_RATIO, MAX_RATIO)
+
+
+def target_travel(shift: torch.Tensor, scale: torch.Tensor, src_q: torch.Tensor | None = None,
+                  tgt_q: torch.Tensor | None = None) -> torch.Tensor:
+    """(B, 3) what goes on every part translation of the target: ``shift`` (B, 3), the travel
+    taken off the source (its own frame), times ``scale`` (B,), carried through the heading turns
+    (``sfpt_warp.heading``: a turn maps x to ``Q x + d``): ``Q_tᵀ Q_s · scale · shift``, with
+    ``src_q`` / ``tgt_q`` (B, 3, 3) the two meshes' ``Q`` (None: not turned)."""
+    move = shift * scale[:, None].to(shift.dtype)
+    if src_q is not None:
+        move = torch.einsum("bij,bj->bi", src_q.to(move), move)
+    if tgt_q is not None:
+        move = torch.einsum("bji,bj->bi", tgt_q.to(move), move)
+    return move

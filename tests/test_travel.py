@@ -241,3 +241,19 @@ def test_rigid_angle_is_the_upright_fit_in_plain_torch():
     assert rigid_angle(rest, rest)[0].abs().item() < 1e-6
     flip = rest * torch.tensor([-1.0, 1.0, -1.0], dtype=torch.float64)  # 180° about Y
     assert abs(rigid_angle(rest, flip)[0].item() - math.pi) < 1e-6
+
+
+def test_target_travel_carries_the_shift_through_both_turns():
+    """Hand-made: the source's canonicalising turn Q_s = R(20°), the target's Q_t = R(−10°) (about
+    +Y): a step along the source's own +Z lands along Q_tᵀ Q_s ẑ = R(30°) ẑ, scaled; no turns: the
+    shift times the scale."""
+    from sfpt_warp.travel import target_travel
+
+    shift = torch.tensor([[0.0, 0.0, 1.0], [1.0, 0.0, 0.0]], dtype=torch.float64)
+    scale = torch.tensor([0.5, 2.0], dtype=torch.float64)
+    qs = torch.as_tensor(np.stack([_rot_y(20.0)] * 2))
+    qt = torch.as_tensor(np.stack([_rot_y(-10.0)] * 2))
+    got = target_travel(shift, scale, qs, qt)
+    want = (scale[:, None] * shift).numpy() @ _rot_y(30.0).T
+    np.testing.assert_allclose(got.numpy(), want, atol=1e-12)
+    np.testing.assert_allclose(target_travel(shift, scale).numpy(), (scale[:, None] * shift).numpy())

@@ -51,7 +51,7 @@ class SFPTMethod:
             per-message products (``SFPT.set_message_precision``).
         travel: give the network each source in place and put its horizontal travel back on the
             target, scaled by the hip heights (``sfpt_warp.travel``, as ``PoseTransfer`` runs it;
-            a no-op for sources within 0.1 of their height of their rest place).
+            a no-op for sources within 0.2 of their height of their rest place, or lying down).
     Raises:
         InputError: missing / unreadable weights, or weights that do not fit the network.
     """
@@ -158,16 +158,13 @@ class SFPTMethod:
         """(B, 3) the target's travel: ``shift`` scaled by the hip heights
         (``sfpt_warp.travel.travel_scale``; the source as the network saw it, the target in its own
         frame) and turned from the source's heading to the target's."""
-        from sfpt_warp.travel import travel_scale
+        from sfpt_warp.travel import target_travel, travel_scale
 
         sr = net_batch.src_rest
         scale = travel_scale(sr.verts, sr.n_verts, src_centres, tgt.verts, tgt.n_verts, tgt_centres)
-        move = shift * scale[:, None].to(shift.dtype)
-        for turns, back in ((src_turns, False), (tgt_turns, True)):
-            if turns is not None:
-                Q = torch.as_tensor(np.stack([t.Q for t in turns]), dtype=move.dtype, device=move.device)
-                move = torch.einsum("bji,bj->bi" if back else "bij,bj->bi", Q, move)
-        return move
+        qs, qt = (None if turns is None else torch.as_tensor(np.stack([t.Q for t in turns]))
+                  for turns in (src_turns, tgt_turns))
+        return target_travel(shift, scale, qs, qt)
 
     def _mirror_averaged(self, batch, parts):
         """(weights, centres, quats, trans) of the direct run averaged with the mirrored run's
