@@ -32,7 +32,8 @@ import torch
 
 from sfpt_warp.upright import undo_fraction
 
-__all__ = ["FREE_RADIUS", "FULL_RADIUS", "UPRIGHT_DEG", "MIN_HIP", "travel_shift", "rigid_angle", "hip_heights", "travel_scale", "target_travel"]
+__all__ = ["FREE_RADIUS", "FULL_RADIUS", "UPRIGHT_DEG", "MIN_HIP", "MAX_RATIO", "travel_shift", "rigid_angle",
+           "hip_heights", "travel_scale", "target_travel"]
 
 FREE_RADIUS = 0.2  # of the source's height: travel within it is left to the network
 FULL_RADIUS = 0.4  # beyond it, all of the travel is taken off
@@ -41,11 +42,16 @@ MIN_HIP = 0.05  # hip heights below this (of the height) do not give a stride ra
 MAX_RATIO = 4.0
 
 
+def _valid(v: torch.Tensor, n_verts: torch.Tensor) -> torch.Tensor:
+    """(B, N) bool: the valid rows of padded (B, N, 3) ``v``."""
+    return torch.arange(v.shape[1], device=v.device)[None] < n_verts[:, None]
+
+
 def _mean(v: torch.Tensor, n_verts: torch.Tensor | None) -> torch.Tensor:
     """(B, N, 3) padded → (B, 3) mean of the valid rows (plain torch: any device, no Warp)."""
     if n_verts is None:
         return v.mean(dim=1)
-    valid = (torch.arange(v.shape[1], device=v.device)[None] < n_verts[:, None]).to(v.dtype)
+    valid = _valid(v, n_verts).to(v.dtype)
     return (v * valid[..., None]).sum(dim=1) / valid.sum(dim=1, keepdim=True).clamp_min(1.0)
 
 
@@ -55,8 +61,7 @@ def rigid_angle(rest: torch.Tensor, posed: torch.Tensor, n_verts: torch.Tensor |
     a = rest - _mean(rest, n_verts)[:, None]
     b = posed - _mean(posed, n_verts)[:, None]
     if n_verts is not None:
-        valid = (torch.arange(rest.shape[1], device=rest.device)[None] < n_verts[:, None]).to(rest.dtype)
-        a = a * valid[..., None]
+        a = a * _valid(rest, n_verts)[..., None].to(a.dtype)
     H = torch.einsum("bni,bnj->bij", a.double(), b.double())  # Σ x yᵀ
     U, _, Vh = torch.linalg.svd(H)
     d = torch.sign(torch.linalg.det(Vh.transpose(-1, -2) @ U.transpose(-1, -2)))
@@ -105,8 +110,7 @@ def hip_heights(rest: torch.Tensor, n_verts: torch.Tensor | None, centres: torch
     """
     y = rest[..., 1]
     if n_verts is not None:
-        valid = torch.arange(rest.shape[1], device=rest.device)[None] < n_verts[:, None]
-        y = torch.where(valid, y, torch.full_like(y, float("inf")))
+        y = torch.where(_valid(rest, n_verts), y, torch.full_like(y, float("inf")))
     floor = y.amin(dim=1)
     return centres[torch.arange(len(part), device=part.device), part, 1] - floor
 

@@ -19,14 +19,16 @@ JOINTS = [
     ("Neck", "Chest", (0.0, 0.25, 0.0)), ("Head", "Neck", (0.0, 0.10, 0.0)), ("Head_End", "Head", (0.0, 0.15, 0.0)),
 ]
 for side, x in (("L", 1.0), ("R", -1.0)):
+    arm, leg = f"UpperArm_{side}", f"UpperLeg_{side}"
     JOINTS += [
-        (f"Shoulder_{side}", "Chest", (0.05 * x, 0.20, 0.0)), (f"UpperArm_{side}", f"Shoulder_{side}", (0.12 * x, 0.0, 0.0)),
-        (f"LowerArm_{side}", f"UpperArm_{side}", (0.28 * x, 0.0, 0.0)), (f"Hand_{side}", f"LowerArm_{side}", (0.25 * x, 0.0, 0.0)),
+        (f"Shoulder_{side}", "Chest", (0.05 * x, 0.20, 0.0)), (arm, f"Shoulder_{side}", (0.12 * x, 0.0, 0.0)),
+        (f"LowerArm_{side}", arm, (0.28 * x, 0.0, 0.0)), (f"Hand_{side}", f"LowerArm_{side}", (0.25 * x, 0.0, 0.0)),
         (f"Hand_{side}_End", f"Hand_{side}", (0.08 * x, 0.0, 0.0)),
-        (f"UpperLeg_{side}", "Hips", (0.09 * x, -0.05, 0.0)), (f"LowerLeg_{side}", f"UpperLeg_{side}", (0.0, -0.42, 0.0)),
+        (leg, "Hips", (0.09 * x, -0.05, 0.0)), (f"LowerLeg_{side}", leg, (0.0, -0.42, 0.0)),
         (f"Foot_{side}", f"LowerLeg_{side}", (0.0, -0.42, 0.0)), (f"Toes_{side}", f"Foot_{side}", (0.0, -0.06, 0.12)),
         (f"Toes_{side}_End", f"Toes_{side}", (0.0, 0.0, 0.05)),
     ]
+ROOT_CHANNELS = "6 Xposition Yposition Zposition Zrotation Xrotation Yrotation"
 
 
 def walk_bvh(n_frames: int = 24, fps: float = 30.0, speed: float = 1.2) -> str:
@@ -41,11 +43,12 @@ def walk_bvh(n_frames: int = 24, fps: float = 30.0, speed: float = 1.2) -> str:
     def emit(name: str, depth: int) -> None:
         pad = "  " * depth
         if name.endswith("_End"):
-            lines.extend([f"{pad}End Site", f"{pad}{{", f"{pad}  OFFSET {' '.join(map(str, offsets[name]))}", f"{pad}}}"])
+            offset = " ".join(map(str, offsets[name]))
+            lines.extend([f"{pad}End Site", f"{pad}{{", f"{pad}  OFFSET {offset}", f"{pad}}}"])
             return
         lines.append(f"{pad}{'ROOT' if depth == 0 else 'JOINT'} {name}")
         lines.extend([f"{pad}{{", f"{pad}  OFFSET {' '.join(map(str, offsets[name]))}"])
-        chans = "6 Xposition Yposition Zposition Zrotation Xrotation Yrotation" if depth == 0 else "3 Zrotation Xrotation Yrotation"
+        chans = ROOT_CHANNELS if depth == 0 else "3 Zrotation Xrotation Yrotation"
         lines.append(f"{pad}  CHANNELS {chans}")
         order.append(name)
         for k in kids.get(name, []):
