@@ -91,6 +91,9 @@ frames are given: name_0000.obj, ...) or .glb (a skinned, animated glTF 2.0 asse
                    help="give the network the source as it is: by default a source that travels across the "
                         "floor (a walk) is transferred in place and its travel put back on the target, "
                         "scaled by the two hip heights")
+    p.add_argument("--influences", type=int, default=4, choices=(4, 8),
+                   help="a .glb output: joints per vertex, 4 (default: what every engine reads) or 8 (closer "
+                        "to the transferred meshes; not read by every engine, e.g. three.js)")
     p.add_argument("--device", default=None, help="cpu or cuda (default: cuda if available)")
     p.add_argument("--precision", default="auto", choices=("auto", "float32", "bfloat16"),
                    help="dtype of the network's largest products: auto (default) = bfloat16 on a CPU with "

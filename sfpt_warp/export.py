@@ -66,6 +66,10 @@ class RigSummary:
         root: index of the root joint.
         n_frames: number of animation keyframes T.
         max_dropped_weight: largest per-vertex weight mass removed by the top-4 (or 8) truncation.
+        max_skin_error: the largest distance, over the vertices and frames (all frames, or
+            :data:`FIT_FRAMES` evenly spaced ones of a longer animation), between the written
+            skin and the LBS with the full weights, in the asset's units (after ``scale``); with
+            ``refit`` the kept weights were fitted to make it small (:func:`refit_weights`).
     """
 
     joint_parts: np.ndarray
@@ -73,6 +77,7 @@ class RigSummary:
     root: int
     n_frames: int
     max_dropped_weight: float
+    max_skin_error: float = 0.0
 
 
 @dataclass
@@ -177,6 +182,82 @@ def top_k_weights(weights: np.ndarray, k: int = 4, min_weight: float = 0.0):
     top = top / kept[:, None]
     idx = np.where(top > 0, idx, idx[:, :1])
     return idx.astype(np.int64), top, np.clip(dropped, 0.0, None)
+
+
+FIT_FRAMES = 64  # longer animations: the weights are fitted and checked on this many evenly spaced frames
+
+
+def _frame_positions(v, w, c, r, t, idx) -> tuple[np.ndarray, np.ndarray]:
+    """One frame (r (K, 3, 3), t (K, 3)): q (N, k, 3), where the parts idx (N, k) move each
+    vertex, ``R_k v + (C_k + t_k − R_k C_k)``, and y (N, 3) the LBS with the full weights
+    w (N, K), ``(Σ_k w_k R_k) v + Σ_k w_k (C_k + t_k − R_k C_k)`` (no (N, K, 3) intermediate)."""
+    off = c + t - np.einsum("kij,kj->ki", r, c)
+    q = np.einsum("nmij,nj->nmi", r[idx], v) + off[idx]
+    M = (w @ r.reshape(len(r), 9)).reshape(-1, 3, 3)
+    return q, np.einsum("nij,nj->ni", M, v) + w @ off
+
+
+def refit_weights(v, w, c, r, t, idx, w_top, reg: float = 1e-4) -> tuple[np.ndarray, np.ndarray]:
+    """Re-fit the kept influences so the truncated skin reproduces the full-weight LBS.
+
+    Dropping the weights beyond the top k and renormalising moves a vertex whose weights are
+    spread over many parts (a soft network's are: up to half of the mass beyond the top 4); here the
+    k kept weights of each vertex are instead solved for, by least squares over all T frames, to
+    land where the full weights put it: ``min_a Σ_t ||Σ_j a_j q_j(t) − y(t)||² + λ ||a − w_top||²``
+    with ``Σ_j a_j = 1`` (KKT, one (k+1)² system per vertex) and then ``a ≥ 0`` (a negative weight
+    is dropped and the rest solved again, twice at most, then clipped; a vertex whose fit ends up
+    worse than truncation keeps the truncated weights). ``λ = reg · T · h²`` (h:
+    the mesh's height) keeps the weights near the truncated ones where the frames do not decide
+    them (a single pose has 3 equations for k unknowns), so the rig still behaves when posed anew.
+
+    Args: v (N, 3), w (N, K) full weights (rows sum to 1), c (K, 3), r (T, K, 3, 3), t (T, K, 3),
+    idx (N, k) the kept parts, w_top (N, k) their truncated weights (0 = empty slot).
+    Returns: (N, k) fitted weights (rows sum to 1, ≥ 0, 0 where w_top is 0) and (N,) the largest
+    distance over the frames between the fitted skin and the full LBS (input units).
+    """
+    n, k = idx.shape
+    T = len(t)
+    h = max(float(np.ptp(v[:, 1])), 1e-12)
+    A = np.zeros((n, k, k))
+    b = np.zeros((n, k))
+    for f in range(T):  # normal equations, accumulated frame by frame (memory K·N·3 a frame)
+        q, y = _frame_positions(v, w, c, r[f], t[f], idx)
+        A += q @ q.transpose(0, 2, 1)
+        b += np.einsum("nmi,ni->nm", q, y)
+    lam = max(reg, 1e-9) * T * h * h  # a floor keeps every system regular (a part that never moves)
+    support = w_top > 0
+    a = w_top.copy()
+    for _ in range(3):
+        M = np.zeros((n, k + 1, k + 1))
+        M[:, :k, :k] = 2.0 * (A + lam * np.eye(k))
+        M[:, :k, k] = M[:, k, :k] = support
+        rhs = np.concatenate([2.0 * (b + lam * w_top), np.ones((n, 1))], axis=1)
+        off = ~support  # dropped slots: a_j = 0 (identity rows, no part in the constraint)
+        M[:, :k, :k] = np.where(off[:, :, None] | off[:, None, :], 0.0, M[:, :k, :k])
+        M[:, np.arange(k), np.arange(k)] += off
+        rhs[:, :k] = np.where(off, 0.0, rhs[:, :k])
+        a = np.linalg.solve(M, rhs[..., None])[:, :k, 0]
+        negative = support & (a < 0)
+        if not negative.any():
+            break
+        support = support & ~negative
+    a = np.clip(np.where(support, a, 0.0), 0.0, None)
+    total = a.sum(1, keepdims=True)
+    a = np.where(total > 0, a / np.where(total > 0, total, 1.0), w_top)
+    err, err_top = _skin_errors(v, w, c, r, t, idx, a, w_top)
+    worse = err > err_top  # where clipping undid the fit: the truncated weights stay
+    return np.where(worse[:, None], w_top, a), np.where(worse, err_top, err)
+
+
+def _skin_errors(v, w, c, r, t, idx, *influences) -> list[np.ndarray]:
+    """Per weight set a (N, k) of the parts idx (N, k): (N,) the largest distance over the frames
+    between its skin and the LBS with the full weights w (N, K); one pass over the frames."""
+    errs = [np.zeros(len(v)) for _ in influences]
+    for f in range(len(t)):
+        q, y = _frame_positions(v, w, c, r[f], t[f], idx)
+        for e, a in zip(errs, influences):
+            np.maximum(e, np.linalg.norm(np.einsum("nm,nmi->ni", a, q) - y, axis=1), out=e)
+    return errs
 
 
 def _adjacency(weights: np.ndarray, faces: np.ndarray) -> np.ndarray:
@@ -338,6 +419,7 @@ def export_rigged_glb(
     influences: int = 4,
     node_pose: str = "rest",
     look=None,
+    refit: bool = True,
 ) -> RigSummary:
     """Write a target mesh with its part weights and per-frame part transforms as a skinned,
     animated GLB.
@@ -373,6 +455,10 @@ def export_rigged_glb(
             images (embedded), its ``TEXCOORD_n``, ``COLOR_0`` (``colors``, if given, wins) and
             ``NORMAL`` (rows it lacks: computed);
             ``material`` is then ignored. All primitives share the vertex attributes.
+        refit: re-fit the kept influences of each vertex (least squares over the frames, at most
+            :data:`FIT_FRAMES` evenly spaced ones; sum 1, ≥ 0, near the truncated ones:
+            :func:`refit_weights`) so the skin lands closer to the LBS with the full weights than
+            renormalised truncation does; False: truncation only.
     Returns:
         a :class:`RigSummary` (joint → part map, parents, root, frames, truncation).
     Raises:
@@ -426,6 +512,12 @@ def export_rigged_glb(
     if influences not in (4, 8):
         raise InputError(f"influences must be 4 or 8, got {influences}", path)
     idx, w_top, dropped = top_k_weights(w, influences, min_weight)
+    fit_frames = np.unique(np.linspace(0, len(t) - 1, min(len(t), FIT_FRAMES)).round().astype(int))
+    rf, tf = r[fit_frames], t[fit_frames]
+    if refit:
+        w_top, skin_err = refit_weights(v, w, c, rf, tf, idx, w_top)
+    else:
+        (skin_err,) = _skin_errors(v, w, c, rf, tf, idx, w_top)
     if idx.shape[1] < influences:  # fewer parts than influences: pad with zero-weight slots
         pad = influences - idx.shape[1]
         idx = np.concatenate([idx, np.repeat(idx[:, :1], pad, axis=1)], axis=1)
@@ -562,7 +654,8 @@ def export_rigged_glb(
         doc["materials"] = [{"name": "matte", "pbrMetallicRoughness": {
             "baseColorFactor": [0.8, 0.8, 0.8, 1.0], "metallicFactor": 0.0, "roughnessFactor": 0.9}}]
     write_atomic(path, _glb_bytes(doc, b.data()))
-    return RigSummary(joint_parts.astype(np.int64), parents, root, len(t), float(dropped.max()))
+    return RigSummary(joint_parts.astype(np.int64), parents, root, len(t), float(dropped.max()),
+                      float(skin_err.max()))
 
 
 def _normalised_float32(w: np.ndarray) -> np.ndarray:

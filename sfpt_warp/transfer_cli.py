@@ -163,7 +163,7 @@ def transfer_cli(args) -> int:
             res = pt.transfer(source_rest, frames[0], args.target, refine=args.refine,
                               up=up, front=front, check=args.check)
             t1 = time.perf_counter()
-            res.save(out, fps=fps or 30.0)
+            res.save(out, fps=fps or 30.0, influences=getattr(args, "influences", 4))
             tim = ", ".join(f"{k[:-2]} {v:.1f} s" for k, v in res.timings.items())
             _say(f"wrote {out} ({res.n_verts} vertices, {len(res.faces)} faces, 1 pose; {tim}; "
                  f"write {time.perf_counter() - t1:.1f} s{'; ' + note if (note := _look_note(out)) else ''})")
@@ -178,7 +178,7 @@ def transfer_cli(args) -> int:
                                     smooth=args.smooth, refine=args.refine, fps=fps or 30.0,
                                     up=up, front=front, check=args.check)
             t1 = time.perf_counter()
-            written = seq.save(out)
+            written = seq.save(out, influences=getattr(args, "influences", 4))
             dt_write = time.perf_counter() - t1
             for p in written:
                 note = _look_note(p)

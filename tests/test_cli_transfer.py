@@ -75,6 +75,12 @@ def test_one_pose_obj_and_glb(files, tmp_path, capsys):
     assert len(tm.vertices) == len(files["tv"])
     skinned = skin_glb(load_rigged_glb(tmp_path / "posed.glb"))[-1]
     assert np.abs(skinned - api.vertices).max() < _top4_bound(api.weights, api.vertices - files["tv"])
+    # --influences 8: two joint sets, and the skin closer to the transferred mesh
+    assert _run(files, "--influences", "8", out=tmp_path / "posed8.glb") == 0
+    rig8 = load_rigged_glb(tmp_path / "posed8.glb")
+    assert rig8.joints.shape == (len(files["tv"]), 8)
+    err4 = np.linalg.norm(skinned - api.vertices, axis=1).max()
+    assert np.linalg.norm(skin_glb(rig8)[-1] - api.vertices, axis=1).max() <= err4 + 1e-6
 
 
 def test_precision_flag(files, tmp_path, capsys):

@@ -134,17 +134,23 @@ def test_top4_truncation_within_one_percent_of_height(tmp_path):
     v, f, w, c = chain_parts()
     rots, trans = random_motion(8, 6, seed=4, angle=0.25, shift=0.05)
     out = tmp_path / "chain.glb"
-    info = export_rigged_glb(out, v, f, w, c, rots, trans)
+    info = export_rigged_glb(out, v, f, w, c, rots, trans, refit=False)
     rig = load_rigged_glb(out)
     assert info.max_dropped_weight > 1e-6  # truncation really happens here
     err = np.linalg.norm(skin_glb(rig) - reference_lbs(v, w, c, rots, trans), axis=-1).max()
     assert err < 0.01 * height(v)
+    assert abs(info.max_skin_error - err) < 1e-5  # the summary reports what the file does
     # the same skin evaluated with the top-4 weights in float64 is what the GLB encodes
     idx, w4, _ = top_k_weights(w, 4)
     w_trunc = np.zeros_like(w)
     np.put_along_axis(w_trunc, idx, w4, axis=1)
     err4 = np.abs(skin_glb(rig) - reference_lbs(v, w_trunc, c, rots, trans)).max()
     assert err4 < 1e-5
+    # refitted (the default): the kept weights land closer to the full-weight LBS
+    fit = export_rigged_glb(tmp_path / "fit.glb", v, f, w, c, rots, trans)
+    err_fit = np.linalg.norm(skin_glb(load_rigged_glb(tmp_path / "fit.glb")) - reference_lbs(v, w, c, rots, trans),
+                             axis=-1).max()
+    assert err_fit < 0.9 * err and abs(fit.max_skin_error - err_fit) < 1e-5, (err, err_fit)
     # hierarchy: a tree (every joint reaches the root, no cycles) rooted at a central part
     parents = info.parents
     assert (parents == -1).sum() == 1 and parents[info.root] == -1
@@ -177,7 +183,7 @@ def test_weights_renormalised_and_joint_indices(tmp_path):
     v, f, w, c = chain_parts()
     rots, trans = random_motion(8, 2, seed=5)
     out = tmp_path / "chain.glb"
-    info = export_rigged_glb(out, v, f, w * 3.0, c, rots, trans)  # unnormalised input rows
+    info = export_rigged_glb(out, v, f, w * 3.0, c, rots, trans, refit=False)  # unnormalised input rows
     rig = load_rigged_glb(out)
     assert rig.weights.dtype == np.float32 and rig.joints.shape == (len(v), 4)
     assert np.abs(rig.weights.sum(1, dtype=np.float64) - 1).max() < 2e-7
@@ -186,7 +192,7 @@ def test_weights_renormalised_and_joint_indices(tmp_path):
     top_parts = np.argsort(-w, axis=1, kind="stable")[:, :4]
     nz = rig.weights > 0
     np.testing.assert_array_equal(info.joint_parts[rig.joints][nz], top_parts[nz])
-    # ratios between kept weights are those of the input
+    # ratios between kept weights are those of the input (truncation, no refit)
     both = nz[:, 1]
     w_sorted = np.take_along_axis(w, top_parts, axis=1)
     np.testing.assert_allclose(rig.weights[both, 1] / rig.weights[both, 0],
@@ -374,3 +380,66 @@ def test_real_character_round_trip(shared_dir, tmp_path):
     assert names[info.root] in ("pelvis", "spine_01", "spine_02")
     parent_name = {names[j]: names[p] for j, p in enumerate(info.parents) if p >= 0}
     assert parent_name["lowerarm_l"] == "upperarm_l" and parent_name["calf_r"] == "thigh_r"
+
+
+def _spread_case(k_parts=12, seed=0):
+    """A tube with 12 parts of wide softmax blends: most vertices spread over > 4 parts."""
+    v, f = tube(n_along=41, x_range=(-2, 2))
+    mids = np.linspace(-2, 2, k_parts)
+    logits = -((v[:, :1] - mids[None]) ** 2) / (2 * 0.6**2)
+    w = np.exp(logits - logits.max(1, keepdims=True))
+    w /= w.sum(1, keepdims=True)
+    c = (w.T @ v) / w.sum(0)[:, None]
+    return v, f, w, c
+
+
+def _bend(c, frames=10):
+    """A coherent motion: the chain bends about Z, each part by an angle growing along X (a
+    limb's parts move together, unlike random per-part rotations)."""
+    ang = np.array([[0.8 * np.sin(0.5 * t + 0.3) * cx / 2 for cx in c[:, 0]] for t in range(frames)])
+    rots = Rotation.from_euler("z", ang.reshape(-1, 1)).as_matrix().reshape(frames, len(c), 3, 3)
+    return rots, np.zeros((frames, len(c), 3))
+
+
+def test_refit_weights_lands_closer_and_stays_a_valid_skin():
+    """Spread weights: one random pose (3 equations per vertex, the sum and 4 unknowns) and a
+    10-frame bend: the refitted top-4 skin is closer to the full-weight LBS than renormalised
+    truncation (at every vertex at least as close; the largest error down ≥ 35 % / 3×), weights
+    ≥ 0, rows summing to 1, only the kept slots used; the reported error is the skin's."""
+    from sfpt_warp.export import refit_weights
+
+    v, f, w, c = _spread_case()
+    idx, w4, dropped = top_k_weights(w, 4)
+    assert dropped.max() > 0.2
+    for motion, gain in ((random_motion(len(c), 1, seed=1, angle=0.3, shift=0.05), 0.65), (_bend(c), 1 / 3)):
+        rots, trans = motion
+        a, err = refit_weights(v, w, c, rots, trans, idx, w4)
+        assert a.min() >= 0 and np.abs(a.sum(1) - 1).max() < 1e-12
+        full = reference_lbs(v, w, c, rots, trans)
+        dense = np.zeros_like(w)
+        np.put_along_axis(dense, idx, a, axis=1)
+        got = np.linalg.norm(reference_lbs(v, dense, c, rots, trans) - full, axis=-1).max(0)
+        np.testing.assert_allclose(err, got, atol=1e-12)
+        trunc = np.zeros_like(w)
+        np.put_along_axis(trunc, idx, w4, axis=1)
+        before = np.linalg.norm(reference_lbs(v, trunc, c, rots, trans) - full, axis=-1).max(0)
+        assert (got <= before + 1e-12).all() and got.max() < gain * before.max(), (got.max(), before.max())
+
+
+def test_refit_keeps_weights_the_frames_do_not_decide():
+    """Already 4-sparse weights are reproduced exactly and kept; at rest (every part still) any
+    weights reproduce the mesh, and the regulariser keeps the truncated ones."""
+    from sfpt_warp.export import refit_weights
+
+    v, f, w, c = three_part_arms()
+    idx, w3, _ = top_k_weights(w, 4)
+    rots, trans = random_motion(3, 5, seed=2)
+    a, err = refit_weights(v, w, c, rots, trans, idx, w3)
+    np.testing.assert_allclose(a, w3, atol=1e-9)
+    assert err.max() < 1e-9
+    v, f, w, c = _spread_case()
+    idx, w4, _ = top_k_weights(w, 4)
+    still = np.broadcast_to(np.eye(3), (1, len(c), 3, 3)), np.zeros((1, len(c), 3))
+    a, err = refit_weights(v, w, c, *still, idx, w4)
+    np.testing.assert_allclose(a, w4, atol=1e-9)
+    assert err.max() < 1e-9

@@ -116,7 +116,8 @@ def test_decimated_target_maps_back_to_every_vertex(chars, model):
 
 def test_glb_is_a_rigged_asset_reproducing_the_obj(chars, tmp_path):
     """.glb output loads with trimesh (all vertices, in order) and skinning it reproduces the
-    top-4 LBS of the result exactly and the OBJ result within the dropped weight mass."""
+    OBJ result within the dropped weight mass, at least as closely as the renormalised top-4 LBS
+    (the kept weights are refitted: sfpt_warp.export.refit_weights)."""
     import trimesh
 
     sv, sp, sf, tv, tf = chars
@@ -134,8 +135,8 @@ def test_glb_is_a_rigged_asset_reproducing_the_obj(chars, tmp_path):
     np.put_along_axis(w_top, idx, w4, axis=1)
     oracle = _lbs64(tv, w_top, res.rotations_file, res.centres_file, res.translations_file)
     h = np.ptp(tv[:, 1])
-    assert np.abs(skinned - oracle).max() < 1e-5 * h
     obj = load_mesh(tmp_path / "t.obj").vertices
+    assert np.linalg.norm(skinned - obj, axis=1).max() <= np.linalg.norm(oracle - obj, axis=1).max() + 1e-5 * h
     assert dropped.mean() < 0.01 and len(np.unique(res.weights.argmax(1))) > 10
     # the 4 influences carry >= 1 - dropped of each vertex: the OBJ differs by the rest's share
     spread = np.abs(obj - tv).max()
