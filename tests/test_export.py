@@ -403,9 +403,9 @@ def _bend(c, frames=10):
 
 def test_refit_weights_lands_closer_and_stays_a_valid_skin():
     """Spread weights: one random pose (3 equations per vertex, the sum and 4 unknowns) and a
-    10-frame bend: the refitted top-4 skin is closer to the full-weight LBS than renormalised
-    truncation (at every vertex at least as close; the largest error down ≥ 35 % / 3×), weights
-    ≥ 0, rows summing to 1, only the kept slots used; the reported error is the skin's."""
+    10-frame bend: the refitted 4-part skin (the best 4 of the top 8) is closer to the full-weight
+    LBS than renormalised truncation (at every vertex at least as close; the largest error down
+    ≥ 35 % / 3×), weights ≥ 0, rows summing to 1; the reported error is the skin's."""
     from sfpt_warp.export import refit_weights
 
     v, f, w, c = _spread_case()
@@ -413,11 +413,14 @@ def test_refit_weights_lands_closer_and_stays_a_valid_skin():
     assert dropped.max() > 0.2
     for motion, gain in ((random_motion(len(c), 1, seed=1, angle=0.3, shift=0.05), 0.65), (_bend(c), 1 / 3)):
         rots, trans = motion
-        a, err = refit_weights(v, w, c, rots, trans, idx, w4)
+        parts, a, err = refit_weights(v, w, c, rots, trans, idx, w4)
         assert a.min() >= 0 and np.abs(a.sum(1) - 1).max() < 1e-12
+        assert all(len(set(row)) == 4 for row in parts)  # four distinct parts (of the top 8)
+        top8 = np.argsort(-w, axis=1, kind="stable")[:, :8]
+        assert all(set(p_) <= set(t8) for p_, t8 in zip(parts, top8))
         full = reference_lbs(v, w, c, rots, trans)
         dense = np.zeros_like(w)
-        np.put_along_axis(dense, idx, a, axis=1)
+        np.put_along_axis(dense, parts, a, axis=1)
         got = np.linalg.norm(reference_lbs(v, dense, c, rots, trans) - full, axis=-1).max(0)
         np.testing.assert_allclose(err, got, atol=1e-12)
         trunc = np.zeros_like(w)
@@ -434,12 +437,39 @@ def test_refit_keeps_weights_the_frames_do_not_decide():
     v, f, w, c = three_part_arms()
     idx, w3, _ = top_k_weights(w, 4)
     rots, trans = random_motion(3, 5, seed=2)
-    a, err = refit_weights(v, w, c, rots, trans, idx, w3)
+    parts, a, err = refit_weights(v, w, c, rots, trans, idx, w3)
+    np.testing.assert_array_equal(parts, idx)
     np.testing.assert_allclose(a, w3, atol=1e-9)
     assert err.max() < 1e-9
     v, f, w, c = _spread_case()
     idx, w4, _ = top_k_weights(w, 4)
     still = np.broadcast_to(np.eye(3), (1, len(c), 3, 3)), np.zeros((1, len(c), 3))
-    a, err = refit_weights(v, w, c, *still, idx, w4)
+    parts, a, err = refit_weights(v, w, c, *still, idx, w4)
+    np.testing.assert_array_equal(parts, idx)
     np.testing.assert_allclose(a, w4, atol=1e-9)
     assert err.max() < 1e-9
+
+
+def test_the_shipped_network_s_glb_reproduces_a_transfer_within_one_percent(tmp_path):
+    """The bundled weights are soft (up to half a vertex's weight beyond its top 4 parts): with
+    the refit, the 4-joint GLB of a transfer onto each bundled body skins back within 1 % of its
+    height (truncation alone: over 2 %)."""
+    import warnings
+
+    from sfpt_warp.demo import ASSETS_DIR
+    from sfpt_warp.transfer import PoseTransfer
+
+    with warnings.catch_warnings():
+        warnings.simplefilter("ignore")
+        pt = PoseTransfer.from_pretrained(device="cpu")
+        for name in ("target_child.ply", "target_cartoon.ply"):
+            res = pt.transfer(ASSETS_DIR / "source_rest.ply", ASSETS_DIR / "source_wave.ply", ASSETS_DIR / name)
+            h = np.ptp(res.rest_vertices[:, 1])
+            errs = {}
+            for refit in (False, True):
+                out = tmp_path / f"{name}_{refit}.glb"
+                s, c = res.norm_scale, res.norm_centre  # as TransferResult.save writes it (+Y up file)
+                export_rigged_glb(out, res.rest_vertices, res.faces, res.weights, res.centres * s + c,
+                                  res.rotations[None], res.translations[None] * s, refit=refit)
+                errs[refit] = np.linalg.norm(skin_glb(load_rigged_glb(out))[-1] - res.vertices, axis=1).max() / h
+            assert errs[True] < 0.01 and errs[False] > 0.015, (name, errs)
