@@ -406,7 +406,7 @@ def test_refit_weights_lands_closer_and_stays_a_valid_skin():
     10-frame bend: the refitted 4-part skin (the best 4 of the top 8) is closer to the full-weight
     LBS than renormalised truncation (at every vertex at least as close; the largest error down
     ≥ 35 % / 3×), weights ≥ 0, rows summing to 1; the reported error is the skin's."""
-    from sfpt_warp.export import refit_weights
+    from sfpt_warp.skin_influences import refit_weights
 
     v, f, w, c = _spread_case()
     idx, w4, dropped = top_k_weights(w, 4)
@@ -432,7 +432,7 @@ def test_refit_weights_lands_closer_and_stays_a_valid_skin():
 def test_refit_keeps_weights_the_frames_do_not_decide():
     """Already 4-sparse weights are reproduced exactly and kept; at rest (every part still) any
     weights reproduce the mesh, and the regulariser keeps the truncated ones."""
-    from sfpt_warp.export import refit_weights
+    from sfpt_warp.skin_influences import refit_weights
 
     v, f, w, c = three_part_arms()
     idx, w3, _ = top_k_weights(w, 4)

@@ -117,7 +117,7 @@ def test_decimated_target_maps_back_to_every_vertex(chars, model):
 def test_glb_is_a_rigged_asset_reproducing_the_obj(chars, tmp_path):
     """.glb output loads with trimesh (all vertices, in order) and skinning it reproduces the
     OBJ result within the dropped weight mass, at least as closely as the renormalised top-4 LBS
-    (the kept weights are refitted: sfpt_warp.export.refit_weights)."""
+    (the kept weights are refitted: sfpt_warp.skin_influences.refit_weights)."""
     import trimesh
 
     sv, sp, sf, tv, tf = chars
