@@ -77,19 +77,32 @@ def _source_inputs(items: Sequence[str], clip=None, fps: float | None = None, so
     return source_rest, [str(f) for f in files], fps, what
 
 
-def _look_note(path: Path) -> str:
-    """For a written .glb: what of the target's look it kept (read back from the file), or ""."""
+def _glb_note(path: Path, vertices: np.ndarray, up: str, front: str, influences: int) -> str:
+    """For a written .glb (read back from the file): what of the target's look it kept, and how
+    close its skin lands to the transferred meshes (T, N, 3) or (N, 3) (file axes); "" otherwise."""
     if path.suffix.lower() != ".glb":
         return ""
+    from sfpt_warp.export import load_rigged_glb, skin_glb
+    from sfpt_warp.mesh import to_project_frame
     from sfpt_warp.mesh.io import read_gltf
 
+    notes = []
     js = read_gltf(path).json
     mats = js.get("materials", [])
-    if not js.get("images") and [m.get("name") for m in mats] in ([], ["matte"]):
-        return ""
-    n_img, n_prim = len(js.get("images", [])), len(js["meshes"][0]["primitives"])
-    return (f"the target's look kept: {len(mats)} material{'s' * (len(mats) != 1)}, {n_img} "
-            f"image{'s' * (n_img != 1)}, {n_prim} primitive{'s' * (n_prim != 1)}")
+    if js.get("images") or [m.get("name") for m in mats] not in ([], ["matte"]):
+        n_img, n_prim = len(js.get("images", [])), len(js["meshes"][0]["primitives"])
+        notes.append(f"the target's look kept: {len(mats)} material{'s' * (len(mats) != 1)}, {n_img} "
+                     f"image{'s' * (n_img != 1)}, {n_prim} primitive{'s' * (n_prim != 1)}")
+    rig = load_rigged_glb(path)
+    want = to_project_frame(np.asarray(vertices, dtype=np.float64).reshape(-1, 3), up, front).reshape(
+        np.shape(vertices))
+    want = want if want.ndim == 3 else want[None]
+    err = float(np.linalg.norm(skin_glb(rig)[-len(want):] - want, axis=-1).max())
+    err *= 100.0 / max(float(np.ptp(rig.vertices[:, 1])), 1e-12)
+    hint = " (--influences 8 lands closer on most vertices)" if err > 1.0 and influences == 4 else ""
+    notes.append(f"its skin within {err:.2f} % of the height of the transferred "
+                 f"mesh{'es' if len(want) > 1 else ''}{hint}")
+    return "; ".join(notes)
 
 
 def _verdict(err: float) -> str:
@@ -165,8 +178,9 @@ def transfer_cli(args) -> int:
             t1 = time.perf_counter()
             res.save(out, fps=fps or 30.0, influences=getattr(args, "influences", 4))
             tim = ", ".join(f"{k[:-2]} {v:.1f} s" for k, v in res.timings.items())
+            note = _glb_note(out, res.vertices, res.up, res.front, getattr(args, "influences", 4))
             _say(f"wrote {out} ({res.n_verts} vertices, {len(res.faces)} faces, 1 pose; {tim}; "
-                 f"write {time.perf_counter() - t1:.1f} s{'; ' + note if (note := _look_note(out)) else ''})")
+                 f"write {time.perf_counter() - t1:.1f} s{'; ' + note if note else ''})")
             if res.cycle_error is not None:
                 _say(f"cycle check: {res.cycle_error:.2f} % of the source's height ({_verdict(res.cycle_error)})")
             if preview is not None:
@@ -181,7 +195,7 @@ def transfer_cli(args) -> int:
             written = seq.save(out, influences=getattr(args, "influences", 4))
             dt_write = time.perf_counter() - t1
             for p in written:
-                note = _look_note(p)
+                note = _glb_note(p, seq.vertices, seq.up, seq.front, getattr(args, "influences", 4))
                 _say(f"wrote {p}" + (f" ({note})" if note else ""))
             tim = ", ".join(f"{k[:-2]} {v:.1f} s" for k, v in seq.timings.items())
             _say(f"{len(seq)} frames at {seq.fps:g} fps, {seq.vertices.shape[1]} vertices "

@@ -70,11 +70,16 @@ def test_one_pose_obj_and_glb(files, tmp_path, capsys):
     assert np.allclose(load_mesh(tmp_path / "mirror.obj").vertices, mir.vertices, atol=1e-9)
     assert not np.allclose(mir.vertices, api.vertices, atol=1e-6)
 
+    capsys.readouterr()
     assert _run(files, out=tmp_path / "posed.glb") == 0
     tm = trimesh.load(tmp_path / "posed.glb", force="mesh", process=False)
     assert len(tm.vertices) == len(files["tv"])
     skinned = skin_glb(load_rigged_glb(tmp_path / "posed.glb"))[-1]
     assert np.abs(skinned - api.vertices).max() < _top4_bound(api.weights, api.vertices - files["tv"])
+    # the "wrote" line says how close the file's skin lands, measured on the file
+    said = capsys.readouterr().out
+    err = 100 * np.linalg.norm(skinned - api.vertices, axis=1).max() / np.ptp(files["tv"][:, 1])
+    assert f"its skin within {err:.2f} % of the height of the transferred mesh" in said, said
     # --influences 8: two joint sets, and the skin closer to the transferred mesh
     assert _run(files, "--influences", "8", out=tmp_path / "posed8.glb") == 0
     rig8 = load_rigged_glb(tmp_path / "posed8.glb")
