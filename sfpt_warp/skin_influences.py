@@ -42,14 +42,18 @@ def top_k_weights(weights: np.ndarray, k: int = 4, min_weight: float = 0.0):
 FIT_FRAMES = 64  # longer animations: the weights are fitted and checked on this many evenly spaced frames
 
 
-def _frame_positions(v, w, c, r, t, idx) -> tuple[np.ndarray, np.ndarray]:
-    """One frame (r (K, 3, 3), t (K, 3)): q (N, k, 3), where the parts idx (N, k) move each
-    vertex, ``R_k v + (C_k + t_k − R_k C_k)``, and y (N, 3) the LBS with the full weights
-    w (N, K), ``(Σ_k w_k R_k) v + Σ_k w_k (C_k + t_k − R_k C_k)`` (no (N, K, 3) intermediate)."""
+def _full_lbs(v, w, c, r, t) -> tuple[np.ndarray, np.ndarray]:
+    """One frame (r (K, 3, 3), t (K, 3)): y (N, 3), the LBS with the full weights w (N, K),
+    ``(Σ_k w_k R_k) v + Σ_k w_k o_k``, and the parts' offsets o (K, 3) = ``C_k + t_k − R_k C_k``
+    (three products: no (N, K, 3) intermediate)."""
     off = c + t - np.einsum("kij,kj->ki", r, c)
-    q = np.einsum("nmij,nj->nmi", r[idx], v) + off[idx]
     M = (w @ r.reshape(len(r), 9)).reshape(-1, 3, 3)
-    return q, np.einsum("nij,nj->ni", M, v) + w @ off
+    return np.einsum("nij,nj->ni", M, v) + w @ off, off
+
+
+def _part_moves(v, r, off, idx) -> np.ndarray:
+    """(N, k, 3): where the parts idx (N, k) move each vertex, ``R_k v + o_k``, in one frame."""
+    return np.einsum("nmij,nj->nmi", r[idx], v) + off[idx]
 
 
 MAX_SUBSETS = 128  # the refit tries every k-subset of the top 2k parts when there are at most this many
@@ -89,7 +93,8 @@ def refit_weights(v, w, c, r, t, idx, w_top, reg: float = 1e-4) -> tuple[np.ndar
     b = np.zeros((n, cand.shape[1]))
     yy = np.zeros(n)
     for f in range(T):  # normal equations, accumulated frame by frame (memory N·2k·3 a frame)
-        q, y = _frame_positions(v, w, c, r[f], t[f], cand)
+        y, off = _full_lbs(v, w, c, r[f], t[f])
+        q = _part_moves(v, r[f], off, cand)
         A += q @ q.transpose(0, 2, 1)
         b += np.einsum("nmi,ni->nm", q, y)
         yy += np.einsum("ni,ni->n", y, y)
@@ -100,7 +105,7 @@ def refit_weights(v, w, c, r, t, idx, w_top, reg: float = 1e-4) -> tuple[np.ndar
     for subset in combinations(range(cand.shape[1]), k):
         S = list(subset)
         A_s, b_s = A[:, S][:, :, S], b[:, S]
-        w0 = w_cand[:, S] / w_cand[:, S].sum(1, keepdims=True)
+        w0 = w_cand[:, S] / np.maximum(w_cand[:, S].sum(1, keepdims=True), 1e-300)
         a = _constrained_fit(A_s, b_s, w0, lam)
         j = np.einsum("ni,nij,nj->n", a, A_s, a) - 2.0 * (a * b_s).sum(1)  # squared error − ||y||²
         better = j < best_j - tie
@@ -141,7 +146,8 @@ def skin_errors(v, w, c, r, t, *skins) -> list[np.ndarray]:
     between it and the LBS with the full weights w (N, K); one pass over the frames."""
     errs = [np.zeros(len(v)) for _ in skins]
     for f in range(len(t)):
+        y, off = _full_lbs(v, w, c, r[f], t[f])
         for e, (idx, a) in zip(errs, skins):
-            q, y = _frame_positions(v, w, c, r[f], t[f], idx)
-            np.maximum(e, np.linalg.norm(np.einsum("nm,nmi->ni", a, q) - y, axis=1), out=e)
+            skin = np.einsum("nm,nmi->ni", a, _part_moves(v, r[f], off, idx))
+            np.maximum(e, np.linalg.norm(skin - y, axis=1), out=e)
     return errs

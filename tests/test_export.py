@@ -473,3 +473,25 @@ def test_the_shipped_network_s_glb_reproduces_a_transfer_within_one_percent(tmp_
                                   res.rotations[None], res.translations[None] * s, refit=refit)
                 errs[refit] = np.linalg.norm(skin_glb(load_rigged_glb(out))[-1] - res.vertices, axis=1).max() / h
             assert errs[True] < 0.01 and errs[False] > 0.015, (name, errs)
+
+
+def test_refit_with_exact_zero_weights_among_the_candidates():
+    """Weights on exactly 5 parts a vertex (the 6th–8th candidates weigh 0): finite weights, no
+    division warnings, never worse than truncation, and the fifth part's mass recovered."""
+    import warnings
+
+    from sfpt_warp.skin_influences import refit_weights, skin_errors
+
+    v, f, w, c = _spread_case()
+    keep = np.argsort(-w, axis=1, kind="stable")[:, :5]
+    w5 = np.zeros_like(w)
+    np.put_along_axis(w5, keep, np.take_along_axis(w, keep, axis=1), axis=1)
+    w5 /= w5.sum(1, keepdims=True)
+    idx, w4, _ = top_k_weights(w5, 4)
+    rots, trans = _bend(c)
+    with warnings.catch_warnings():
+        warnings.simplefilter("error")
+        parts, a, err = refit_weights(v, w5, c, rots, trans, idx, w4)
+    assert np.isfinite(a).all() and a.min() >= 0 and np.abs(a.sum(1) - 1).max() < 1e-12
+    (before,) = skin_errors(v, w5, c, rots, trans, (idx, w4))
+    assert (err <= before + 1e-12).all() and err.max() < 0.5 * before.max()
