@@ -116,16 +116,16 @@ def test_world_matrices_and_inverse_bind(tmp_path):
             np.testing.assert_allclose(g[j][:3, 3], c[j] + trans[fr, j], atol=1e-5)
 
 
-def chain_parts(k=8, seed=3):
-    """A tube split into k softly blended parts along X (spread weights: top-4 truncates)."""
+def chain_parts(k=8, seed=3, width=0.35, stand_up=True):
+    """A tube split into k softly blended parts along X (Gaussian blends of ``width``: spread
+    weights, top-4 truncates), stood up so its height is along Y unless ``stand_up`` is False."""
     v, f = tube(n_along=41, x_range=(-2, 2))
     mids = np.linspace(-2, 2, k)
-    logits = -((v[:, :1] - mids[None]) ** 2) / (2 * 0.35**2)
+    logits = -((v[:, :1] - mids[None]) ** 2) / (2 * width**2)
     w = np.exp(logits - logits.max(1, keepdims=True))
     w /= w.sum(1, keepdims=True)
-    # stand the chain up so that height is along Y (rotate X → Y)
-    rot = Rotation.from_euler("z", 90, degrees=True).as_matrix()
-    v = v @ rot.T
+    if stand_up:  # rotate X → Y
+        v = v @ Rotation.from_euler("z", 90, degrees=True).as_matrix().T
     c = (w.T @ v) / w.sum(0)[:, None]
     return v, f, w, c
 
@@ -382,15 +382,9 @@ def test_real_character_round_trip(shared_dir, tmp_path):
     assert parent_name["lowerarm_l"] == "upperarm_l" and parent_name["calf_r"] == "thigh_r"
 
 
-def _spread_case(k_parts=12, seed=0):
-    """A tube with 12 parts of wide softmax blends: most vertices spread over > 4 parts."""
-    v, f = tube(n_along=41, x_range=(-2, 2))
-    mids = np.linspace(-2, 2, k_parts)
-    logits = -((v[:, :1] - mids[None]) ** 2) / (2 * 0.6**2)
-    w = np.exp(logits - logits.max(1, keepdims=True))
-    w /= w.sum(1, keepdims=True)
-    c = (w.T @ v) / w.sum(0)[:, None]
-    return v, f, w, c
+def _spread_case():
+    """A tube with 12 parts of wide blends along X: most vertices spread over more than 4 parts."""
+    return chain_parts(12, width=0.6, stand_up=False)
 
 
 def _bend(c, frames=10):
