@@ -87,10 +87,14 @@ frames are given: name_0000.obj, ...) or .glb (a skinned, animated glTF 2.0 asse
                    help="do not correct the heading: by default a source or target turned up to 30 degrees away "
                         "from the front axis (read off its left-right symmetry) is turned to face it for the "
                         "network, and the result back")
-    p.add_argument("--no-travel", action="store_true",
-                   help="give the network the source as it is: by default a source that travels across the "
-                        "floor (a walk) is transferred in place and its travel put back on the target, "
-                        "scaled by the two hip heights")
+    travel = p.add_mutually_exclusive_group()
+    travel.add_argument("--no-travel", action="store_true",
+                        help="give the network the source as it is: by default a source that travels across "
+                             "the floor (a walk) is transferred in place and its travel put back on the "
+                             "target, scaled by the two hip heights")
+    travel.add_argument("--in-place", action="store_true",
+                        help="an in-place result: the source's travel is taken out for the network and not "
+                             "put back (the target stays within ~0.2 of its height of its rest place)")
     p.add_argument("--influences", type=int, default=4, choices=(4, 8),
                    help="a .glb output: joints per vertex, 4 (default: what every engine reads) or 8 (closer "
                         "to the transferred meshes; not read by every engine, e.g. three.js)")

@@ -335,13 +335,16 @@ class PoseTransfer:
             "auto" (default) = bfloat16 on a CPU with AMX (Intel Sapphire Rapids and later: a
             transfer 12–21 % faster, PMD within 0.002 of float32 on the test and validation splits;
             docs/benchmarks.md), float32 elsewhere; or "float32" / "bfloat16". Sets it on ``model``.
-        travel: a source that travels across the floor (root motion: a walk, a dodge) is given
-            to the network in place and its horizontal travel put back on the target, scaled by
-            the ratio of the two hip heights (``sfpt_warp.travel``); a source within 0.2 of its
-            height of its rest place, or falling / lying down, is left as it is. The network
-            alone distorts a source moved far from its rest place: on anny validation pairs with
-            the clips' root motion, centred PMD (the pose, wherever it stands) 2.31 → 1.58 (1.54
-            in place), PMD 6.62 → 4.79 (docs/usage.md, "Root travel"). On by default.
+        travel: "keep" (or True, the default): a source that travels across the floor (root
+            motion: a walk, a dodge) is given to the network in place and its horizontal travel
+            put back on the target, scaled by the ratio of the two hip heights
+            (``sfpt_warp.travel``); a source within 0.2 of its height of its rest place, or
+            falling / lying down, is left as it is. The network alone distorts a source moved far
+            from its rest place: on anny validation pairs with the clips' root motion, centred
+            PMD (the pose, wherever it stands) 2.31 → 1.58 (1.54 in place), PMD 6.62 → 4.79
+            (docs/usage.md, "Root travel"). "in-place": the same, but the travel is not put back
+            (the target stays within ~0.2 of its height of its rest place: an in-place clip, as
+            engines want for locomotion driven by code). "off" (or False): the source as it is.
     Example:
         >>> pt = PoseTransfer.from_pretrained()
         >>> res = pt.transfer("src_rest.obj", "src_pose.obj", "target.glb")
@@ -350,7 +353,7 @@ class PoseTransfer:
 
     def __init__(self, model, device=None, max_faces: int = DEFAULT_MAX_FACES,
                  batch_size: int = 8, cache: int = 8, mirror: bool = False, heading: bool = True,
-                 precision: str = "auto", travel: bool = True):
+                 precision: str = "auto", travel: bool | str = True):
         from sfpt_warp.model import SFPT
 
         if not isinstance(model, SFPT):
@@ -367,7 +370,7 @@ class PoseTransfer:
         self.cache_size = int(cache)
         self.mirror = bool(mirror)
         self.heading = bool(heading)
-        self.travel = bool(travel)
+        self.travel = travel
         self._prepared: OrderedDict[str, Prepared] = OrderedDict()
         self._halves: OrderedDict[str, MeshHalf] = OrderedDict()
         self._batches: OrderedDict[str, Any] = OrderedDict()
@@ -376,6 +379,20 @@ class PoseTransfer:
     def precision(self) -> str:
         """The network's message precision now in use ("float32" or "bfloat16"; the model's own)."""
         return self.model.message_precision
+
+    @property
+    def travel(self) -> str:
+        """The root travel mode: "keep", "in-place" or "off" (see the class; True / False set
+        "keep" / "off")."""
+        return self._travel
+
+    @travel.setter
+    def travel(self, value) -> None:
+        modes = {True: "keep", False: "off", "keep": "keep", "in-place": "in-place", "off": "off"}
+        if isinstance(value, (bool, str)) and value in modes:
+            self._travel = modes[value]
+        else:
+            raise InputError(f"travel must be 'keep', 'in-place' or 'off' (or True / False), got {value!r}")
 
     def clear_cache(self) -> None:
         """Forget the prepared meshes, their collated batches and rest halves kept for repeated transfers."""
@@ -720,14 +737,14 @@ class PoseTransfer:
                            cycle_source=np.asarray(src.net.values_to_file(dist[..., None]))[..., 0])
             timings["check_s"] = time.perf_counter() - t3
             _warn_cycle(errs, tgt)
-        if shift is not None:
+        if shift is not None and self.travel == "keep":
             pred = self._travelled(pred, src, tgt, shift)
         return src, tgt, proj, pred, timings
 
     def _travel_shift(self, src: Prepared, net: Sequence[np.ndarray]) -> np.ndarray | None:
         """(T, 3) float64 horizontal travel to take off the source's network frames
-        (``sfpt_warp.travel.travel_shift``), or None when ``travel`` is off or no frame travels."""
-        if not self.travel:
+        (``sfpt_warp.travel.travel_shift``), or None when ``travel`` is "off" or no frame travels."""
+        if self.travel == "off":
             return None
         from sfpt_warp.travel import travel_shift
 

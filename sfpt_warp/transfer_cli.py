@@ -161,7 +161,8 @@ def transfer_cli(args) -> int:
         warnings.showwarning = show
         pt = PoseTransfer.from_pretrained(args.weights, args.device, mirror=getattr(args, "mirror", False),
                                           heading=not getattr(args, "no_heading", False),
-                                          travel=not getattr(args, "no_travel", False),
+                                          travel="off" if getattr(args, "no_travel", False) else
+                                          "in-place" if getattr(args, "in_place", False) else "keep",
                                           precision=getattr(args, "precision", "auto"))
         source_rest, frames, fps, what = _source_inputs(args.source_posed, getattr(args, "clip", None), fps,
                                                         args.source_rest)

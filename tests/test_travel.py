@@ -217,6 +217,16 @@ def test_cli_walks_the_target_and_no_travel_gives_the_network_the_source_as_it_i
     assert on.mean(0)[2] - tgt.vertices.mean(0)[2] > 0.5 * Ht  # it walked
     spread = np.linalg.norm((on - off) - (on - off).mean(0), axis=1).mean()
     assert spread > 0.005 * Ht  # not just another placement: the network's pose differs
+    # --in-place: the API's in-place result; with --no-travel it is a usage error
+    assert main(argv + ["--out", str(tmp_path / "here.obj"), "--in-place"]) == 0
+    with warnings.catch_warnings():
+        warnings.simplefilter("ignore")
+        here = PoseTransfer.from_pretrained(device="cpu", travel="in-place").transfer(
+            ASSETS_DIR / "source_rest.ply", moved, ASSETS_DIR / "target_child.ply")
+    np.testing.assert_allclose(load_mesh(tmp_path / "here.obj").vertices, here.vertices, atol=1e-5)
+    with pytest.raises(SystemExit) as e:
+        main(argv + ["--out", str(tmp_path / "x.obj"), "--in-place", "--no-travel"])
+    assert e.value.code == 2
 
 
 def test_rigid_angle_is_the_upright_fit_in_plain_torch():
@@ -257,3 +267,30 @@ def test_target_travel_carries_the_shift_through_both_turns():
     want = (scale[:, None] * shift).numpy() @ _rot_y(30.0).T
     np.testing.assert_allclose(got.numpy(), want, atol=1e-12)
     np.testing.assert_allclose(target_travel(shift, scale).numpy(), (scale[:, None] * shift).numpy())
+
+
+def test_in_place_keeps_the_pose_and_drops_the_walk():
+    """travel="in-place": the pose of the travelled transfer, without the travel (the target stays
+    at its rest place), equal to "keep" minus its rigid shift; `sfpt transfer --in-place` is the
+    same; a bad mode is an InputError; True / False are "keep" / "off"."""
+    from sfpt_warp.errors import InputError
+
+    rest, posed, tgt = _meshes()
+    Hs, Ht = np.ptp(rest.vertices[:, 1]), np.ptp(tgt.vertices[:, 1])
+    walked = posed + np.array([0.0, 0.0, 2.0 * Hs])
+    with warnings.catch_warnings():
+        warnings.simplefilter("ignore")
+        pt = PoseTransfer.from_pretrained(device="cpu", cache=4)
+        keep = _transfer(pt, rest, walked, tgt).vertices
+        pt.travel = "in-place"
+        here = _transfer(pt, rest, walked, tgt)
+        home = _transfer(pt, rest, posed, tgt).vertices
+    d = (keep - here.vertices).mean(0)
+    assert np.abs(keep - here.vertices - d).max() < 1e-4 * Ht and d[2] > 1.0 * Ht  # the walk only
+    np.testing.assert_allclose(here.vertices, home, atol=1e-4 * Ht)  # at its rest place
+    # the rig carries the same: its part translations have no travel
+    assert np.abs(here.translations).max() < 0.5
+    assert PoseTransfer.from_pretrained(device="cpu", travel=True).travel == "keep"
+    assert PoseTransfer.from_pretrained(device="cpu", travel=False).travel == "off"
+    with pytest.raises(InputError, match="travel must be"):
+        pt.travel = "drop"
