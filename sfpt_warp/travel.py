@@ -30,6 +30,7 @@ from __future__ import annotations
 
 import torch
 
+from sfpt_warp.reference import part_centroids, weighted_procrustes
 from sfpt_warp.upright import undo_fraction
 
 __all__ = ["FREE_RADIUS", "FULL_RADIUS", "UPRIGHT_DEG", "MIN_HIP", "MAX_RATIO", "travel_shift", "rigid_angle",
@@ -42,32 +43,19 @@ MIN_HIP = 0.05  # hip heights below this (of the height) do not give a stride ra
 MAX_RATIO = 4.0
 
 
-def _valid(v: torch.Tensor, n_verts: torch.Tensor) -> torch.Tensor:
-    """(B, N) bool: the valid rows of padded (B, N, 3) ``v``."""
-    return torch.arange(v.shape[1], device=v.device)[None] < n_verts[:, None]
-
-
 def _mean(v: torch.Tensor, n_verts: torch.Tensor | None) -> torch.Tensor:
-    """(B, N, 3) padded → (B, 3) mean of the valid rows (plain torch: any device, no Warp)."""
-    if n_verts is None:
-        return v.mean(dim=1)
-    valid = _valid(v, n_verts).to(v.dtype)
-    return (v * valid[..., None]).sum(dim=1) / valid.sum(dim=1, keepdim=True).clamp_min(1.0)
+    """(B, N, 3) padded → (B, 3) mean of the valid rows: the centre of one part holding every
+    vertex (the plain-torch centroid, ``sfpt_warp.reference``: any device, no Warp)."""
+    return part_centroids(v, v.new_ones(v.shape[1], 1), n_verts)[:, 0]
 
 
 def rigid_angle(rest: torch.Tensor, posed: torch.Tensor, n_verts: torch.Tensor | None = None) -> torch.Tensor:
     """(B,) angle (radians) of the best proper rotation taking rest onto posed about their vertex
-    means (Procrustes over all valid vertices, equal weights: ``sfpt_warp.upright``'s fit)."""
-    a = rest - _mean(rest, n_verts)[:, None]
-    b = posed - _mean(posed, n_verts)[:, None]
-    if n_verts is not None:
-        a = a * _valid(rest, n_verts)[..., None].to(a.dtype)
-    H = torch.einsum("bni,bnj->bij", a.double(), b.double())  # Σ x yᵀ
-    U, _, Vh = torch.linalg.svd(H)
-    d = torch.sign(torch.linalg.det(Vh.transpose(-1, -2) @ U.transpose(-1, -2)))
-    D = torch.diag_embed(torch.stack([torch.ones_like(d), torch.ones_like(d), d], -1))
-    R = Vh.transpose(-1, -2) @ D @ U.transpose(-1, -2)
-    cos = ((R.diagonal(dim1=-2, dim2=-1).sum(-1) - 1.0) / 2.0).clamp(-1.0, 1.0)
+    means: the plain-torch Procrustes (``sfpt_warp.reference``) with one part of weight 1, the fit
+    of ``sfpt_warp.upright``, in float64."""
+    one = torch.ones(rest.shape[1], 1, dtype=torch.float64, device=rest.device)
+    R, _ = weighted_procrustes(rest.double(), posed.double(), one, n_verts)
+    cos = ((R[:, 0].diagonal(dim1=-2, dim2=-1).sum(-1) - 1.0) / 2.0).clamp(-1.0, 1.0)
     return torch.arccos(cos).to(rest.dtype)
 
 
@@ -110,7 +98,8 @@ def hip_heights(rest: torch.Tensor, n_verts: torch.Tensor | None, centres: torch
     """
     y = rest[..., 1]
     if n_verts is not None:
-        y = torch.where(_valid(rest, n_verts), y, torch.full_like(y, float("inf")))
+        valid = torch.arange(rest.shape[1], device=rest.device)[None] < n_verts[:, None]
+        y = torch.where(valid, y, torch.full_like(y, float("inf")))
     floor = y.amin(dim=1)
     return centres[torch.arange(len(part), device=part.device), part, 1] - floor
 
