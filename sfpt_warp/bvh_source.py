@@ -100,12 +100,12 @@ def bvh_source(path: str | os.PathLike, fps: float | None = None, model=None) ->
     clip = clip.frames(0, None, step)
     from sfpt_warp.data import anny_bodies as ab
     from sfpt_warp.data.anny_pairs import pose_parameters
-    from sfpt_warp.data.motion_bank import reference_bones
+    from sfpt_warp.data.motion_bank import reference_body, reference_bones
 
-    heads, tails = reference_bones(model)
-    r = retarget(clip, heads, tails, model.bone_parents, list(model.bone_labels))
-    body = ab.BodyParams(seed=0, phenotype=np.full(6, 0.5), local_changes=np.zeros(len(model.local_change_labels)))
+    body = reference_body(model)  # the body the training motion is retargeted onto
     rest = ab.rest_models([body], model)
+    heads, tails = reference_bones(model, rest)
+    r = retarget(clip, heads, tails, model.bone_parents, list(model.bone_labels))
     dev, dt = model.device, model.dtype
     rot = torch.as_tensor(r.rotations, dtype=dt, device=dev)
     root = torch.as_tensor(np.concatenate([r.root_height[:, None], r.root_offset], 1), dtype=dt, device=dev)

@@ -153,12 +153,20 @@ class MotionBank:
         return cls(clips, json.loads(meta["bone_names"]))
 
 
-def reference_bones(model) -> tuple[np.ndarray, np.ndarray]:
-    """(J, 3) A-pose bone heads and tails (float64, anny world) of anny's default body, the body
-    clips are retargeted onto."""
-    from sfpt_warp.data.anny_bodies import BodyParams, rest_models
+def reference_body(model):
+    """anny's default body (``BodyParams``: phenotype 0.5, no local changes, no stylisation), the
+    body clips are retargeted onto."""
+    from sfpt_warp.data.anny_bodies import BodyParams
 
-    body = BodyParams(seed=0, phenotype=np.full(6, 0.5), local_changes=np.zeros(len(model.local_change_labels)))
-    with torch.no_grad():
-        rest = rest_models([body], model)
+    return BodyParams(seed=0, phenotype=np.full(6, 0.5), local_changes=np.zeros(len(model.local_change_labels)))
+
+
+def reference_bones(model, rest: dict | None = None) -> tuple[np.ndarray, np.ndarray]:
+    """(J, 3) A-pose bone heads and tails (float64, anny world) of :func:`reference_body`;
+    ``rest``: its ``anny_bodies.rest_models`` if already made."""
+    from sfpt_warp.data.anny_bodies import rest_models
+
+    if rest is None:
+        with torch.no_grad():
+            rest = rest_models([reference_body(model)], model)
     return (rest["rest_bone_heads"][0].double().cpu().numpy(), rest["rest_bone_tails"][0].double().cpu().numpy())
