@@ -33,7 +33,7 @@ from scipy.spatial.transform import Rotation
 
 from sfpt_warp.atomic import write_atomic
 from sfpt_warp.errors import InputError
-from sfpt_warp.mesh.gltf_file import read_gltf
+from sfpt_warp.mesh.gltf_file import GltfDocument, read_gltf
 from sfpt_warp.mesh.topology import unique_edges, vertex_normals
 from sfpt_warp.quaternions import align_quaternion_signs, slerp
 from sfpt_warp.skin_influences import FIT_FRAMES, refit_weights, skin_errors, top_k_weights
@@ -569,16 +569,16 @@ def _normalised_float32(w: np.ndarray) -> np.ndarray:
 
 
 def load_rigged_glb(path) -> GlbRig:
-    """Parse a single-mesh, single-skin GLB (as written by :func:`export_rigged_glb`).
+    """Parse a single-mesh, single-skin GLB (as written by :func:`export_rigged_glb`): a path, or
+    the file already read (``read_gltf``'s ``GltfDocument``).
 
     Returns:
         a :class:`GlbRig` with the mesh's geometry and skin (the faces of all its primitives, in
         order: they share one set of vertex attributes, as the exporter writes them), the node
         hierarchy with rest TRS, and the first animation's tracks.
     """
-    path = Path(path)
-    gltf = read_gltf(path)
-    doc = gltf.json
+    gltf = path if isinstance(path, GltfDocument) else read_gltf(Path(path))
+    path, doc = gltf.path, gltf.json
     try:
         prims = doc["meshes"][0]["primitives"]
         prim = prims[0]

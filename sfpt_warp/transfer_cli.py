@@ -87,13 +87,14 @@ def _glb_note(path: Path, vertices: np.ndarray, up: str, front: str, influences:
     from sfpt_warp.mesh.io import read_gltf
 
     notes = []
-    js = read_gltf(path).json
+    doc = read_gltf(path)  # read once: the look from its JSON, the skin from the same document
+    js = doc.json
     mats = js.get("materials", [])
     if js.get("images") or [m.get("name") for m in mats] not in ([], ["matte"]):
         n_img, n_prim = len(js.get("images", [])), len(js["meshes"][0]["primitives"])
         notes.append(f"the target's look kept: {len(mats)} material{'s' * (len(mats) != 1)}, {n_img} "
                      f"image{'s' * (n_img != 1)}, {n_prim} primitive{'s' * (n_prim != 1)}")
-    rig = load_rigged_glb(path)
+    rig = load_rigged_glb(doc)
     want = to_project_frame(np.asarray(vertices, dtype=np.float64).reshape(-1, 3), up, front).reshape(
         np.shape(vertices))
     want = want if want.ndim == 3 else want[None]
