@@ -139,6 +139,7 @@ def transfer_cli(args) -> int:
         raise InputError(f"--smooth must be a number >= 0 (Gaussian sigma in frames), got {args.smooth}")
     fps = getattr(args, "fps", None)
     check_fps(fps, "--fps")
+    influences = getattr(args, "influences", 4)
     preview = None if getattr(args, "preview", None) is None else Path(args.preview)
     if preview is not None:
         if preview.suffix.lower() != ".png":
@@ -178,9 +179,9 @@ def transfer_cli(args) -> int:
             res = pt.transfer(source_rest, frames[0], args.target, refine=args.refine,
                               up=up, front=front, check=args.check)
             t1 = time.perf_counter()
-            res.save(out, fps=fps or 30.0, influences=getattr(args, "influences", 4))
+            res.save(out, fps=fps or 30.0, influences=influences)
             tim = ", ".join(f"{k[:-2]} {v:.1f} s" for k, v in res.timings.items())
-            note = _glb_note(out, res.vertices, res.up, res.front, getattr(args, "influences", 4))
+            note = _glb_note(out, res.vertices, res.up, res.front, influences)
             _say(f"wrote {out} ({res.n_verts} vertices, {len(res.faces)} faces, 1 pose; {tim}; "
                  f"write {time.perf_counter() - t1:.1f} s{'; ' + note if note else ''})")
             if res.cycle_error is not None:
@@ -194,10 +195,10 @@ def transfer_cli(args) -> int:
                                     smooth=args.smooth, refine=args.refine, fps=fps or 30.0,
                                     up=up, front=front, check=args.check)
             t1 = time.perf_counter()
-            written = seq.save(out, influences=getattr(args, "influences", 4))
+            written = seq.save(out, influences=influences)
             dt_write = time.perf_counter() - t1
             for p in written:
-                note = _glb_note(p, seq.vertices, seq.up, seq.front, getattr(args, "influences", 4))
+                note = _glb_note(p, seq.vertices, seq.up, seq.front, influences)
                 _say(f"wrote {p}" + (f" ({note})" if note else ""))
             tim = ", ".join(f"{k[:-2]} {v:.1f} s" for k, v in seq.timings.items())
             _say(f"{len(seq)} frames at {seq.fps:g} fps, {seq.vertices.shape[1]} vertices "
