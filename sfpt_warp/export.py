@@ -36,7 +36,7 @@ from sfpt_warp.errors import InputError
 from sfpt_warp.mesh.gltf_file import GltfDocument, read_gltf
 from sfpt_warp.mesh.topology import unique_edges, vertex_normals
 from sfpt_warp.quaternions import align_quaternion_signs, slerp
-from sfpt_warp.skin_influences import FIT_FRAMES, refit_weights, skin_errors, top_k_weights
+from sfpt_warp.skin_influences import fit_frames, fit_skin, refit_weights, skin_errors, top_k_weights
 
 __all__ = [
     "RigSummary",
@@ -67,10 +67,13 @@ class RigSummary:
         root: index of the root joint.
         n_frames: number of animation keyframes T.
         max_dropped_weight: largest per-vertex weight mass removed by the top-4 (or 8) truncation.
-        max_skin_error: the largest distance, over the vertices and frames (all frames, or
-            ``FIT_FRAMES`` evenly spaced ones of a longer animation), between the written skin and
-            the LBS with the full weights, in the asset's units (after ``scale``); with ``refit``
-            the influences were chosen and fitted to make it small (``sfpt_warp.skin_influences``).
+        max_skin_error: the largest distance, over the vertices and frames, between the written
+            skin and the meshes it stands for (``targets``, default the LBS with the full weights),
+            in the asset's units (after ``scale``): over every frame with ``refit="motion"``, else
+            over the ``FIT_FRAMES`` evenly spaced ones of a longer animation; the refit makes it
+            small (``sfpt_warp.skin_influences``).
+        motion_fitted: the joints' animation was fitted with the weights (``refit="motion"``,
+            when that landed closer than the weights alone); False: it is the part transforms given.
     """
 
     joint_parts: np.ndarray
@@ -79,6 +82,7 @@ class RigSummary:
     n_frames: int
     max_dropped_weight: float
     max_skin_error: float = 0.0
+    motion_fitted: bool = False
 
 
 @dataclass
@@ -318,7 +322,8 @@ def export_rigged_glb(
     influences: int = 4,
     node_pose: str = "rest",
     look=None,
-    refit: bool = True,
+    refit: bool | str = True,
+    targets=None,
 ) -> RigSummary:
     """Write a target mesh with its part weights and per-frame part transforms as a skinned,
     animated GLB.
@@ -354,10 +359,17 @@ def export_rigged_glb(
             images (embedded), its ``TEXCOORD_n``, ``COLOR_0`` (``colors``, if given, wins) and
             ``NORMAL`` (rows it lacks: computed);
             ``material`` is then ignored. All primitives share the vertex attributes.
-        refit: choose and re-fit each vertex's influences (least squares over the frames, at most
-            ``FIT_FRAMES`` evenly spaced ones; sum 1, ≥ 0; ``sfpt_warp.skin_influences``) so the
-            skin lands closer to the LBS with the full weights than renormalised truncation does;
-            False: truncation only.
+        refit: how the skin is made to land on the meshes it stands for (``targets``), in
+            ``sfpt_warp.skin_influences``: ``"motion"`` (or True, the default): each vertex's
+            influences chosen and fitted (least squares over the frames, at most ``FIT_FRAMES``
+            evenly spaced ones; sum 1, ≥ 0) together with the joints' rigid motion in every frame
+            (``fit_skin``: the animation's joint transforms then differ from the given part
+            transforms, by up to ~15–30° on the large parts); ``"weights"``: the influences alone,
+            the joints moving exactly as the given transforms (``refit_weights``); ``"off"`` (or
+            False): renormalised truncation.
+        targets: optional (T, N, 3) posed meshes the skin should reproduce (same units and axes
+            as ``rest_vertices``), e.g. a transfer's result mapped back from the network's mesh;
+            default: the LBS of ``rest_vertices`` with the full ``weights``.
     Returns:
         a :class:`RigSummary` (joint → part map, parents, root, frames, truncation).
     Raises:
@@ -405,18 +417,35 @@ def export_rigged_glb(
         raise InputError(f"scale must be a positive number (metres per input unit), got {scale}", path)
     if node_pose not in ("rest", "first"):
         raise InputError(f"node_pose must be 'rest' or 'first', got {node_pose!r}", path)
+    refit = {True: "motion", False: "off"}.get(refit, refit) if isinstance(refit, bool) else refit
+    if refit not in ("motion", "weights", "off"):
+        raise InputError(f"refit must be 'motion', 'weights' or 'off' (or True / False), got {refit!r}", path)
+    if targets is not None:
+        targets = _np(targets)
+        if targets.ndim == 2:
+            targets = targets[None]
+        if targets.shape != (len(t), n, 3):
+            raise InputError(f"targets must have shape ({len(t)}, {n}, 3), got {tuple(targets.shape)}", path)
+        _check_finite("targets", targets, path)
+        targets = targets * scale
     v, c, t = v * scale, c * scale, t * scale
 
     # skin: top-4 (or 8) part influences, then the parts that become joints
     if influences not in (4, 8):
         raise InputError(f"influences must be 4 or 8, got {influences}", path)
     idx, w_top, dropped = top_k_weights(w, influences, min_weight)
-    fit_frames = np.unique(np.linspace(0, len(t) - 1, min(len(t), FIT_FRAMES)).round().astype(int))
-    rf, tf = r[fit_frames], t[fit_frames]
-    if refit:
-        idx, w_top, skin_err = refit_weights(v, w, c, rf, tf, idx, w_top)
+    motion_fitted = False
+    if refit == "motion":
+        fit = fit_skin(v, w, c, r, t, idx, w_top, targets=targets)
+        idx, w_top, skin_err, r, t, motion_fitted = fit.parts, fit.weights, fit.errors, fit.rotations, \
+            fit.translations, fit.motion_fitted
     else:
-        (skin_err,) = skin_errors(v, w, c, rf, tf, (idx, w_top))
+        ff = fit_frames(len(t))
+        tg = None if targets is None else targets[ff]
+        if refit == "weights":
+            idx, w_top, skin_err = refit_weights(v, w, c, r[ff], t[ff], idx, w_top, targets=tg)
+        else:
+            (skin_err,) = skin_errors(v, w, c, r[ff], t[ff], (idx, w_top), targets=tg)
     if idx.shape[1] < influences:  # fewer parts than influences: pad with zero-weight slots
         pad = influences - idx.shape[1]
         idx = np.concatenate([idx, np.repeat(idx[:, :1], pad, axis=1)], axis=1)
@@ -554,7 +583,7 @@ def export_rigged_glb(
             "baseColorFactor": [0.8, 0.8, 0.8, 1.0], "metallicFactor": 0.0, "roughnessFactor": 0.9}}]
     write_atomic(path, _glb_bytes(doc, b.data()))
     return RigSummary(joint_parts.astype(np.int64), parents, root, len(t), float(dropped.max()),
-                      float(skin_err.max()))
+                      float(skin_err.max()), bool(motion_fitted))
 
 
 def _normalised_float32(w: np.ndarray) -> np.ndarray:

@@ -1,16 +1,21 @@
-"""A skin's per-vertex influences: the top k of soft part weights, chosen and refitted so the
-k-joint skin reproduces the linear blend skinning with all the weights.
+"""A skin's per-vertex influences and its joints' motion: the top k of soft part weights, chosen
+and refitted, and (optionally) the joints' rigid motion refitted with them, so that a k-joint skin
+reproduces the wanted meshes (by default the linear blend skinning with all the weights).
 
 glTF skins carry 4 (or 8) joints per vertex; the network's weights spread over more parts. These
 are plain numpy functions on (N, K) weights, part centres C (K, 3) and T frames of part transforms
 ``v ↦ R_k (v − C_k) + C_k + t_k`` (r (T, K, 3, 3), t (T, K, 3)); ``sfpt_warp.export`` calls them.
+Inside, a part's transform is kept as its motion ``v ↦ R_k v + o_k`` (``o_k = C_k + t_k − R_k C_k``).
 """
 
 from __future__ import annotations
 
+from dataclasses import dataclass
+
 import numpy as np
 
-__all__ = ["FIT_FRAMES", "MAX_SUBSETS", "top_k_weights", "refit_weights", "skin_errors"]
+__all__ = ["FIT_FRAMES", "MAX_SUBSETS", "ROUNDS", "SkinFit", "top_k_weights", "refit_weights", "fit_skin",
+           "skin_errors"]
 
 
 def top_k_weights(weights: np.ndarray, k: int = 4, min_weight: float = 0.0):
@@ -39,16 +44,32 @@ def top_k_weights(weights: np.ndarray, k: int = 4, min_weight: float = 0.0):
     return idx.astype(np.int64), top, np.clip(dropped, 0.0, None)
 
 
-FIT_FRAMES = 64  # longer animations: the weights are fitted and checked on this many evenly spaced frames
+FIT_FRAMES = 64  # longer animations: the weights are fitted on this many evenly spaced frames
+MAX_SUBSETS = 128  # the refit tries every k-subset of the top 2k parts when there are at most this many
+ROUNDS = 15  # fit_skin: rounds of (joint motions, then weights)
+SEARCH_EVERY = 3  # fit_skin: every third round the weights' parts are chosen anew (else only re-solved)
+MINIMAX_POWER = 2.0  # fit_skin: a vertex counts (its error / the mean error)^this much in the motion fit
+ANCHOR_WEIGHT = 0.1  # fit_skin: weight of each of a joint's 6 anchor points (a vertex of weight a: a²)
+BETWEEN_ROUNDS = 5  # fit_skin: motion rounds of the frames between the fitted ones
+MOTION_VERTICES = 4000  # fit_skin: larger meshes fit the joints' motions on this many of their vertices
+ANCHOR_RADIUS = 0.05  # fit_skin: the anchor points' distance from the part centre, × the mesh's height
 
 
-def _full_lbs(v, w, c, r, t) -> tuple[np.ndarray, np.ndarray]:
-    """One frame (r (K, 3, 3), t (K, 3)): y (N, 3), the LBS with the full weights w (N, K),
-    ``(Σ_k w_k R_k) v + Σ_k w_k o_k``, and the parts' offsets o (K, 3) = ``C_k + t_k − R_k C_k``
-    (three products: no (N, K, 3) intermediate)."""
-    off = c + t - np.einsum("kij,kj->ki", r, c)
+def fit_frames(n_frames: int) -> np.ndarray:
+    """The frames the weights are fitted on: all of them, or :data:`FIT_FRAMES` evenly spaced."""
+    return np.unique(np.linspace(0, n_frames - 1, min(n_frames, FIT_FRAMES)).round().astype(int))
+
+
+def _offsets(c, r, t) -> np.ndarray:
+    """(T, K, 3) the parts' motion offsets ``o_k = C_k + t_k − R_k C_k`` (``v ↦ R_k v + o_k``)."""
+    return c + t - np.einsum("tkij,kj->tki", r, c)
+
+
+def _full_lbs(v, w, r, off) -> np.ndarray:
+    """(N, 3) one frame (r (K, 3, 3), off (K, 3)) of the LBS with the full weights w (N, K):
+    ``(Σ_k w_k R_k) v + Σ_k w_k o_k`` (two products: no (N, K, 3) intermediate)."""
     M = (w @ r.reshape(len(r), 9)).reshape(-1, 3, 3)
-    return np.einsum("nij,nj->ni", M, v) + w @ off, off
+    return np.einsum("nij,nj->ni", M, v) + w @ off
 
 
 def _part_moves(v, r, off, idx) -> np.ndarray:
@@ -56,11 +77,91 @@ def _part_moves(v, r, off, idx) -> np.ndarray:
     return np.einsum("nmij,nj->nmi", r[idx], v) + off[idx]
 
 
-MAX_SUBSETS = 128  # the refit tries every k-subset of the top 2k parts when there are at most this many
+def _skin(v, r, off, idx, a) -> np.ndarray:
+    """(N, 3) one frame of the k-influence skin (parts idx (N, k), weights a (N, k))."""
+    return np.einsum("nm,nmi->ni", a, _part_moves(v, r, off, idx))
 
 
-def refit_weights(v, w, c, r, t, idx, w_top, reg: float = 1e-4) -> tuple[np.ndarray, np.ndarray, np.ndarray]:
-    """Choose and re-fit each vertex's k influences so the truncated skin reproduces the full LBS.
+class _Targets:
+    """The meshes a skin should reproduce, as a lazy sequence over the frames ``frames``: the
+    given (T, N, 3) targets, or the LBS of the full weights w with the parts' motions (r, off)
+    computed when asked for (a long animation of a large mesh is never held whole)."""
+
+    def __init__(self, v, w, r, off, targets=None, frames=None):
+        self.v, self.w, self.r, self.off = v, w, r, off
+        self.given = None if targets is None else np.asarray(targets, dtype=np.float64)
+        self.frames = np.arange(len(off)) if frames is None else np.asarray(frames)
+
+    def __len__(self) -> int:
+        return len(self.frames)
+
+    def __getitem__(self, i: int) -> np.ndarray:
+        f = self.frames[i]
+        return self.given[f] if self.given is not None else _full_lbs(self.v, self.w, self.r[f], self.off[f])
+
+    def at(self, frames) -> "_Targets":
+        """The same targets on the frames ``frames`` (indices into the whole animation)."""
+        return _Targets(self.v, self.w, self.r, self.off, self.given, frames)
+
+    def stack(self) -> np.ndarray:
+        """(len, N, 3) all of them in one array."""
+        return self.given[self.frames] if self.given is not None else np.stack([self[i] for i in range(len(self))])
+
+
+def _choose_weights(v, w, y, r, off, idx, a, lam, search: bool) -> tuple[np.ndarray, np.ndarray]:
+    """Per vertex, the k weights (and with ``search`` the k parts) that best land the skin on the
+    frames y (a sequence of T (N, 3) arrays) with the parts' motions (r (T, K, 3, 3), off (T, K, 3)):
+    ``min_a Σ_t ||Σ_{j∈S} a_j q_j(t) − y(t)||² + λ ||a − w_S||²`` with ``Σ a = 1``, ``a ≥ 0``
+    (:func:`_constrained_fit`); S = the current parts idx (N, k), or with ``search`` the best of
+    every k-subset of the vertex's top 2k parts (when at most :data:`MAX_SUBSETS`; callers search
+    only where no slot was left empty on purpose, by ``min_weight``). A vertex keeps
+    its current (idx, a) unless a new fit lands it closer (least squares over the frames).
+    ``w_S``: the full weights on S renormalised (slots where a is 0 stay empty when not searching)."""
+    from itertools import combinations
+    from math import comb
+
+    n, k = idx.shape
+    m = min(2 * k, w.shape[1])
+    search = search and m > k and comb(m, k) <= MAX_SUBSETS
+    cand = np.argsort(-w, axis=1, kind="stable")[:, :m] if search else idx
+    A = np.zeros((n, cand.shape[1], cand.shape[1]))
+    b = np.zeros((n, cand.shape[1]))
+    yy = np.zeros(n)
+    j_now = np.zeros(n)  # the current skin's squared error, − ||y||² like j below
+    for f in range(len(y)):  # normal equations, accumulated frame by frame (memory N·2k·3 a frame)
+        q = _part_moves(v, r[f], off[f], cand)
+        A += q @ q.transpose(0, 2, 1)
+        b += np.einsum("nmi,ni->nm", q, y[f])
+        yy += np.einsum("ni,ni->n", y[f], y[f])
+        s = _skin(v, r[f], off[f], idx, a)
+        j_now += np.einsum("ni,ni->n", s, s) - 2.0 * np.einsum("ni,ni->n", s, y[f])
+    tie = 1e-9 * (yy + 1e-30)  # a fit must be better than what it replaces by more than rounding
+    if search:
+        w_cand = np.take_along_axis(w, cand, axis=1)
+    else:
+        w_cand = np.where(a > 0, np.take_along_axis(w, idx, axis=1) + 1e-300, 0.0)
+    best_j, best_idx, best_a = j_now, idx.copy(), a.copy()
+    for subset in combinations(range(cand.shape[1]), k):
+        S = list(subset)
+        A_s, b_s = A[:, S][:, :, S], b[:, S]
+        w0 = w_cand[:, S] / np.maximum(w_cand[:, S].sum(1, keepdims=True), 1e-300)
+        a_s = _constrained_fit(A_s, b_s, w0, lam)
+        j = np.einsum("ni,nij,nj->n", a_s, A_s, a_s) - 2.0 * (a_s * b_s).sum(1)
+        better = j < best_j - tie
+        best_j[better], best_idx[better], best_a[better] = j[better], cand[:, S][better], a_s[better]
+    return best_idx, best_a
+
+
+def _regulariser(v, n_frames: int, reg: float) -> float:
+    """λ = reg · T · h² (h: the mesh's height; a floor keeps every system regular)."""
+    h = max(float(np.ptp(v[:, 1])), 1e-12)
+    return max(reg, 1e-9) * n_frames * h * h
+
+
+def refit_weights(v, w, c, r, t, idx, w_top, reg: float = 1e-4, targets=None
+                  ) -> tuple[np.ndarray, np.ndarray, np.ndarray]:
+    """Choose and re-fit each vertex's k influences so the truncated skin reproduces the full LBS
+    (or ``targets``), the parts' transforms kept.
 
     Dropping the weights beyond the top k and renormalising moves a vertex whose weights are
     spread over many parts (a soft network's are: up to half of the mass beyond the top 4). Here,
@@ -75,42 +176,17 @@ def refit_weights(v, w, c, r, t, idx, w_top, reg: float = 1e-4) -> tuple[np.ndar
     whose fit ends up worse than truncation keeps the truncated weights.
 
     Args: v (N, 3), w (N, K) full weights (rows sum to 1), c (K, 3), r (T, K, 3, 3), t (T, K, 3),
-    idx (N, k) the top-k parts, w_top (N, k) their truncated weights (0 = empty slot).
+    idx (N, k) the top-k parts, w_top (N, k) their truncated weights (0 = empty slot); targets:
+    optional (T, N, 3) meshes to reproduce instead of the full-weight LBS.
     Returns: (N, k) parts, (N, k) their weights (rows sum to 1, ≥ 0; 0 where w_top is 0 when the
-    top k are kept) and (N,) the largest distance over the frames between that skin and the full
-    LBS (input units).
+    top k are kept) and (N,) the largest distance over the frames between that skin and the
+    targets (input units).
     """
-    from itertools import combinations
-    from math import comb
-
-    n, k = idx.shape
-    m = min(2 * k, w.shape[1])
-    search = m > k and comb(m, k) <= MAX_SUBSETS and bool((w_top > 0).all())
-    cand = np.argsort(-w, axis=1, kind="stable")[:, :m] if search else idx
-    T = len(t)
-    h = max(float(np.ptp(v[:, 1])), 1e-12)
-    A = np.zeros((n, cand.shape[1], cand.shape[1]))
-    b = np.zeros((n, cand.shape[1]))
-    yy = np.zeros(n)
-    for f in range(T):  # normal equations, accumulated frame by frame (memory N·2k·3 a frame)
-        y, off = _full_lbs(v, w, c, r[f], t[f])
-        q = _part_moves(v, r[f], off, cand)
-        A += q @ q.transpose(0, 2, 1)
-        b += np.einsum("nmi,ni->nm", q, y)
-        yy += np.einsum("ni,ni->n", y, y)
-    tie = 1e-9 * (yy + 1e-30)  # a subset must be better than the one before by more than rounding
-    lam = max(reg, 1e-9) * T * h * h  # a floor keeps every system regular (a part that never moves)
-    w_cand = np.take_along_axis(w, cand, axis=1) if search else w_top
-    best_j, best_idx, best_a = np.full(n, np.inf), idx.copy(), w_top.copy()
-    for subset in combinations(range(cand.shape[1]), k):
-        S = list(subset)
-        A_s, b_s = A[:, S][:, :, S], b[:, S]
-        w0 = w_cand[:, S] / np.maximum(w_cand[:, S].sum(1, keepdims=True), 1e-300)
-        a = _constrained_fit(A_s, b_s, w0, lam)
-        j = np.einsum("ni,nij,nj->n", a, A_s, a) - 2.0 * (a * b_s).sum(1)  # squared error − ||y||²
-        better = j < best_j - tie
-        best_j[better], best_idx[better], best_a[better] = j[better], cand[:, S][better], a[better]
-    err, err_top = skin_errors(v, w, c, r, t, (best_idx, best_a), (idx, w_top))
+    off = _offsets(c, r, t)
+    y = _Targets(v, w, r, off, targets)
+    best_idx, best_a = _choose_weights(v, w, y, r, off, idx, w_top, _regulariser(v, len(t), reg),
+                                       search=bool((w_top > 0).all()))
+    err, err_top = skin_errors(v, w, c, r, t, (best_idx, best_a), (idx, w_top), targets=targets)
     worse = err > err_top  # where clipping undid the fit: the truncated weights stay
     return (np.where(worse[:, None], idx, best_idx), np.where(worse[:, None], w_top, best_a),
             np.where(worse, err_top, err))
@@ -118,20 +194,21 @@ def refit_weights(v, w, c, r, t, idx, w_top, reg: float = 1e-4) -> tuple[np.ndar
 
 def _constrained_fit(A: np.ndarray, b: np.ndarray, w0: np.ndarray, lam: float) -> np.ndarray:
     """(N, k) argmin ``aᵀ A a − 2 bᵀ a + λ ||a − w0||²`` with ``Σ a = 1``, ``a ≥ 0`` (slots where
-    w0 is 0 stay 0): KKT solves, a negative weight dropped and the rest solved again (twice at
-    most), then clipped and renormalised (w0 where nothing is left)."""
+    w0 is 0 stay 0). The equality-constrained minimum is ``x₁ − μ x₂`` with ``(A + λI) x₁ = b +
+    λ w0``, ``(A + λI) x₂ = 1`` and μ setting the sum to 1 (the KKT system, eliminated); a negative
+    weight is dropped and the rest solved again (twice at most), then clipped and renormalised (w0
+    where nothing is left). A (N, k, k) symmetric positive semi-definite, λ > 0."""
     n, k = w0.shape
     support = w0 > 0
+    eye = np.eye(k)
     for _ in range(3):
-        M = np.zeros((n, k + 1, k + 1))
-        M[:, :k, :k] = 2.0 * (A + lam * np.eye(k))
-        M[:, :k, k] = M[:, k, :k] = support
-        rhs = np.concatenate([2.0 * (b + lam * w0), np.ones((n, 1))], axis=1)
-        off = ~support  # dropped slots: a_j = 0 (identity rows, no part in the constraint)
-        M[:, :k, :k] = np.where(off[:, :, None] | off[:, None, :], 0.0, M[:, :k, :k])
-        M[:, np.arange(k), np.arange(k)] += off
-        rhs[:, :k] = np.where(off, 0.0, rhs[:, :k])
-        a = np.linalg.solve(M, rhs[..., None])[:, :k, 0]
+        keep = support[:, :, None] & support[:, None, :]
+        M = np.where(keep, A + lam * eye, eye)  # a dropped slot: an identity row, a zero right side
+        rhs = np.stack([np.where(support, b + lam * w0, 0.0), support.astype(np.float64)], axis=2)
+        x = _spd_solve(M, rhs)
+        x1, x2 = x[..., 0], x[..., 1]
+        mu = (x1.sum(1) - 1.0) / np.where(support.any(1), x2.sum(1), 1.0)
+        a = x1 - mu[:, None] * x2
         negative = support & (a < 0)
         if not negative.any():
             break
@@ -141,13 +218,237 @@ def _constrained_fit(A: np.ndarray, b: np.ndarray, w0: np.ndarray, lam: float) -
     return np.where(total > 0, a / np.where(total > 0, total, 1.0), w0)
 
 
-def skin_errors(v, w, c, r, t, *skins) -> list[np.ndarray]:
+def _spd_solve(M: np.ndarray, B: np.ndarray) -> np.ndarray:
+    """X = M⁻¹ B for a batch of small symmetric positive definite M (N, k, k), B (N, k, m):
+    Cholesky written out over the k ≤ 8 rows, each step one array operation on the batch (for
+    thousands of tiny systems, far faster than a LAPACK call per matrix)."""
+    k = M.shape[-1]
+    L = np.zeros_like(M)
+    for j in range(k):
+        d = M[:, j, j] - np.einsum("ni,ni->n", L[:, j, :j], L[:, j, :j])
+        L[:, j, j] = np.sqrt(np.maximum(d, 1e-300))
+        L[:, j + 1:, j] = (M[:, j + 1:, j] - np.einsum("nri,ni->nr", L[:, j + 1:, :j], L[:, j, :j])) / L[:, j, j, None]
+    Y = np.zeros_like(B)
+    for j in range(k):  # L Y = B
+        Y[:, j] = (B[:, j] - np.einsum("ni,nim->nm", L[:, j, :j], Y[:, :j])) / L[:, j, j, None]
+    X = np.zeros_like(B)
+    for j in reversed(range(k)):  # Lᵀ X = Y
+        X[:, j] = (Y[:, j] - np.einsum("ni,nim->nm", L[:, j + 1:, j], X[:, j + 1:])) / L[:, j, j, None]
+    return X
+
+
+def skin_errors(v, w, c, r, t, *skins, targets=None) -> list[np.ndarray]:
     """Per skin (idx (N, k) parts, a (N, k) weights): (N,) the largest distance over the frames
-    between it and the LBS with the full weights w (N, K); one pass over the frames."""
+    between it, moved by the parts' transforms (r, t), and the targets (T, N, 3) (default: the LBS
+    with the full weights w (N, K)); one pass over the frames."""
+    return _errors(v, r, _offsets(c, r, t), _Targets(v, w, r, _offsets(c, r, t), targets), skins)
+
+
+def _errors(v, r, off, y, skins) -> list[np.ndarray]:
+    """skin_errors for motions (r, off) and a target sequence y (one per frame of r)."""
     errs = [np.zeros(len(v)) for _ in skins]
-    for f in range(len(t)):
-        y, off = _full_lbs(v, w, c, r[f], t[f])
+    for f in range(len(y)):
+        yf = y[f]
         for e, (idx, a) in zip(errs, skins):
-            skin = np.einsum("nm,nmi->ni", a, _part_moves(v, r[f], off, idx))
-            np.maximum(e, np.linalg.norm(skin - y, axis=1), out=e)
+            np.maximum(e, np.linalg.norm(_skin(v, r[f], off[f], idx, a) - yf, axis=1), out=e)
     return errs
+
+
+# ------------------------------------------------------------------------ the joints' motion
+
+
+def _rigid_fit(P, Q, wts):
+    """Weighted rigid fit batched over frames: P (T, n, 3), Q (T, n, 3), wts (T, n) ≥ 0 (rows
+    with positive sum) → R (T, 3, 3) proper rotations, o (T, 3) minimising ``Σ wts ||R p + o − q||²``
+    (Kabsch; the reflection fixed by the sign of the last singular vector)."""
+    W = wts.sum(-1, keepdims=True)
+    pb = np.einsum("tn,tni->ti", wts, P) / W
+    qb = np.einsum("tn,tni->ti", wts, Q) / W
+    H = np.einsum("tn,tni,tnj->tij", wts, P - pb[:, None], Q - qb[:, None])
+    U, _, Vt = np.linalg.svd(H)
+    V = np.swapaxes(Vt, -1, -2)
+    d = np.sign(np.linalg.det(V @ np.swapaxes(U, -1, -2)))
+    d = np.where(d == 0, 1.0, d)
+    R = (V * np.concatenate([np.ones((len(d), 2)), d[:, None]], 1)[:, None, :]) @ np.swapaxes(U, -1, -2)
+    return R, qb - np.einsum("tij,tj->ti", R, pb)
+
+
+def _fit_motions(v, idx, a, y, r, off, anchors, rho) -> tuple[np.ndarray, np.ndarray]:
+    """One sweep of the joints' rigid motions for fixed influences (parts idx (N, k), weights
+    a (N, k)), batched over the frames y (T, N, 3): part by part (Gauss–Seidel, as in Le & Deng's
+    SSDR), the motion of part j minimises ``Σ_i ρ_i ||a_ij (R_j v_i + o_j) − q_i||²`` where q_i =
+    y_i − (the skin's other parts) — a weighted rigid fit of v_i onto q_i / a_ij with weights
+    ρ_i a_ij² — plus the part's anchors (P (K, 6, 3) points and Q (T, K, 6, 3) where the network's
+    transform puts them, weight :data:`ANCHOR_WEIGHT` each), which hold a part its vertices do not
+    pin down near the network's motion. ρ (T, N): the vertices' weights in the fit.
+    Returns the new (r (T, K, 3, 3), off (T, K, 3)); parts no vertex uses keep theirs."""
+    r, off = r.copy(), off.copy()
+    n_frames, K = off.shape[:2]
+    s = np.stack([_skin(v, r[f], off[f], idx, a) for f in range(n_frames)])  # (T, N, 3) the skin now
+    anchor_p, anchor_q = anchors
+    used = a > 0
+    for j in range(K):
+        rows, slot = np.nonzero((idx == j) & used)
+        if len(rows) == 0:
+            continue
+        aj, p = a[rows, slot], v[rows]
+        mine = np.einsum("tij,nj->tni", r[:, j], p) + off[:, j, None]  # (T, n, 3)
+        q = y[:, rows] - s[:, rows] + aj[None, :, None] * mine
+        # q / a with weights ρ a²: written as a-weighted sums so that tiny weights divide nothing
+        P = np.concatenate([np.broadcast_to(p, (n_frames,) + p.shape), np.broadcast_to(anchor_p[j], (n_frames, 6, 3))], 1)
+        Q = np.concatenate([q / np.maximum(aj, 1e-12)[None, :, None], anchor_q[:, j]], 1)
+        wts = np.concatenate([rho[:, rows] * aj[None] ** 2, np.full((n_frames, 6), ANCHOR_WEIGHT)], 1)
+        r_j, o_j = _rigid_fit(P, Q, wts)
+        new = np.einsum("tij,nj->tni", r_j, p) + o_j[:, None]
+        s[:, rows] += aj[None, :, None] * (new - mine)
+        r[:, j], off[:, j] = r_j, o_j
+    return r, off
+
+
+def _anchors(c, r, off, h) -> tuple[np.ndarray, np.ndarray]:
+    """Each part's 6 anchor points, ±:data:`ANCHOR_RADIUS` · h along the axes from its centre
+    (K, 6, 3), and where the parts' transforms (r, off) move them (T, K, 6, 3)."""
+    e = np.concatenate([np.eye(3), -np.eye(3)]) * ANCHOR_RADIUS * h
+    P = c[:, None, :] + e[None]
+    return P, np.einsum("tkij,knj->tkni", r, P) + off[:, :, None]
+
+
+def _minimax_weights(err: np.ndarray) -> np.ndarray:
+    """(T, N) the vertices' weights in the next motion fit from their errors (T, N): the worst
+    count most (iteratively reweighted least squares towards the largest error)."""
+    return (err / max(float(err.mean()), 1e-300) + 1e-3) ** MINIMAX_POWER
+
+
+@dataclass
+class SkinFit:
+    """What :func:`fit_skin` found.
+
+    Attributes:
+        parts: (N, k) int64 each vertex's parts; weights: (N, k) float64 (rows sum to 1, ≥ 0).
+        rotations: (T, K, 3, 3), translations: (T, K, 3): the joints' transforms, about the part
+            centres like the input's (``v ↦ R (v − C) + C + t``).
+        errors: (N,) the largest distance over all T frames between the skin and the targets.
+        motion_fitted: False where the fitted motions did no better than the weights alone
+            (then the input transforms are returned).
+    """
+
+    parts: np.ndarray
+    weights: np.ndarray
+    rotations: np.ndarray
+    translations: np.ndarray
+    errors: np.ndarray
+    motion_fitted: bool
+
+
+def fit_skin(v, w, c, r, t, idx, w_top, reg: float = 1e-4, targets=None, rounds: int = ROUNDS) -> SkinFit:
+    """Fit a k-influence skin and its joints' rigid motion together to reproduce the targets.
+
+    A skinning decomposition in the manner of SSDR (Le & Deng 2012), started from the network:
+    :func:`refit_weights` first (the weights for the network's transforms, on at most
+    :data:`FIT_FRAMES` evenly spaced frames), then ``rounds`` rounds of (1) every joint's rigid
+    motion in every fitted frame for the current weights (:func:`_fit_motions`; the vertices
+    weighted by their error squared relative to the mean, so the worst vertices pull hardest —
+    the aim is the largest error, not the mean), (2) the weights for those motions, their parts
+    chosen anew every :data:`SEARCH_EVERY` rounds (a vertex's parts and weights change only when
+    they land it closer). The remaining frames of a longer animation start from the nearest fitted
+    frame's correction of the network's motion and get :data:`BETWEEN_ROUNDS` motion rounds with
+    the final weights, in chunks of :data:`FIT_FRAMES`. A mesh of more than
+    :data:`MOTION_VERTICES` vertices fits the motions on that many of them (its worst and an even
+    spread: :func:`_motion_vertices`), then every vertex's weights once for them. Each joint's motion is
+    held near the network's by 6 anchor points where its vertices do not decide it (a part
+    moving only a few vertices, or none: those keep the network's transform), and it remains a
+    rotation and a translation (engines take no shear, and a rig should pose anew).
+    The motions differ from the network's part transforms (the joints' animation is part of the
+    fit); if the result lands no closer at its worst vertex and frame than the weights-only refit,
+    that refit is returned instead (``motion_fitted`` False).
+
+    Args: as :func:`refit_weights` (targets: optional (T, N, 3) meshes to reproduce, default the
+    LBS with the full weights); rounds: 0 = the weights-only refit.
+    Returns: a :class:`SkinFit`.
+    """
+    n_frames = len(t)
+    off0 = _offsets(c, r, t)
+    tg = _Targets(v, w, r, off0, targets)
+    fit = fit_frames(n_frames)
+    parts0, a0, _ = refit_weights(v, w, c, r[fit], t[fit], idx, w_top, reg,
+                                  targets=None if targets is None else tg.at(fit).stack())
+    (err0,) = _errors(v, r, off0, tg, [(parts0, a0)])
+    if rounds <= 0:
+        return SkinFit(parts0, a0, r, t, err0, False)
+    h = max(float(np.ptp(v[:, 1])), 1e-12)
+    anchor_p, anchor_q = _anchors(c, r, off0, h)
+    searchable = bool((w_top > 0).all())
+    sub = _motion_vertices(err0)  # the vertices the motions are fitted on
+    v_s, w_s = v[sub], w[sub]
+
+    def rounds_on(frames, parts, a, choose: bool, start=None, n_rounds: int = rounds):
+        """``n_rounds`` rounds on the frames and the vertices ``sub`` (parts, a: theirs): the
+        motions (from ``start``, default the network's), then (choose) the weights; returns the
+        motions and the weights."""
+        y = tg.at(frames).stack()[:, sub]
+        rf, of = (r[frames], off0[frames]) if start is None else start
+        lam = _regulariser(v, len(frames), reg)
+        for i in range(n_rounds):
+            err = np.linalg.norm(np.stack([_skin(v_s, rf[f], of[f], parts, a) for f in range(len(frames))]) - y, axis=-1)
+            rf, of = _fit_motions(v_s, parts, a, y, rf, of, (anchor_p, anchor_q[frames]), _minimax_weights(err))
+            if choose:
+                parts, a = _choose_weights(v_s, w_s, y, rf, of, parts, a, lam,
+                                           search=searchable and i % SEARCH_EVERY == SEARCH_EVERY - 1)
+        return rf, of, parts, a
+
+    r_out, off_out = r.copy(), off0.copy()
+    r_out[fit], off_out[fit], parts_s, a_s = rounds_on(fit, parts0[sub], a0[sub], choose=True)
+    parts, a = parts0.copy(), a0.copy()
+    parts[sub], a[sub] = parts_s, a_s
+    if len(sub) < len(v):  # every vertex's weights for the fitted motions (the fitted ones kept where best)
+        parts, a = _choose_weights(v, w, tg.at(fit), r_out[fit], off_out[fit], parts, a,
+                                   _regulariser(v, len(fit), reg), search=searchable)
+    rest = np.setdiff1d(np.arange(n_frames), fit)
+    # the other frames: the nearest fitted frame's correction of the network's motion carried
+    # over, then a few rounds of the motions for the final weights
+    near = fit[np.abs(rest[:, None] - fit[None]).argmin(1)]
+    turn = np.einsum("tkij,tklj->tkil", r_out[near], r[near])  # R_fit R_net^T at the nearest fitted frame
+    carried_r = turn @ r[rest]
+    carried_o = np.einsum("tkij,tkj->tki", turn, off0[rest] - off0[near]) + off_out[near]
+    sub_skin = (parts[sub], a[sub])
+    e_net = _frame_errors(v_s, r[rest], off0[rest], tg.at(rest), sub_skin, sub)
+    e_car = _frame_errors(v_s, carried_r, carried_o, tg.at(rest), sub_skin, sub)
+    better = e_car < e_net  # a cut in the clip: the network's motion is the better start
+    r_out[rest] = np.where(better[:, None, None, None], carried_r, r[rest])
+    off_out[rest] = np.where(better[:, None, None], carried_o, off0[rest])
+    for start in range(0, len(rest), FIT_FRAMES):
+        fr = rest[start:start + FIT_FRAMES]
+        r_out[fr], off_out[fr], _, _ = rounds_on(fr, parts[sub], a[sub], False, (r_out[fr], off_out[fr]),
+                                                 BETWEEN_ROUNDS)
+    # per frame, the fitted motions only where they beat the network's (with the final weights)
+    worse = _frame_errors(v, r_out, off_out, tg, (parts, a)) > _frame_errors(v, r, off0, tg, (parts, a))
+    r_out[worse], off_out[worse] = r[worse], off0[worse]
+    (err,) = _errors(v, r_out, off_out, tg, [(parts, a)])
+    if err.max() >= err0.max():
+        return SkinFit(parts0, a0, r, t, err0, False)
+    t_out = off_out - c + np.einsum("tkij,kj->tki", r_out, c)
+    return SkinFit(parts, a, r_out, t_out, err, True)
+
+
+def _frame_errors(v, r, off, y, skin, rows=None) -> np.ndarray:
+    """(T,) per frame, the largest distance between the skin (idx, a) moved by (r, off) and the
+    targets y (a sequence of T (N, 3) arrays, restricted to ``rows`` when given)."""
+    idx, a = skin
+    out = np.zeros(len(y))
+    for f in range(len(y)):
+        yf = y[f] if rows is None else y[f][rows]
+        out[f] = np.linalg.norm(_skin(v, r[f], off[f], idx, a) - yf, axis=1).max()
+    return out
+
+
+def _motion_vertices(err: np.ndarray) -> np.ndarray:
+    """The vertices the joints' motions are fitted on: all of them up to
+    :data:`MOTION_VERTICES`; beyond, the half of that many the weights-only refit leaves worst
+    and an even spread of the rest (the motions are K · T rigid fits: a few thousand vertices
+    decide them; every vertex's weights are fitted afterwards)."""
+    n = len(err)
+    if n <= MOTION_VERTICES:
+        return np.arange(n)
+    worst = np.argsort(-err, kind="stable")[:MOTION_VERTICES // 2]
+    spread = np.linspace(0, n - 1, MOTION_VERTICES - len(worst)).round().astype(np.int64)
+    return np.union1d(worst, spread)

@@ -246,9 +246,12 @@ def _save_rigged(path: Path, res, rotations, translations, fps, influences, node
 
     rest = to_project_frame(res.rest_vertices, res.up, res.front)
     s, c = res.norm_scale, res.norm_centre
+    posed = np.asarray(res.vertices, dtype=np.float64)  # (N, 3) or (T, N, 3): what the skin stands for
+    posed = to_project_frame(posed.reshape(-1, 3), res.up, res.front).reshape(posed.shape)
     export_rigged_glb(path, rest, res.faces, res.weights, res.centres * s + c, rotations,
                       np.asarray(translations) * s, fps=fps, influences=influences, node_pose=node_pose,
-                      look=gltf_look(res.target_mesh) if look and res.target_mesh is not None else None)
+                      look=gltf_look(res.target_mesh) if look and res.target_mesh is not None else None,
+                      targets=posed)
 
 
 # ----------------------------------------------------------------------------------------------
