@@ -185,16 +185,18 @@ class SequenceResult:
             raise InputError(f"frame {i} out of range for {len(self)} frames")
         return self._frame(i % len(self))
 
-    def save(self, path, influences: int = 4, look: bool = True) -> list[Path]:
+    def save(self, path, influences: int = 4, look: bool = True, refit="motion") -> list[Path]:
         """``.glb``: one animated rigged asset (T keyframes at ``fps``; with ``look`` a glTF
-        target's materials, textures and texture coordinates, as ``TransferResult.save``);
+        target's materials, textures and texture coordinates, as ``TransferResult.save``; its
+        skin and joint animation fitted to land on these meshes, ``refit`` as
+        ``sfpt_warp.export.export_rigged_glb``);
         ``.obj`` / ``.ply`` / ``.off``: one file per frame, ``name_0000.obj`` ... beside ``path``.
         Returns the files."""
         path = Path(path)
         ext = path.suffix.lower()
         if ext == ".glb":
             _save_rigged(path, self, self.quats, self.translations, self.fps, influences,
-                         node_pose="rest", look=look)
+                         node_pose="rest", look=look, refit=refit)
             return [path]
         if ext not in MESH_OUTPUTS:
             raise InputError(f"cannot write {ext or '(no extension)'!r}: use .glb or one of "

@@ -177,14 +177,16 @@ class TransferResult:
         """(N, 3) the posed target in the project frame (+Y up, +Z front, file units)."""
         return to_project_frame(self.vertices, self.up, self.front)
 
-    def save(self, path, fps: float = 30.0, influences: int = 4, look: bool = True) -> Path:
+    def save(self, path, fps: float = 30.0, influences: int = 4, look: bool = True, refit="motion") -> Path:
         """Write the result; the format follows the extension.
 
         ``.obj`` / ``.ply`` / ``.off``: exactly the target's vertices (file order, axes, units)
         and faces. ``.glb``: a rigged asset (one joint per part at its centre, skin weights,
         a one-frame animation, nodes in the posed frame), +Y up as glTF requires, file units;
         with ``look`` a glTF target keeps its materials, textures and texture coordinates (one
-        primitive per piece of its file), else one matte material.
+        primitive per piece of its file), else one matte material. Its skin is fitted to land on
+        this result's mesh (``refit``: ``"motion"``, ``"weights"`` or ``"off"``, as
+        ``sfpt_warp.export.export_rigged_glb``).
         """
         path = Path(path)
         ext = path.suffix.lower()
@@ -192,7 +194,7 @@ class TransferResult:
             save_mesh(path, self.project_vertices(), self.faces, up=self.up, front=self.front)
         elif ext == ".glb":
             _save_rigged(path, self, self.rotations[None], self.translations[None], fps,
-                         influences, node_pose="first", look=look)
+                         influences, node_pose="first", look=look, refit=refit)
         else:
             raise InputError(f"cannot write {ext or '(no extension)'!r}: use .obj, .ply, .off or "
                              ".glb", path)
@@ -238,9 +240,11 @@ def _file_space(R, C, t, prep: Prepared):
     return R_f, C_f, t_f
 
 
-def _save_rigged(path: Path, res, rotations, translations, fps, influences, node_pose="rest", look=True):
+def _save_rigged(path: Path, res, rotations, translations, fps, influences, node_pose="rest", look=True,
+                 refit="motion"):
     """export_rigged_glb in the project frame (glTF: +Y up), file units, for 1 or T frames; with
-    ``look``, a glTF target's materials, textures and texture coordinates (``gltf_look``)."""
+    ``look``, a glTF target's materials, textures and texture coordinates (``gltf_look``); the skin
+    fitted to the result's meshes (``refit``: ``export_rigged_glb``'s)."""
     from sfpt_warp.export import export_rigged_glb
     from sfpt_warp.mesh.gltf_look import gltf_look
 
@@ -251,7 +255,7 @@ def _save_rigged(path: Path, res, rotations, translations, fps, influences, node
     export_rigged_glb(path, rest, res.faces, res.weights, res.centres * s + c, rotations,
                       np.asarray(translations) * s, fps=fps, influences=influences, node_pose=node_pose,
                       look=gltf_look(res.target_mesh) if look and res.target_mesh is not None else None,
-                      targets=posed)
+                      targets=posed, refit=refit)
 
 
 # ----------------------------------------------------------------------------------------------
