@@ -50,7 +50,7 @@ ROUNDS = 15  # fit_skin: rounds of (joint motions, then weights)
 SEARCH_EVERY = 3  # fit_skin: every third round the weights' parts are chosen anew (else only re-solved)
 MINIMAX_POWER = 2.0  # fit_skin: a vertex counts (its error / the mean error)^this much in the motion fit
 ANCHOR_WEIGHT = 0.1  # fit_skin: weight of each of a joint's 6 anchor points (a vertex of weight a: a²)
-BETWEEN_ROUNDS = 5  # fit_skin: motion rounds of the frames between the fitted ones
+BETWEEN_ROUNDS = 15  # fit_skin: motion rounds of a frame between the fitted ones that needs them
 MOTION_VERTICES = 4000  # fit_skin: larger meshes fit the joints' motions on this many of their vertices
 ANCHOR_RADIUS = 0.05  # fit_skin: the anchor points' distance from the part centre, × the mesh's height
 
@@ -351,8 +351,9 @@ def fit_skin(v, w, c, r, t, idx, w_top, reg: float = 1e-4, targets=None, rounds:
     the aim is the largest error, not the mean), (2) the weights for those motions, their parts
     chosen anew every :data:`SEARCH_EVERY` rounds (a vertex's parts and weights change only when
     they land it closer). The remaining frames of a longer animation start from the nearest fitted
-    frame's correction of the network's motion and get :data:`BETWEEN_ROUNDS` motion rounds with
-    the final weights, in chunks of :data:`FIT_FRAMES`. A mesh of more than
+    frame's correction of the network's motion (or the network's, where that lands closer: a cut),
+    and those that then land farther than the worst fitted frame get :data:`BETWEEN_ROUNDS`
+    motion rounds with the final weights (each keeping its best), in chunks of :data:`FIT_FRAMES`. A mesh of more than
     :data:`MOTION_VERTICES` vertices fits the motions on that many of them (its worst and an even
     spread: :func:`_motion_vertices`), then every vertex's weights once for them. Each joint's motion is
     held near the network's by 6 anchor points where its vertices do not decide it (a part
@@ -384,12 +385,24 @@ def fit_skin(v, w, c, r, t, idx, w_top, reg: float = 1e-4, targets=None, rounds:
     def rounds_on(frames, parts, a, choose: bool, start=None, n_rounds: int = rounds):
         """``n_rounds`` rounds on the frames and the vertices ``sub`` (parts, a: theirs): the
         motions (from ``start``, default the network's), then (choose) the weights; returns the
-        motions and the weights."""
+        motions and the weights. With the weights fixed (not ``choose``), each frame keeps its
+        best motions of all the rounds (the reweighting does not promise to descend)."""
         y = tg.at(frames).stack()[:, sub]
         rf, of = (r[frames], off0[frames]) if start is None else start
         lam = _regulariser(v, len(frames), reg)
-        for i in range(n_rounds):
+        best = None
+        for i in range(n_rounds + (not choose)):
             err = np.linalg.norm(np.stack([_skin(v_s, rf[f], of[f], parts, a) for f in range(len(frames))]) - y, axis=-1)
+            if not choose:
+                worst = err.max(1)
+                if best is None:
+                    best = worst, rf, of
+                else:
+                    keep = best[0] <= worst
+                    best = (np.minimum(best[0], worst), np.where(keep[:, None, None, None], best[1], rf),
+                            np.where(keep[:, None, None], best[2], of))
+                if i == n_rounds:
+                    return best[1], best[2], parts, a
             rf, of = _fit_motions(v_s, parts, a, y, rf, of, (anchor_p, anchor_q[frames]), _minimax_weights(err))
             if choose:
                 parts, a = _choose_weights(v_s, w_s, y, rf, of, parts, a, lam,
@@ -405,7 +418,8 @@ def fit_skin(v, w, c, r, t, idx, w_top, reg: float = 1e-4, targets=None, rounds:
                                    _regulariser(v, len(fit), reg), search=searchable)
     rest = np.setdiff1d(np.arange(n_frames), fit)
     # the other frames: the nearest fitted frame's correction of the network's motion carried
-    # over, then a few rounds of the motions for the final weights
+    # over (or the network's own where that lands closer: a cut in the clip), then, where a frame
+    # still lands farther than the worst fitted frame, rounds of its motions for the final weights
     near = fit[np.abs(rest[:, None] - fit[None]).argmin(1)]
     turn = np.einsum("tkij,tklj->tkil", r_out[near], r[near])  # R_fit R_net^T at the nearest fitted frame
     carried_r = turn @ r[rest]
@@ -413,11 +427,13 @@ def fit_skin(v, w, c, r, t, idx, w_top, reg: float = 1e-4, targets=None, rounds:
     sub_skin = (parts[sub], a[sub])
     e_net = _frame_errors(v_s, r[rest], off0[rest], tg.at(rest), sub_skin, sub)
     e_car = _frame_errors(v_s, carried_r, carried_o, tg.at(rest), sub_skin, sub)
-    better = e_car < e_net  # a cut in the clip: the network's motion is the better start
+    better = e_car < e_net
     r_out[rest] = np.where(better[:, None, None, None], carried_r, r[rest])
     off_out[rest] = np.where(better[:, None, None], carried_o, off0[rest])
-    for start in range(0, len(rest), FIT_FRAMES):
-        fr = rest[start:start + FIT_FRAMES]
+    goal = _frame_errors(v_s, r_out[fit], off_out[fit], tg.at(fit), sub_skin, sub).max()
+    todo = rest[np.minimum(e_car, e_net) > goal]
+    for start in range(0, len(todo), FIT_FRAMES):
+        fr = todo[start:start + FIT_FRAMES]
         r_out[fr], off_out[fr], _, _ = rounds_on(fr, parts[sub], a[sub], False, (r_out[fr], off_out[fr]),
                                                  BETWEEN_ROUNDS)
     # per frame, the fitted motions only where they beat the network's (with the final weights)
