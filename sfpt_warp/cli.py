@@ -98,6 +98,11 @@ frames are given: name_0000.obj, ...) or .glb (a skinned, animated glTF 2.0 asse
     p.add_argument("--influences", type=int, default=4, choices=(4, 8),
                    help="a .glb output: joints per vertex, 4 (default: what every engine reads) or 8 (closer "
                         "to the transferred meshes; not read by every engine, e.g. three.js)")
+    p.add_argument("--skin-fit", default="motion", choices=("motion", "weights", "off"),
+                   help="a .glb output: how its skin is made to land on the transferred meshes: motion "
+                        "(default: the weights and the joints' animation fitted together; seconds per "
+                        "hundred frames on large meshes), weights (the weights alone, the joints moving "
+                        "exactly as the network's parts), off (the top weights renormalised)")
     p.add_argument("--device", default=None, help="cpu or cuda (default: cuda if available)")
     p.add_argument("--precision", default="auto", choices=("auto", "float32", "bfloat16"),
                    help="dtype of the network's largest products: auto (default) = bfloat16 on a CPU with "

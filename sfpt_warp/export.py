@@ -364,9 +364,9 @@ def export_rigged_glb(
             influences chosen and fitted (least squares over the frames, at most ``FIT_FRAMES``
             evenly spaced ones; sum 1, ≥ 0) together with the joints' rigid motion in every frame
             (``fit_skin``: the animation's joint transforms then differ from the given part
-            transforms, by up to ~15–30° on the large parts); ``"weights"``: the influences alone,
-            the joints moving exactly as the given transforms (``refit_weights``); ``"off"`` (or
-            False): renormalised truncation.
+            transforms, by 9–16° at the 99th percentile on a bundled body's large parts);
+            ``"weights"``: the influences alone, the joints moving exactly as the given
+            transforms (``refit_weights``); ``"off"`` (or False): renormalised truncation.
         targets: optional (T, N, 3) posed meshes the skin should reproduce (same units and axes
             as ``rest_vertices``), e.g. a transfer's result mapped back from the network's mesh;
             default: the LBS of ``rest_vertices`` with the full ``weights``.

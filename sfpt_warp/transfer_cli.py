@@ -140,6 +140,7 @@ def transfer_cli(args) -> int:
     fps = getattr(args, "fps", None)
     check_fps(fps, "--fps")
     influences = getattr(args, "influences", 4)
+    skin_fit = getattr(args, "skin_fit", "motion")
     preview = None if getattr(args, "preview", None) is None else Path(args.preview)
     if preview is not None:
         if preview.suffix.lower() != ".png":
@@ -179,7 +180,7 @@ def transfer_cli(args) -> int:
             res = pt.transfer(source_rest, frames[0], args.target, refine=args.refine,
                               up=up, front=front, check=args.check)
             t1 = time.perf_counter()
-            res.save(out, fps=fps or 30.0, influences=influences)
+            res.save(out, fps=fps or 30.0, influences=influences, refit=skin_fit)
             tim = ", ".join(f"{k[:-2]} {v:.1f} s" for k, v in res.timings.items())
             note = _glb_note(out, res.vertices, res.up, res.front, influences)
             _say(f"wrote {out} ({res.n_verts} vertices, {len(res.faces)} faces, 1 pose; {tim}; "
@@ -195,7 +196,7 @@ def transfer_cli(args) -> int:
                                     smooth=args.smooth, refine=args.refine, fps=fps or 30.0,
                                     up=up, front=front, check=args.check)
             t1 = time.perf_counter()
-            written = seq.save(out, influences=influences)
+            written = seq.save(out, influences=influences, refit=skin_fit)
             dt_write = time.perf_counter() - t1
             for p in written:
                 note = _glb_note(p, seq.vertices, seq.up, seq.front, influences)

@@ -88,6 +88,30 @@ def test_one_pose_obj_and_glb(files, tmp_path, capsys):
     assert np.linalg.norm(skin_glb(rig8)[-1] - api.vertices, axis=1).max() <= err4 + 1e-6
 
 
+def test_skin_fit_flag(files, tmp_path, capsys):
+    """--skin-fit motion (default) / weights / off: the GLB's skin lands on the transferred mesh
+    no farther in that order (measured on the files); weights and off animate the joints exactly
+    as the network's parts; a bad value is a usage error (exit 2)."""
+    api = PoseTransfer(files["model"], "cpu").transfer(files["rest"], files["pose"], files["target"])
+    errs = {}
+    for mode in ("motion", "weights", "off"):
+        out = tmp_path / f"{mode}.glb"
+        assert _run(files, "--skin-fit", mode, out=out) == 0
+        rig = load_rigged_glb(out)
+        errs[mode] = np.linalg.norm(skin_glb(rig)[-1] - api.vertices, axis=1).max()
+        if mode != "motion":  # joint j's world rotation at the keyframe = its part's rotation
+            from sfpt_warp.export import glb_joint_world_matrices
+
+            parts = [rig.json["nodes"][n]["extras"]["sfpt_part"] for n in rig.joint_nodes]
+            G = glb_joint_world_matrices(rig, 0.0)
+            np.testing.assert_allclose(G[:, :3, :3], api.rotations[parts], atol=1e-5)
+    assert errs["motion"] <= errs["weights"] + 1e-6 and errs["weights"] <= errs["off"] + 1e-6, errs
+    capsys.readouterr()
+    with pytest.raises(SystemExit) as e:
+        _run(files, "--skin-fit", "joints", out=tmp_path / "x.glb")
+    assert e.value.code == 2
+
+
 def test_precision_flag(files, tmp_path, capsys):
     """--precision float32 / bfloat16 give the API's results with that precision (the model line
     names it); bfloat16 differs from float32 by rounding only; a bad value is a usage error."""
