@@ -14,8 +14,8 @@ from dataclasses import dataclass
 
 import numpy as np
 
-__all__ = ["FIT_FRAMES", "MAX_SUBSETS", "ROUNDS", "SkinFit", "top_k_weights", "refit_weights", "fit_skin",
-           "skin_errors"]
+__all__ = ["FIT_FRAMES", "MAX_SUBSETS", "ROUNDS", "SkinFit", "fit_frames", "top_k_weights", "refit_weights",
+           "fit_skin", "skin_errors"]
 
 
 def top_k_weights(weights: np.ndarray, k: int = 4, min_weight: float = 0.0):
@@ -241,7 +241,8 @@ def skin_errors(v, w, c, r, t, *skins, targets=None) -> list[np.ndarray]:
     """Per skin (idx (N, k) parts, a (N, k) weights): (N,) the largest distance over the frames
     between it, moved by the parts' transforms (r, t), and the targets (T, N, 3) (default: the LBS
     with the full weights w (N, K)); one pass over the frames."""
-    return _errors(v, r, _offsets(c, r, t), _Targets(v, w, r, _offsets(c, r, t), targets), skins)
+    off = _offsets(c, r, t)
+    return _errors(v, r, off, _Targets(v, w, r, off, targets), skins)
 
 
 def _errors(v, r, off, y, skins) -> list[np.ndarray]:
@@ -294,7 +295,7 @@ def _fit_motions(v, idx, a, y, r, off, anchors, rho) -> tuple[np.ndarray, np.nda
         aj, p = a[rows, slot], v[rows]
         mine = np.einsum("tij,nj->tni", r[:, j], p) + off[:, j, None]  # (T, n, 3)
         q = y[:, rows] - s[:, rows] + aj[None, :, None] * mine
-        # q / a with weights ρ a²: written as a-weighted sums so that tiny weights divide nothing
+        # onto q / a with weights ρ a² (a > 0 here: a tiny weight is a far point of tiny weight)
         P = np.concatenate([np.broadcast_to(p, (n_frames,) + p.shape), np.broadcast_to(anchor_p[j], (n_frames, 6, 3))], 1)
         Q = np.concatenate([q / np.maximum(aj, 1e-12)[None, :, None], anchor_q[:, j]], 1)
         wts = np.concatenate([rho[:, rows] * aj[None] ** 2, np.full((n_frames, 6), ANCHOR_WEIGHT)], 1)
@@ -437,9 +438,13 @@ def fit_skin(v, w, c, r, t, idx, w_top, reg: float = 1e-4, targets=None, rounds:
         r_out[fr], off_out[fr], _, _ = rounds_on(fr, parts[sub], a[sub], False, (r_out[fr], off_out[fr]),
                                                  BETWEEN_ROUNDS)
     # per frame, the fitted motions only where they beat the network's (with the final weights)
-    worse = _frame_errors(v, r_out, off_out, tg, (parts, a)) > _frame_errors(v, r, off0, tg, (parts, a))
-    r_out[worse], off_out[worse] = r[worse], off0[worse]
-    (err,) = _errors(v, r_out, off_out, tg, [(parts, a)])
+    err = np.zeros(len(v))
+    for f in range(n_frames):
+        d_fit = np.linalg.norm(_skin(v, r_out[f], off_out[f], parts, a) - tg[f], axis=1)
+        d_net = np.linalg.norm(_skin(v, r[f], off0[f], parts, a) - tg[f], axis=1)
+        if d_net.max() < d_fit.max():
+            r_out[f], off_out[f], d_fit = r[f], off0[f], d_net
+        np.maximum(err, d_fit, out=err)
     if err.max() >= err0.max():
         return SkinFit(parts0, a0, r, t, err0, False)
     t_out = off_out - c + np.einsum("tkij,kj->tki", r_out, c)
