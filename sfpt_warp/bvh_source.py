@@ -3,7 +3,7 @@
 A BVH file holds a skeleton and its motion but no mesh, and the network transfers poses between
 meshes. So the clip is retargeted onto the anny body model by bone directions
 (``sfpt_warp.rig.retarget``: CMU and Bandai Namco skeletons, the ones the network was trained
-with) and anny's reference body (its default phenotype, the body the training motion bank is
+with, and Mixamo's rig, the names of most BVH exported from Mixamo) and anny's reference body (its default phenotype, the body the training motion bank is
 retargeted onto) is skinned in every frame. The source's rest is that body in anny's A-pose.
 
 Frames keep the clip's root motion (the hips' travel in the body's leg lengths, from the clip's
@@ -77,7 +77,7 @@ def bvh_source(path: str | os.PathLike, fps: float | None = None, model=None) ->
     """Pose anny's reference body with every sampled frame of a BVH clip.
 
     Args:
-        path: a .bvh file with a CMU or Bandai Namco skeleton (+Y up).
+        path: a .bvh file with a CMU, Bandai Namco or Mixamo skeleton (+Y up).
         fps: the rate to sample it at, in integer frame steps of the file's rate (the nearest
             step; default: at most 30 fps, e.g. CMU's 120 → 30); the step actually used sets
             ``BvhSource.fps``.

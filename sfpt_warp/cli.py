@@ -74,7 +74,7 @@ frames are given: name_0000.obj, ...) or .glb (a skinned, animated glTF 2.0 asse
     p.add_argument(
         "--source-posed", required=True, nargs="+",
         help="source in the pose(s) to transfer: mesh file(s), a folder of frames, an animated glTF, or a "
-             "BVH clip (CMU or Bandai Namco skeleton: posed on anny's reference body; needs the data extra)",
+             "BVH clip (CMU, Bandai Namco or Mixamo skeleton: posed on anny's reference body; needs the data extra)",
     )
     p.add_argument("--target", required=True, help="target character at rest (mesh file)")
     p.add_argument("--out", required=True, help="output file (.obj, .ply, .glb)")

@@ -30,19 +30,46 @@ for side, x in (("L", 1.0), ("R", -1.0)):
     ]
 ROOT_CHANNELS = "6 Xposition Yposition Zposition Zrotation Xrotation Yrotation"
 
+# The same body as a Mixamo rig (three spine joints, HeadTop_End and LeftToe_End as joints, no
+# fingers), in centimetres, every name under the "mixamorig:" namespace; MIXAMO_ROLES names the
+# joints walk_bvh moves.
+MIXAMO_JOINTS = [
+    ("Hips", None, (0.0, 95.0, 0.0)), ("Spine", "Hips", (0.0, 10.0, 0.0)), ("Spine1", "Spine", (0.0, 10.0, 0.0)),
+    ("Spine2", "Spine1", (0.0, 10.0, 0.0)), ("Neck", "Spine2", (0.0, 25.0, 0.0)), ("Head", "Neck", (0.0, 10.0, 0.0)),
+    ("HeadTop_End", "Head", (0.0, 15.0, 0.0)), ("HeadTop_End_End", "HeadTop_End", (0.0, 1.0, 0.0)),
+]
+for side, x in (("Left", 1.0), ("Right", -1.0)):
+    MIXAMO_JOINTS += [
+        (f"{side}Shoulder", "Spine2", (5 * x, 20.0, 0.0)), (f"{side}Arm", f"{side}Shoulder", (12 * x, 0.0, 0.0)),
+        (f"{side}ForeArm", f"{side}Arm", (28 * x, 0.0, 0.0)), (f"{side}Hand", f"{side}ForeArm", (25 * x, 0.0, 0.0)),
+        (f"{side}Hand_End", f"{side}Hand", (8 * x, 0.0, 0.0)),
+        (f"{side}UpLeg", "Hips", (9 * x, -5.0, 0.0)), (f"{side}Leg", f"{side}UpLeg", (0.0, -42.0, 0.0)),
+        (f"{side}Foot", f"{side}Leg", (0.0, -42.0, 0.0)), (f"{side}ToeBase", f"{side}Foot", (0.0, -6.0, 12.0)),
+        (f"{side}Toe_End", f"{side}ToeBase", (0.0, 0.0, 5.0)), (f"{side}Toe_End_End", f"{side}Toe_End", (0.0, 0.0, 1.0)),
+    ]
+MIXAMO_JOINTS = [(f"mixamorig:{n}", None if p is None else f"mixamorig:{p}", o) for n, p, o in MIXAMO_JOINTS]
+MIXAMO_ROLES = {"Hips": "mixamorig:Hips", "UpperLeg_L": "mixamorig:LeftUpLeg", "UpperLeg_R": "mixamorig:RightUpLeg",
+                "LowerLeg_L": "mixamorig:LeftLeg", "LowerLeg_R": "mixamorig:RightLeg",
+                "UpperArm_L": "mixamorig:LeftArm", "UpperArm_R": "mixamorig:RightArm"}
 
-def walk_bvh(n_frames: int = 24, fps: float = 30.0, speed: float = 1.2) -> str:
-    """A BVH text: the hips travel +Z at ``speed`` m/s, thighs swing ±25°, knees bend, arms down."""
+
+def walk_bvh(n_frames: int = 24, fps: float = 30.0, speed: float = 1.2, joints=JOINTS, roles=None,
+             unit: float = 1.0) -> str:
+    """A BVH text: the hips travel +Z at ``speed`` m/s, thighs swing ±25°, knees bend, arms down.
+    ``joints``: (name, parent, offset) in file units (``unit`` metres each); ``roles``: the file's
+    names of the moved joints (default the Bandai names of JOINTS)."""
+    roles = roles or {n: n for n in ("Hips", "UpperLeg_L", "UpperLeg_R", "LowerLeg_L", "LowerLeg_R",
+                                     "UpperArm_L", "UpperArm_R")}
     kids: dict = {}
-    for name, parent, _ in JOINTS:
+    for name, parent, _ in joints:
         kids.setdefault(parent, []).append(name)
-    offsets = {n: o for n, _, o in JOINTS}
+    offsets = {n: o for n, _, o in joints}
     order: list[str] = []
     lines = ["HIERARCHY"]
 
     def emit(name: str, depth: int) -> None:
         pad = "  " * depth
-        if name.endswith("_End"):
+        if name not in kids:  # a leaf: an End Site
             offset = " ".join(map(str, offsets[name]))
             lines.extend([f"{pad}End Site", f"{pad}{{", f"{pad}  OFFSET {offset}", f"{pad}}}"])
             return
@@ -55,15 +82,16 @@ def walk_bvh(n_frames: int = 24, fps: float = 30.0, speed: float = 1.2) -> str:
             emit(k, depth + 1)
         lines.append(f"{pad}}}")
 
-    emit("Hips", 0)
+    emit(roles["Hips"], 0)
     lines += ["MOTION", f"Frames: {n_frames}", f"Frame Time: {1.0 / fps:.8f}"]
     for f in range(n_frames):
         ph = 2 * math.pi * f / 16
         rot = {n: [0.0, 0.0, 0.0] for n in order}  # Z, X, Y degrees
-        rot["UpperLeg_L"][1], rot["UpperLeg_R"][1] = -25 * math.sin(ph), 25 * math.sin(ph)
-        rot["LowerLeg_L"][1], rot["LowerLeg_R"][1] = 30 * max(0.0, math.sin(ph)), 30 * max(0.0, -math.sin(ph))
-        rot["UpperArm_L"][0], rot["UpperArm_R"][0] = -70.0, 70.0  # T-pose arms down by the sides
-        vals = [0.0, 0.95, speed * f / fps] + rot["Hips"]
+        rot[roles["UpperLeg_L"]][1], rot[roles["UpperLeg_R"]][1] = -25 * math.sin(ph), 25 * math.sin(ph)
+        rot[roles["LowerLeg_L"]][1] = 30 * max(0.0, math.sin(ph))
+        rot[roles["LowerLeg_R"]][1] = 30 * max(0.0, -math.sin(ph))
+        rot[roles["UpperArm_L"]][0], rot[roles["UpperArm_R"]][0] = -70.0, 70.0  # T-pose arms down by the sides
+        vals = [0.0, 0.95 / unit, speed * f / fps / unit] + rot[roles["Hips"]]
         for n in order[1:]:
             vals += rot[n]
         lines.append(" ".join(f"{v:.6f}" for v in vals))
@@ -106,6 +134,21 @@ def test_the_clip_poses_anny_and_keeps_its_travel(walk, anny):
     half = bvh_source(walk, fps=15.0)
     assert half.fps == 15.0 and len(half.frames) == 12
     np.testing.assert_allclose(half.frames[1], src.frames[2], atol=1e-9)
+
+
+def test_a_mixamo_clip_is_read(tmp_path, anny):
+    """The same walk on a Mixamo rig ("mixamorig:" names, centimetres, three spine joints, no
+    fingers: the hands point at their End Sites): read as a Mixamo skeleton, it poses anny exactly
+    as the Bandai-named walk does (same bone directions, same travel in leg lengths)."""
+    from sfpt_warp.bvh_source import bvh_source
+
+    bandai, mixamo = tmp_path / "bandai.bvh", tmp_path / "mixamo.bvh"
+    bandai.write_text(walk_bvh())
+    mixamo.write_text(walk_bvh(joints=MIXAMO_JOINTS, roles=MIXAMO_ROLES, unit=0.01))
+    a, b = bvh_source(bandai), bvh_source(mixamo)
+    assert b.skeleton == "mixamo" and b.frames.shape == a.frames.shape
+    h = np.ptp(a.rest[:, 1])
+    assert np.linalg.norm(b.frames - a.frames, axis=-1).max() < 1e-6 * h
 
 
 def test_cli_transfers_the_walk_and_refuses_what_does_not_fit(walk, anny, tmp_path, capsys):

@@ -15,7 +15,10 @@ How ``A_c`` is chosen, bone by bone from the root down (numpy, float64, vectoris
     vector up (a blend of hip and shoulder lines, all shoulder line at the chest);
   - upper arms and thighs: a twist that puts the elbow / knee bend in the source's bend plane
     (blended in from 6° to 24° of source bend; a straight limb keeps the parent's twist);
-- unmapped bones (fingers for Bandai Namco): ``A_c = A_parent`` (they follow rigidly).
+- unmapped bones (fingers for Bandai Namco, hands for a Mixamo rig without fingers):
+  ``A_c = A_parent`` (they follow rigidly).
+
+Skeletons read: CMU (two converters' names), Bandai Namco, Mixamo (``skeleton``).
 Known gaps: head and wrist twists (yaw of the head, palm roll) are not transferred, only directions.
 
 Root position: ``root_height[f]`` is the source's hip height above its floor minus its standing hip
@@ -110,8 +113,46 @@ BANDAI_LANDMARKS = {
     "up": ("Hips", "Chest"),
     "leg_l": ("UpperLeg_L", "LowerLeg_L", "Foot_L"), "leg_r": ("UpperLeg_R", "LowerLeg_R", "Foot_R"),
 }
-# Skeleton kinds: the joints that identify them, their bone map and landmarks.
+# Mixamo's rig (Adobe's auto-rigger, the names of most BVH exported from its FBX files; the
+# "mixamorig:" namespace is dropped on reading, see ``skeleton``). Its three spine joints stand for
+# anny's three trunk bones; its hands carry the middle finger and the thumb when it has fingers
+# (MIXAMO_OPTIONAL: a rig without them points the hands at their End Sites, or they follow the
+# forearms).
+MIXAMO_MAP = {
+    "LHipJoint": ("Hips", "LeftUpLeg"), "LeftUpLeg": ("LeftUpLeg", "LeftLeg"),
+    "LeftLeg": ("LeftLeg", "LeftFoot"), "LeftFoot": ("LeftFoot", "LeftToeBase"),
+    "LeftToeBase": ("LeftToeBase", "LeftToe_End"),
+    "RHipJoint": ("Hips", "RightUpLeg"), "RightUpLeg": ("RightUpLeg", "RightLeg"),
+    "RightLeg": ("RightLeg", "RightFoot"), "RightFoot": ("RightFoot", "RightToeBase"),
+    "RightToeBase": ("RightToeBase", "RightToe_End"),
+    "LowerBack": ("Spine", "Spine1"), "Spine": ("Spine1", "Spine2"), "Spine1": ("Spine2", "Neck"),
+    "Neck": ("Neck", "Head"), "Neck1": ("Neck", "Head"), "Head": ("Head", "HeadTop_End"),
+    "LeftShoulder": ("LeftShoulder", "LeftArm"), "LeftArm": ("LeftArm", "LeftForeArm"),
+    "LeftForeArm": ("LeftForeArm", "LeftHand"), "LeftHand": ("LeftHand", "LeftHandMiddle1"),
+    "LeftFingerBase": ("LeftHandMiddle1", "LeftHandMiddle2"),
+    "LeftHandFinger1": ("LeftHandMiddle2", "LeftHandMiddle3"), "LThumb": ("LeftHandThumb1", "LeftHandThumb2"),
+    "RightShoulder": ("RightShoulder", "RightArm"), "RightArm": ("RightArm", "RightForeArm"),
+    "RightForeArm": ("RightForeArm", "RightHand"), "RightHand": ("RightHand", "RightHandMiddle1"),
+    "RightFingerBase": ("RightHandMiddle1", "RightHandMiddle2"),
+    "RightHandFinger1": ("RightHandMiddle2", "RightHandMiddle3"), "RThumb": ("RightHandThumb1", "RightHandThumb2"),
+}
+# Bones a Mixamo rig may lack the joints of: their stand-in (an End Site; None: the bone follows
+# its parent) where the joints named in MIXAMO_MAP are missing.
+MIXAMO_OPTIONAL = {
+    "LeftHand": ("LeftHand", "LeftHand_End"), "RightHand": ("RightHand", "RightHand_End"),
+    "LeftToeBase": ("LeftToeBase", "LeftToeBase_End"), "RightToeBase": ("RightToeBase", "RightToeBase_End"),
+    "Head": ("Head", "Head_End"), "LeftFingerBase": None, "LeftHandFinger1": None, "LThumb": None,
+    "RightFingerBase": None, "RightHandFinger1": None, "RThumb": None,
+}
+MIXAMO_LANDMARKS = {
+    "hip_line": ("RightUpLeg", "LeftUpLeg"), "shoulder_line": ("RightArm", "LeftArm"),
+    "up": ("Hips", "Spine2"),
+    "leg_l": ("LeftUpLeg", "LeftLeg", "LeftFoot"), "leg_r": ("RightUpLeg", "RightLeg", "RightFoot"),
+}
+# Skeleton kinds, tried in this order: the joints that identify them, their bone map and
+# landmarks (Mixamo before CMU: its names include CMU's identifying ones, not the other way round).
 SKELETONS = {
+    "mixamo": ({"Hips", "Spine2", "LeftUpLeg", "LeftForeArm", "RightForeArm", "Neck"}, MIXAMO_MAP, MIXAMO_LANDMARKS),
     "cmu": ({"Hips", "LeftUpLeg", "RightUpLeg", "LeftArm", "Spine1"}, CMU_MAP, CMU_LANDMARKS),
     "cmu131": ({"Hips", "LeftHip", "LeftKnee", "LeftCollar", "Chest2"}, CMU131_MAP, CMU131_LANDMARKS),
     "bandai": ({"Hips", "UpperLeg_L", "UpperLeg_R", "UpperArm_L", "Chest"}, BANDAI_MAP, BANDAI_LANDMARKS),
@@ -198,15 +239,35 @@ def frame_from(primary: np.ndarray, secondary: np.ndarray) -> np.ndarray:
 
 # ---------------------------------------------------------------------------------------------
 
-def skeleton_kind(clip: BvhClip) -> str:
-    """'cmu', 'cmu131' or 'bandai' from the joint names; InputError otherwise."""
+def skeleton(clip: BvhClip) -> tuple[str, BvhClip, dict, dict]:
+    """The clip's skeleton kind ('mixamo', 'cmu', 'cmu131' or 'bandai'), the clip with its joint
+    names' namespace dropped ("mixamorig:LeftArm" → "LeftArm"), and the kind's bone map (only the
+    optional bones the file has) and landmarks. InputError for joint names of no known kind."""
+    plain = [n.rsplit(":", 1)[-1] for n in clip.names]
+    if plain != list(clip.names):
+        clip = BvhClip(plain, clip.parents, clip.offsets, clip.channels, clip.channel_start, clip.motion,
+                       clip.frame_time, clip.path)
     names = set(clip.names)
-    for kind, (required, _, _) in SKELETONS.items():
+    for kind, (required, mapping, landmarks) in SKELETONS.items():
         if required <= names:
-            return kind
+            if kind == "mixamo":
+                mapping = dict(mapping)
+                for bone, stand_in in MIXAMO_OPTIONAL.items():
+                    if not set(mapping[bone]) <= names:
+                        if stand_in is not None and set(stand_in) <= names:
+                            mapping[bone] = stand_in
+                        else:
+                            del mapping[bone]
+            return kind, clip, mapping, landmarks
     raise InputError(
-        "unknown skeleton: expected CMU (Hips, LeftUpLeg, ... or LeftHip, LeftKnee, ...) or "
-        "Bandai Namco (UpperLeg_L, ...) joint names", clip.path)
+        "unknown skeleton: expected Mixamo (Hips, Spine2, LeftForeArm, ...; any 'mixamorig:' prefix), "
+        "CMU (Hips, LeftUpLeg, ... or LeftHip, LeftKnee, ...) or Bandai Namco (UpperLeg_L, ...) joint names",
+        clip.path)
+
+
+def skeleton_kind(clip: BvhClip) -> str:
+    """'mixamo', 'cmu', 'cmu131' or 'bandai' from the joint names; InputError otherwise."""
+    return skeleton(clip)[0]
 
 
 def source_directions(clip: BvhClip, pos: np.ndarray, rot: np.ndarray, a: str, b: str) -> np.ndarray:
@@ -243,7 +304,7 @@ def retarget(
     bone_names: list[str] = ANNY_CMU_BONES,
     heading: str = "first",
 ) -> Retargeted:
-    """Retarget a CMU or Bandai Namco clip onto anny's cmu_mb rig.
+    """Retarget a CMU, Bandai Namco or Mixamo clip onto anny's cmu_mb rig.
 
     Args:
         clip: a parsed BVH (``sfpt_warp.rig.bvh.read_bvh``), +Y up.
@@ -256,7 +317,7 @@ def retarget(
     Returns:
         ``Retargeted`` (float64).
     """
-    _, mapping, landmarks = SKELETONS[skeleton_kind(clip)]
+    _, clip, mapping, landmarks = skeleton(clip)
     pos_file, rot_file = forward_kinematics(clip)
     F = clip.n_frames
     pos = pos_file @ Y_UP_TO_ANNY.T                    # (F, Js, 3) anny axes, file units
@@ -347,7 +408,7 @@ def mapped_source_directions(clip: BvhClip, bone_names: list[str] = ANNY_CMU_BON
                              heading: str = "first") -> dict[str, np.ndarray]:
     """The source directions (F, 3) per mapped anny bone, in anny world after ``heading`` — the
     targets ``retarget`` aligns the bones to (for tests and diagnostics)."""
-    _, mapping, landmarks = SKELETONS[skeleton_kind(clip)]
+    _, clip, mapping, landmarks = skeleton(clip)
     pos_file, rot_file = forward_kinematics(clip)
     M = Y_UP_TO_ANNY
     if heading == "first":
