@@ -47,6 +47,7 @@ def top_k_weights(weights: np.ndarray, k: int = 4, min_weight: float = 0.0):
 FIT_FRAMES = 64  # longer animations: the weights are fitted on this many evenly spaced frames
 MAX_SUBSETS = 128  # the refit tries every k-subset of the top 2k parts when there are at most this many
 ROUNDS = 15  # fit_skin: rounds of (joint motions, then weights)
+WORST_FRAMES = 16  # fit_skin: a longer clip's frames the weights-only skin lands farthest on join the fit
 SEARCH_EVERY = 3  # fit_skin: every third round the weights' parts are chosen anew (else only re-solved)
 MINIMAX_POWER = 2.0  # fit_skin: a vertex counts (its error / the mean error)^this much in the motion fit
 ANCHOR_WEIGHT = 0.1  # fit_skin: weight of each of a joint's 6 anchor points (a vertex of weight a: a²)
@@ -346,7 +347,8 @@ def fit_skin(v, w, c, r, t, idx, w_top, reg: float = 1e-4, targets=None, rounds:
 
     A skinning decomposition in the manner of SSDR (Le & Deng 2012), started from the network:
     :func:`refit_weights` first (the weights for the network's transforms, on at most
-    :data:`FIT_FRAMES` evenly spaced frames), then ``rounds`` rounds of (1) every joint's rigid
+    :data:`FIT_FRAMES` evenly spaced frames; a longer clip's :data:`WORST_FRAMES` frames that skin
+    lands farthest on then join them), then ``rounds`` rounds of (1) every joint's rigid
     motion in every fitted frame for the current weights (:func:`_fit_motions`; the vertices
     weighted by their error squared relative to the mean, so the worst vertices pull hardest —
     the aim is the largest error, not the mean), (2) the weights for those motions, their parts
@@ -377,6 +379,10 @@ def fit_skin(v, w, c, r, t, idx, w_top, reg: float = 1e-4, targets=None, rounds:
     (err0,) = _errors(v, r, off0, tg, [(parts0, a0)])
     if rounds <= 0:
         return SkinFit(parts0, a0, r, t, err0, False)
+    if n_frames > len(fit):  # a long clip: its worst frames join the evenly spaced ones
+        per = _frame_errors(v, r, off0, tg, (parts0, a0))
+        others = np.setdiff1d(np.arange(n_frames), fit)
+        fit = np.union1d(fit, others[np.argsort(-per[others], kind="stable")[:WORST_FRAMES]])
     h = max(float(np.ptp(v[:, 1])), 1e-12)
     anchor_p, anchor_q = _anchors(c, r, off0, h)
     searchable = bool((w_top > 0).all())
