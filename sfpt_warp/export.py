@@ -362,7 +362,8 @@ def export_rigged_glb(
         refit: how the skin is made to land on the meshes it stands for (``targets``), in
             ``sfpt_warp.skin_influences``: ``"motion"`` (or True, the default): each vertex's
             influences chosen and fitted (least squares over the frames, at most ``FIT_FRAMES``
-            evenly spaced ones; sum 1, ≥ 0) together with the joints' rigid motion in every frame
+            evenly spaced ones and a long clip's worst; sum 1, ≥ 0) together with the joints'
+            rigid motion in every frame
             (``fit_skin``: the animation's joint transforms then differ from the given part
             transforms, by 9–16° at the 99th percentile on a bundled body's large parts);
             ``"weights"``: the influences alone, the joints moving exactly as the given
@@ -417,7 +418,8 @@ def export_rigged_glb(
         raise InputError(f"scale must be a positive number (metres per input unit), got {scale}", path)
     if node_pose not in ("rest", "first"):
         raise InputError(f"node_pose must be 'rest' or 'first', got {node_pose!r}", path)
-    refit = {True: "motion", False: "off"}.get(refit, refit) if isinstance(refit, bool) else refit
+    if isinstance(refit, bool):
+        refit = "motion" if refit else "off"
     if refit not in ("motion", "weights", "off"):
         raise InputError(f"refit must be 'motion', 'weights' or 'off' (or True / False), got {refit!r}", path)
     if targets is not None:
