@@ -130,12 +130,13 @@ def _choose_weights(v, w, y, r, off, idx, a, lam, search: bool) -> tuple[np.ndar
     yy = np.zeros(n)
     j_now = np.zeros(n)  # the current skin's squared error, − ||y||² like j below
     for f in range(len(y)):  # normal equations, accumulated frame by frame (memory N·2k·3 a frame)
+        yf = y[f]  # (a lazy target computes its LBS once)
         q = _part_moves(v, r[f], off[f], cand)
         A += q @ q.transpose(0, 2, 1)
-        b += np.einsum("nmi,ni->nm", q, y[f])
-        yy += np.einsum("ni,ni->n", y[f], y[f])
+        b += np.einsum("nmi,ni->nm", q, yf)
+        yy += np.einsum("ni,ni->n", yf, yf)
         s = _skin(v, r[f], off[f], idx, a)
-        j_now += np.einsum("ni,ni->n", s, s) - 2.0 * np.einsum("ni,ni->n", s, y[f])
+        j_now += np.einsum("ni,ni->n", s, s) - 2.0 * np.einsum("ni,ni->n", s, yf)
     tie = 1e-9 * (yy + 1e-30)  # a fit must be better than what it replaces by more than rounding
     if search:
         w_cand = np.take_along_axis(w, cand, axis=1)
@@ -243,17 +244,21 @@ def skin_errors(v, w, c, r, t, *skins, targets=None) -> list[np.ndarray]:
     between it, moved by the parts' transforms (r, t), and the targets (T, N, 3) (default: the LBS
     with the full weights w (N, K)); one pass over the frames."""
     off = _offsets(c, r, t)
-    return _errors(v, r, off, _Targets(v, w, r, off, targets), skins)
+    return [per_vertex for per_vertex, _ in _errors(v, r, off, _Targets(v, w, r, off, targets), skins)]
 
 
-def _errors(v, r, off, y, skins) -> list[np.ndarray]:
-    """skin_errors for motions (r, off) and a target sequence y (one per frame of r)."""
-    errs = [np.zeros(len(v)) for _ in skins]
+def _errors(v, r, off, y, skins, rows=None) -> list[tuple[np.ndarray, np.ndarray]]:
+    """Per skin (idx, a) moved by the motions (r, off): its largest distance to the targets y (a
+    sequence, one per frame of r; restricted to ``rows`` when given) per vertex (N,) and per frame
+    (T,), in one pass over the frames."""
+    out = [(np.zeros(len(v)), np.zeros(len(y))) for _ in skins]
     for f in range(len(y)):
-        yf = y[f]
-        for e, (idx, a) in zip(errs, skins):
-            np.maximum(e, np.linalg.norm(_skin(v, r[f], off[f], idx, a) - yf, axis=1), out=e)
-    return errs
+        yf = y[f] if rows is None else y[f][rows]
+        for (per_vertex, per_frame), (idx, a) in zip(out, skins):
+            d = np.linalg.norm(_skin(v, r[f], off[f], idx, a) - yf, axis=1)
+            np.maximum(per_vertex, d, out=per_vertex)
+            per_frame[f] = d.max()
+    return out
 
 
 # ------------------------------------------------------------------------ the joints' motion
@@ -376,11 +381,10 @@ def fit_skin(v, w, c, r, t, idx, w_top, reg: float = 1e-4, targets=None, rounds:
     fit = fit_frames(n_frames)
     parts0, a0, _ = refit_weights(v, w, c, r[fit], t[fit], idx, w_top, reg,
                                   targets=None if targets is None else tg.at(fit).stack())
-    (err0,) = _errors(v, r, off0, tg, [(parts0, a0)])
+    ((err0, per),) = _errors(v, r, off0, tg, [(parts0, a0)])
     if rounds <= 0:
         return SkinFit(parts0, a0, r, t, err0, False)
     if n_frames > len(fit):  # a long clip: its worst frames join the evenly spaced ones
-        per = _frame_errors(v, r, off0, tg, (parts0, a0))
         others = np.setdiff1d(np.arange(n_frames), fit)
         fit = np.union1d(fit, others[np.argsort(-per[others], kind="stable")[:WORST_FRAMES]])
     h = max(float(np.ptp(v[:, 1])), 1e-12)
@@ -432,12 +436,12 @@ def fit_skin(v, w, c, r, t, idx, w_top, reg: float = 1e-4, targets=None, rounds:
     carried_r = turn @ r[rest]
     carried_o = np.einsum("tkij,tkj->tki", turn, off0[rest] - off0[near]) + off_out[near]
     sub_skin = (parts[sub], a[sub])
-    e_net = _frame_errors(v_s, r[rest], off0[rest], tg.at(rest), sub_skin, sub)
-    e_car = _frame_errors(v_s, carried_r, carried_o, tg.at(rest), sub_skin, sub)
+    e_net = _errors(v_s, r[rest], off0[rest], tg.at(rest), [sub_skin], sub)[0][1]
+    e_car = _errors(v_s, carried_r, carried_o, tg.at(rest), [sub_skin], sub)[0][1]
     better = e_car < e_net
     r_out[rest] = np.where(better[:, None, None, None], carried_r, r[rest])
     off_out[rest] = np.where(better[:, None, None], carried_o, off0[rest])
-    goal = _frame_errors(v_s, r_out[fit], off_out[fit], tg.at(fit), sub_skin, sub).max()
+    goal = _errors(v_s, r_out[fit], off_out[fit], tg.at(fit), [sub_skin], sub)[0][1].max()
     todo = rest[np.minimum(e_car, e_net) > goal]
     for start in range(0, len(todo), FIT_FRAMES):
         fr = todo[start:start + FIT_FRAMES]
@@ -446,8 +450,9 @@ def fit_skin(v, w, c, r, t, idx, w_top, reg: float = 1e-4, targets=None, rounds:
     # per frame, the fitted motions only where they beat the network's (with the final weights)
     err = np.zeros(len(v))
     for f in range(n_frames):
-        d_fit = np.linalg.norm(_skin(v, r_out[f], off_out[f], parts, a) - tg[f], axis=1)
-        d_net = np.linalg.norm(_skin(v, r[f], off0[f], parts, a) - tg[f], axis=1)
+        yf = tg[f]
+        d_fit = np.linalg.norm(_skin(v, r_out[f], off_out[f], parts, a) - yf, axis=1)
+        d_net = np.linalg.norm(_skin(v, r[f], off0[f], parts, a) - yf, axis=1)
         if d_net.max() < d_fit.max():
             r_out[f], off_out[f], d_fit = r[f], off0[f], d_net
         np.maximum(err, d_fit, out=err)
@@ -455,17 +460,6 @@ def fit_skin(v, w, c, r, t, idx, w_top, reg: float = 1e-4, targets=None, rounds:
         return SkinFit(parts0, a0, r, t, err0, False)
     t_out = off_out - c + np.einsum("tkij,kj->tki", r_out, c)
     return SkinFit(parts, a, r_out, t_out, err, True)
-
-
-def _frame_errors(v, r, off, y, skin, rows=None) -> np.ndarray:
-    """(T,) per frame, the largest distance between the skin (idx, a) moved by (r, off) and the
-    targets y (a sequence of T (N, 3) arrays, restricted to ``rows`` when given)."""
-    idx, a = skin
-    out = np.zeros(len(y))
-    for f in range(len(y)):
-        yf = y[f] if rows is None else y[f][rows]
-        out[f] = np.linalg.norm(_skin(v, r[f], off[f], idx, a) - yf, axis=1).max()
-    return out
 
 
 def _motion_vertices(err: np.ndarray) -> np.ndarray:
