@@ -149,13 +149,15 @@ MIXAMO_LANDMARKS = {
     "up": ("Hips", "Spine2"),
     "leg_l": ("LeftUpLeg", "LeftLeg", "LeftFoot"), "leg_r": ("RightUpLeg", "RightLeg", "RightFoot"),
 }
-# Skeleton kinds, tried in this order: the joints that identify them, their bone map and
-# landmarks (Mixamo before CMU: its names include CMU's identifying ones, not the other way round).
+# Skeleton kinds, tried in this order: the joints that identify them, their bone map, landmarks
+# and optional bones (stand-ins where the file lacks a mapped joint; Mixamo before CMU: its names
+# include CMU's identifying ones, not the other way round).
 SKELETONS = {
-    "mixamo": ({"Hips", "Spine2", "LeftUpLeg", "LeftForeArm", "RightForeArm", "Neck"}, MIXAMO_MAP, MIXAMO_LANDMARKS),
-    "cmu": ({"Hips", "LeftUpLeg", "RightUpLeg", "LeftArm", "Spine1"}, CMU_MAP, CMU_LANDMARKS),
-    "cmu131": ({"Hips", "LeftHip", "LeftKnee", "LeftCollar", "Chest2"}, CMU131_MAP, CMU131_LANDMARKS),
-    "bandai": ({"Hips", "UpperLeg_L", "UpperLeg_R", "UpperArm_L", "Chest"}, BANDAI_MAP, BANDAI_LANDMARKS),
+    "mixamo": ({"Hips", "Spine2", "LeftUpLeg", "LeftForeArm", "RightForeArm", "Neck"}, MIXAMO_MAP, MIXAMO_LANDMARKS,
+               MIXAMO_OPTIONAL),
+    "cmu": ({"Hips", "LeftUpLeg", "RightUpLeg", "LeftArm", "Spine1"}, CMU_MAP, CMU_LANDMARKS, {}),
+    "cmu131": ({"Hips", "LeftHip", "LeftKnee", "LeftCollar", "Chest2"}, CMU131_MAP, CMU131_LANDMARKS, {}),
+    "bandai": ({"Hips", "UpperLeg_L", "UpperLeg_R", "UpperArm_L", "Chest"}, BANDAI_MAP, BANDAI_LANDMARKS, {}),
 }
 # The same landmarks on anny (bone heads).
 ANNY_LANDMARKS = {
@@ -248,16 +250,15 @@ def skeleton(clip: BvhClip) -> tuple[str, BvhClip, dict, dict]:
         clip = BvhClip(plain, clip.parents, clip.offsets, clip.channels, clip.channel_start, clip.motion,
                        clip.frame_time, clip.path)
     names = set(clip.names)
-    for kind, (required, mapping, landmarks) in SKELETONS.items():
+    for kind, (required, mapping, landmarks, optional) in SKELETONS.items():
         if required <= names:
-            if kind == "mixamo":
-                mapping = dict(mapping)
-                for bone, stand_in in MIXAMO_OPTIONAL.items():
-                    if not set(mapping[bone]) <= names:
-                        if stand_in is not None and set(stand_in) <= names:
-                            mapping[bone] = stand_in
-                        else:
-                            del mapping[bone]
+            mapping = dict(mapping)
+            for bone, stand_in in optional.items():  # joints the file lacks: the stand-in, or none
+                if not set(mapping[bone]) <= names:
+                    if stand_in is not None and set(stand_in) <= names:
+                        mapping[bone] = stand_in
+                    else:
+                        del mapping[bone]
             return kind, clip, mapping, landmarks
     raise InputError(
         "unknown skeleton: expected Mixamo (Hips, Spine2, LeftForeArm, ...; any 'mixamorig:' prefix), "
