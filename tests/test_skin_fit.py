@@ -125,7 +125,7 @@ def test_long_animation_with_a_cut_and_a_large_mesh(monkeypatch):
     monkeypatch.setattr(si, "FIT_FRAMES", 8)
     monkeypatch.setattr(si, "MOTION_VERTICES", 300)
     monkeypatch.setattr(si, "ROUNDS", 6)
-    v, w, c, r, t, meshes, _ = _sparse_truth(frames=30)
+    v, w, c, r, t, _, _ = _sparse_truth(frames=30)
     # a cut: the second half replays the first with the whole body turned 70° and moved
     turn = Rotation.from_euler("y", 70, degrees=True).as_matrix()
     o = c + t[:15] - np.einsum("tkij,kj->tki", r[:15], c)  # v ↦ R v + o
