@@ -68,19 +68,26 @@ def _offsets(c, r, t) -> np.ndarray:
 
 def _full_lbs(v, w, r, off) -> np.ndarray:
     """(N, 3) one frame (r (K, 3, 3), off (K, 3)) of the LBS with the full weights w (N, K):
-    ``(Σ_k w_k R_k) v + Σ_k w_k o_k`` (two products: no (N, K, 3) intermediate)."""
-    M = (w @ r.reshape(len(r), 9)).reshape(-1, 3, 3)
-    return np.einsum("nij,nj->ni", M, v) + w @ off
-
-
-def _part_moves(v, r, off, idx) -> np.ndarray:
-    """(N, k, 3): where the parts idx (N, k) move each vertex, ``R_k v + o_k``, in one frame."""
-    return np.einsum("nmij,nj->nmi", r[idx], v) + off[idx]
+    ``(Σ_k w_k R_k) v + Σ_k w_k o_k`` (two products: no (N, K, 3) intermediate). (T, N, 3) for
+    T frames (r (T, K, 3, 3), off (T, K, 3)): one product ``[w_k v, w_k] (N, 4K) · [R_k | o_k]
+    (4K, 3T)`` for all of them (a view of a vertex-major (N, T, 3) array)."""
+    if r.ndim == 3:
+        M = (w @ r.reshape(len(r), 9)).reshape(-1, 3, 3)
+        return np.einsum("nij,nj->ni", M, v) + w @ off
+    n_frames, K = off.shape[:2]
+    motion = np.concatenate([r, off[..., None]], axis=-1)  # (T, K, 3, 4)
+    X = (w[:, :, None] * np.concatenate([v, np.ones((len(v), 1))], axis=1)[:, None, :]).reshape(len(v), 4 * K)
+    out = (X @ motion.transpose(1, 3, 0, 2).reshape(4 * K, 3 * n_frames)).reshape(len(v), n_frames, 3)
+    return np.swapaxes(out, 0, 1)
 
 
 def _skin(v, r, off, idx, a) -> np.ndarray:
-    """(N, 3) one frame of the k-influence skin (parts idx (N, k), weights a (N, k))."""
-    return np.einsum("nm,nmi->ni", a, _part_moves(v, r, off, idx))
+    """(N, 3) one frame of the k-influence skin (parts idx (N, k), weights a (N, k)), or (T, N, 3)
+    for T frames (as :func:`_full_lbs`): the LBS of its weights scattered into (N, K) (two matrix
+    products, faster than gathering k moves)."""
+    n, K = len(v), r.shape[-3]
+    dense = np.bincount((np.arange(n)[:, None] * K + idx).ravel(), a.ravel(), n * K).reshape(n, K)
+    return _full_lbs(v, dense, r, off)
 
 
 class _Targets:
@@ -106,7 +113,9 @@ class _Targets:
 
     def stack(self) -> np.ndarray:
         """(len, N, 3) all of them in one array."""
-        return self.given[self.frames] if self.given is not None else np.stack([self[i] for i in range(len(self))])
+        if self.given is not None:
+            return self.given[self.frames]
+        return _full_lbs(self.v, self.w, self.r[self.frames], self.off[self.frames])
 
 
 def _choose_weights(v, w, y, r, off, idx, a, lam, search: bool) -> tuple[np.ndarray, np.ndarray]:
@@ -125,18 +134,8 @@ def _choose_weights(v, w, y, r, off, idx, a, lam, search: bool) -> tuple[np.ndar
     m = min(2 * k, w.shape[1])
     search = search and m > k and comb(m, k) <= MAX_SUBSETS
     cand = np.argsort(-w, axis=1, kind="stable")[:, :m] if search else idx
-    A = np.zeros((n, cand.shape[1], cand.shape[1]))
-    b = np.zeros((n, cand.shape[1]))
-    yy = np.zeros(n)
-    j_now = np.zeros(n)  # the current skin's squared error, − ||y||² like j below
-    for f in range(len(y)):  # normal equations, accumulated frame by frame (memory N·2k·3 a frame)
-        yf = y[f]  # (a lazy target computes its LBS once)
-        q = _part_moves(v, r[f], off[f], cand)
-        A += q @ q.transpose(0, 2, 1)
-        b += np.einsum("nmi,ni->nm", q, yf)
-        yy += np.einsum("ni,ni->n", yf, yf)
-        s = _skin(v, r[f], off[f], idx, a)
-        j_now += np.einsum("ni,ni->n", s, s) - 2.0 * np.einsum("ni,ni->n", s, yf)
+    ((A, b), (A_now, b_now)), yy = _normal_equations(v, y, r, off, [cand, idx])
+    j_now = np.einsum("ni,nij,nj->n", a, A_now, a) - 2.0 * (a * b_now).sum(1)  # the current skin's, − ||y||²
     tie = 1e-9 * (yy + 1e-30)  # a fit must be better than what it replaces by more than rounding
     if search:
         w_cand = np.take_along_axis(w, cand, axis=1)
@@ -152,6 +151,42 @@ def _choose_weights(v, w, y, r, off, idx, a, lam, search: bool) -> tuple[np.ndar
         better = j < best_j - tie
         best_j[better], best_idx[better], best_a[better] = j[better], cand[:, S][better], a_s[better]
     return best_idx, best_a
+
+
+def _normal_equations(v, y, r, off, sets) -> tuple[list[tuple[np.ndarray, np.ndarray]], np.ndarray]:
+    """The least-squares terms of every vertex's blend over the frames y (a sequence of T (N, 3)
+    meshes) with the parts' motions (r (T, K, 3, 3), off (T, K, 3)): per part set S (N, m) of
+    ``sets``, A (N, m, m) = ``Σ_t q_j(t) · q_l(t)`` and b (N, m) = ``Σ_t q_j(t) · y(t)`` where
+    ``q_j(t) = R_j v + o_j`` (j, l ∈ S); and yy (N,) = ``Σ_t ||y(t)||²``.
+    With ``M_j(t) = [R_j | o_j]`` and ``ṽ = (v, 1)``: ``q_j · q_l = ṽᵀ (Σ_t M_jᵀ M_l) ṽ`` and
+    ``q_j · y = (Σ_t yᵀ M_j) ṽ`` — a (K, K, 4, 4) sum over the frames and one matrix product
+    (N, 3T) · (3T, 4K), not T passes over (N, m, 3) moves."""
+    n, K = len(v), off.shape[1]
+    vh = np.concatenate([v, np.ones((n, 1))], axis=1)
+    G = np.zeros((K, K, 4, 4))
+    B = np.zeros((n, K, 4))
+    yy = np.zeros(n)
+    frames = getattr(y, "frames", np.arange(len(y)))
+    for lo in range(0, len(y), FIT_FRAMES):  # chunks of frames (memory ~N·3 a frame)
+        fr = np.arange(lo, min(lo + FIT_FRAMES, len(y)))
+        yc = y.at(frames[fr]).stack() if isinstance(y, _Targets) else np.asarray(y[lo:lo + len(fr)])
+        M = np.concatenate([r[fr], off[fr][..., None]], axis=-1)  # (t, K, 3, 4)
+        G += np.einsum("tjia,tlib->jlab", M, M)
+        B += (np.swapaxes(yc, 0, 1).reshape(n, -1) @ M.transpose(0, 2, 1, 3).reshape(-1, 4 * K)).reshape(n, K, 4)
+        yy += np.einsum("tni,tni->n", yc, yc)
+    b_all = np.einsum("nka,na->nk", B, vh)  # (N, K)
+    out = []
+    for S in sets:
+        m = S.shape[1]
+        A = np.empty((n, m, m))
+        pair = (S[:, :, None] * K + S[:, None, :]).reshape(n, m * m)
+        G_flat = G.transpose(2, 3, 0, 1).reshape(16, K * K)
+        for lo in range(0, n, 2048):  # ṽᵀ G_jl ṽ for every part pair, a block of vertices at a time
+            hi = min(lo + 2048, n)
+            vv = (vh[lo:hi, :, None] * vh[lo:hi, None, :]).reshape(hi - lo, 16)
+            A[lo:hi] = np.take_along_axis(vv @ G_flat, pair[lo:hi], axis=1).reshape(hi - lo, m, m)
+        out.append((A, np.take_along_axis(b_all, S, axis=1)))
+    return out, yy
 
 
 def _regulariser(v, n_frames: int, reg: float) -> float:
@@ -252,26 +287,28 @@ def _errors(v, r, off, y, skins, rows=None) -> list[tuple[np.ndarray, np.ndarray
     sequence, one per frame of r; restricted to ``rows`` when given) per vertex (N,) and per frame
     (T,), in one pass over the frames."""
     out = [(np.zeros(len(v)), np.zeros(len(y))) for _ in skins]
-    for f in range(len(y)):
-        yf = y[f] if rows is None else y[f][rows]
+    for lo in range(0, len(y), FIT_FRAMES):  # chunks of frames: one product each (memory ~T·N·3 a chunk)
+        fr = np.arange(lo, min(lo + FIT_FRAMES, len(y)))
+        yc = y.at(y.frames[fr]).stack()
+        yc = yc if rows is None else yc[:, rows]
         for (per_vertex, per_frame), (idx, a) in zip(out, skins):
-            d = np.linalg.norm(_skin(v, r[f], off[f], idx, a) - yf, axis=1)
-            np.maximum(per_vertex, d, out=per_vertex)
-            per_frame[f] = d.max()
+            d = np.linalg.norm(_skin(v, r[fr], off[fr], idx, a) - yc, axis=-1)
+            np.maximum(per_vertex, d.max(0), out=per_vertex)
+            per_frame[fr] = d.max(1)
     return out
 
 
 # ------------------------------------------------------------------------ the joints' motion
 
 
-def _rigid_fit(P, Q, wts):
-    """Weighted rigid fit batched over frames: P (T, n, 3), Q (T, n, 3), wts (T, n) ≥ 0 (rows
-    with positive sum) → R (T, 3, 3) proper rotations, o (T, 3) minimising ``Σ wts ||R p + o − q||²``
-    (Kabsch; the reflection fixed by the sign of the last singular vector)."""
-    W = wts.sum(-1, keepdims=True)
-    pb = np.einsum("tn,tni->ti", wts, P) / W
-    qb = np.einsum("tn,tni->ti", wts, Q) / W
-    H = np.einsum("tn,tni,tnj->tij", wts, P - pb[:, None], Q - qb[:, None])
+def _kabsch(W, sp, sq, S):
+    """Weighted rigid fits batched over frames from their moments: W (T,) > 0 the weights' sums,
+    sp, sq (T, 3) the weighted sums of the points p and of their targets q, S (T, 3, 3) the
+    weighted sum of p qᵀ → R (T, 3, 3) proper rotations, o (T, 3) minimising ``Σ w ||R p + o − q||²``
+    (Kabsch on ``H = S − sp sqᵀ / W``; the reflection fixed by the sign of the last singular
+    vector). Moments about points near the data keep H free of cancellation."""
+    pb, qb = sp / W[:, None], sq / W[:, None]
+    H = S - sp[:, :, None] * qb[:, None, :]
     U, _, Vt = np.linalg.svd(H)
     V = np.swapaxes(Vt, -1, -2)
     d = np.sign(np.linalg.det(V @ np.swapaxes(U, -1, -2)))
@@ -280,18 +317,30 @@ def _rigid_fit(P, Q, wts):
     return R, qb - np.einsum("tij,tj->ti", R, pb)
 
 
+def _move(p, r, o) -> np.ndarray:
+    """(n, T, 3) the points p (n, 3) moved by T motions (r (T, 3, 3), o (T, 3)), vertex-major,
+    as one matrix product."""
+    n_frames = len(r)
+    return (p @ r.transpose(2, 0, 1).reshape(3, 3 * n_frames)).reshape(len(p), n_frames, 3) + o
+
+
 def _fit_motions(v, idx, a, y, r, off, anchors, rho) -> tuple[np.ndarray, np.ndarray]:
     """One sweep of the joints' rigid motions for fixed influences (parts idx (N, k), weights
     a (N, k)), batched over the frames y (T, N, 3): part by part (Gauss–Seidel, as in Le & Deng's
     SSDR), the motion of part j minimises ``Σ_i ρ_i ||a_ij (R_j v_i + o_j) − q_i||²`` where q_i =
     y_i − (the skin's other parts) — a weighted rigid fit of v_i onto q_i / a_ij with weights
-    ρ_i a_ij² — plus the part's anchors (P (K, 6, 3) points and Q (T, K, 6, 3) where the network's
-    transform puts them, weight :data:`ANCHOR_WEIGHT` each), which hold a part its vertices do not
-    pin down near the network's motion. ρ (T, N): the vertices' weights in the fit.
+    ρ_i a_ij² (so the moments need ``ρ a q``, no division) — plus the part's anchors (P (K, 6, 3)
+    points and Q (T, K, 6, 3) where the network's transform puts them, weight
+    :data:`ANCHOR_WEIGHT` each), which hold a part its vertices do not pin down near the network's
+    motion. ρ (T, N): the vertices' weights in the fit. The moments are taken about the anchors'
+    centres (the part centre, and where the network moves it).
     Returns the new (r (T, K, 3, 3), off (T, K, 3)); parts no vertex uses keep theirs."""
     r, off = r.copy(), off.copy()
     n_frames, K = off.shape[:2]
-    s = np.stack([_skin(v, r[f], off[f], idx, a) for f in range(n_frames)])  # (T, N, 3) the skin now
+    # vertex-major (N, T, …): a part's rows are gathered as contiguous blocks
+    s = np.ascontiguousarray(np.swapaxes(_skin(v, r, off, idx, a), 0, 1))  # the skin now
+    y_rows = np.ascontiguousarray(np.swapaxes(y, 0, 1))
+    rho_rows = np.ascontiguousarray(rho.T)
     anchor_p, anchor_q = anchors
     used = a > 0
     for j in range(K):
@@ -299,15 +348,21 @@ def _fit_motions(v, idx, a, y, r, off, anchors, rho) -> tuple[np.ndarray, np.nda
         if len(rows) == 0:
             continue
         aj, p = a[rows, slot], v[rows]
-        mine = np.einsum("tij,nj->tni", r[:, j], p) + off[:, j, None]  # (T, n, 3)
-        q = y[:, rows] - s[:, rows] + aj[None, :, None] * mine
-        # onto q / a with weights ρ a² (a > 0 here: a tiny weight is a far point of tiny weight)
-        P = np.concatenate([np.broadcast_to(p, (n_frames,) + p.shape), np.broadcast_to(anchor_p[j], (n_frames, 6, 3))], 1)
-        Q = np.concatenate([q / np.maximum(aj, 1e-12)[None, :, None], anchor_q[:, j]], 1)
-        wts = np.concatenate([rho[:, rows] * aj[None] ** 2, np.full((n_frames, 6), ANCHOR_WEIGHT)], 1)
-        r_j, o_j = _rigid_fit(P, Q, wts)
-        new = np.einsum("tij,nj->tni", r_j, p) + o_j[:, None]
-        s[:, rows] += aj[None, :, None] * (new - mine)
+        p0, q0 = anchor_p[j].mean(0), anchor_q[:, j].mean(1)  # (3,), (T, 3)
+        mine = _move(p, r[:, j], off[:, j])  # (n, T, 3)
+        q = y_rows[rows] - s[rows] + aj[:, None, None] * mine
+        z = rho_rows[rows] * aj[:, None]  # (n, T): the fit's weights ρ a² over a
+        wts = z * aj[:, None]
+        pc, qa, pa = p - p0, anchor_q[:, j] - q0[:, None], anchor_p[j] - p0
+        W = wts.sum(0) + 6 * ANCHOR_WEIGHT
+        sp = wts.T @ pc + ANCHOR_WEIGHT * pa.sum(0)
+        zq = z[:, :, None] * q  # Σ wts · (q / a) terms
+        sq = zq.sum(0) - (W - 6 * ANCHOR_WEIGHT)[:, None] * q0 + ANCHOR_WEIGHT * qa.sum(1)
+        S = ((pc.T @ zq.reshape(len(rows), 3 * n_frames)).reshape(3, n_frames, 3).transpose(1, 0, 2)
+             - (wts.T @ pc)[:, :, None] * q0[:, None, :] + ANCHOR_WEIGHT * np.einsum("ai,taj->tij", pa, qa))
+        r_j, o_c = _kabsch(W, sp, sq, S)
+        o_j = q0 + o_c - r_j @ p0
+        s[rows] += aj[:, None, None] * (_move(p, r_j, o_j) - mine)
         r[:, j], off[:, j] = r_j, o_j
     return r, off
 
@@ -403,7 +458,7 @@ def fit_skin(v, w, c, r, t, idx, w_top, reg: float = 1e-4, targets=None, rounds:
         lam = _regulariser(v, len(frames), reg)
         best = None
         for i in range(n_rounds + (not choose)):
-            err = np.linalg.norm(np.stack([_skin(v_s, rf[f], of[f], parts, a) for f in range(len(frames))]) - y, axis=-1)
+            err = np.linalg.norm(_skin(v_s, rf, of, parts, a) - y, axis=-1)
             if not choose:
                 worst = err.max(1)
                 if best is None:
@@ -448,14 +503,11 @@ def fit_skin(v, w, c, r, t, idx, w_top, reg: float = 1e-4, targets=None, rounds:
         r_out[fr], off_out[fr], _, _ = rounds_on(fr, parts[sub], a[sub], False, (r_out[fr], off_out[fr]),
                                                  BETWEEN_ROUNDS)
     # per frame, the fitted motions only where they beat the network's (with the final weights)
-    err = np.zeros(len(v))
-    for f in range(n_frames):
-        yf = tg[f]
-        d_fit = np.linalg.norm(_skin(v, r_out[f], off_out[f], parts, a) - yf, axis=1)
-        d_net = np.linalg.norm(_skin(v, r[f], off0[f], parts, a) - yf, axis=1)
-        if d_net.max() < d_fit.max():
-            r_out[f], off_out[f], d_fit = r[f], off0[f], d_net
-        np.maximum(err, d_fit, out=err)
+    e_fit = _errors(v, r_out, off_out, tg, [(parts, a)])[0][1]
+    e_net = _errors(v, r, off0, tg, [(parts, a)])[0][1]
+    net = e_net < e_fit
+    r_out[net], off_out[net] = r[net], off0[net]
+    ((err, _),) = _errors(v, r_out, off_out, tg, [(parts, a)])
     if err.max() >= err0.max():
         return SkinFit(parts0, a0, r, t, err0, False)
     t_out = off_out - c + np.einsum("tkij,kj->tki", r_out, c)

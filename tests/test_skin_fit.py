@@ -196,10 +196,18 @@ def test_spd_solve_and_constrained_fit_match_lapack():
         assert a[n, 3] == 0.0 and abs(a[n].sum() - 1) < 1e-12 and a[n].min() >= 0
 
 
+def _moments(P, Q, wts, p0=0.0, q0=0.0):
+    """The moments _kabsch takes, of P − p0 and Q − q0."""
+    P, Q = P - p0, Q - q0
+    return (wts.sum(1), np.einsum("tn,tni->ti", wts, P), np.einsum("tn,tni->ti", wts, Q),
+            np.einsum("tn,tni,tnj->tij", wts, P, Q))
+
+
 def test_rigid_fit_degenerate_cases():
-    """The batched weighted rigid fit: exact on random rotations including 180° turns, a planar
-    point set (reflection ambiguity: a proper rotation comes back) and zero-weight points ignored."""
-    from sfpt_warp.skin_influences import _rigid_fit
+    """The batched weighted rigid fit from moments: exact on random rotations including 180°
+    turns, a planar point set (reflection ambiguity: a proper rotation comes back), zero-weight
+    points ignored; and 1e4 units from the origin, moments about a nearby point stay exact."""
+    from sfpt_warp.skin_influences import _kabsch
 
     rng = np.random.default_rng(9)
     P = rng.normal(size=(4, 20, 3))
@@ -210,10 +218,16 @@ def test_rigid_fit_degenerate_cases():
     wts = rng.uniform(0.5, 2, size=(4, 20))
     wts[:, :3] = 0.0
     Q[:, :3] += 5.0  # outliers with zero weight
-    R_fit, o_fit = _rigid_fit(P, Q, wts)
+    R_fit, o_fit = _kabsch(*_moments(P, Q, wts))
     np.testing.assert_allclose(R_fit, R, atol=1e-9)
     np.testing.assert_allclose(o_fit, o, atol=1e-9)
     np.testing.assert_allclose(np.linalg.det(R_fit), 1.0, atol=1e-12)
+    far = np.array([1e4, -2e4, 3e4])
+    Pf, Qf = 0.01 * P + far, 0.01 * (Q - o[:, None]) + far  # 1 cm parts 30 km out, about `far`
+    R_f, o_f = _kabsch(*_moments(Pf, Qf, wts, far, far))
+    np.testing.assert_allclose(R_f, R, atol=1e-9)
+    np.testing.assert_allclose(far + o_f - np.einsum("tij,j->ti", R_f, far), far - np.einsum("tij,j->ti", R, far),
+                               atol=1e-6)
 
 
 def test_the_shipped_network_s_animation_glb_within_one_percent(tmp_path):
