@@ -238,18 +238,25 @@ def _constrained_fit(A: np.ndarray, b: np.ndarray, w0: np.ndarray, lam: float) -
     n, k = w0.shape
     support = w0 > 0
     eye = np.eye(k)
-    for _ in range(3):
-        keep = support[:, :, None] & support[:, None, :]
-        M = np.where(keep, A + lam * eye, eye)  # a dropped slot: an identity row, a zero right side
-        rhs = np.stack([np.where(support, b + lam * w0, 0.0), support.astype(np.float64)], axis=2)
+
+    def solve(rows):
+        sup = support[rows]
+        keep = sup[:, :, None] & sup[:, None, :]
+        M = np.where(keep, A[rows] + lam * eye, eye)  # a dropped slot: an identity row, a zero right side
+        rhs = np.stack([np.where(sup, b[rows] + lam * w0[rows], 0.0), sup.astype(np.float64)], axis=2)
         x = _spd_solve(M, rhs)
         x1, x2 = x[..., 0], x[..., 1]
-        mu = (x1.sum(1) - 1.0) / np.where(support.any(1), x2.sum(1), 1.0)
-        a = x1 - mu[:, None] * x2
-        negative = support & (a < 0)
-        if not negative.any():
+        mu = (x1.sum(1) - 1.0) / np.where(sup.any(1), x2.sum(1), 1.0)
+        return x1 - mu[:, None] * x2
+
+    a = solve(slice(None))
+    for _ in range(2):  # only the systems with a negative weight are solved again
+        rows = np.nonzero((support & (a < 0)).any(1))[0]
+        if len(rows) == 0:
             break
-        support = support & ~negative
+        support[rows] &= a[rows] >= 0
+        a[rows] = solve(rows)
+    support &= a >= 0
     a = np.clip(np.where(support, a, 0.0), 0.0, None)
     total = a.sum(1, keepdims=True)
     return np.where(total > 0, a / np.where(total > 0, total, 1.0), w0)
