@@ -247,6 +247,9 @@ def main(argv=None) -> int:
                    help="also score sfpt_bf16 (the network with bfloat16 messages: PoseTransfer's default on AMX CPUs)")
     p.add_argument("--travel", action="store_true",
                    help="also score sfpt_travel (the source's travel taken out and put back, sfpt_warp.travel)")
+    p.add_argument("--unsmoothed", action="store_true",
+                   help="also score sfpt_unsmoothed (the weights of meshes in many pieces left as predicted, "
+                        "without sfpt_warp.piece_smoothing)")
     p.add_argument("--refine-w-edge", type=float, default=None, help="with --refine: the edge weight (default: refine's)")
     p.add_argument("--seed", type=int, default=0)
     a = p.parse_args(argv)
@@ -270,6 +273,9 @@ def main(argv=None) -> int:
                                   precision="bfloat16"))
     if a.travel:
         methods.append(SFPTMethod(a.weights, device=a.device, batch_size=a.batch_size, name="sfpt_travel", travel=True))
+    if a.unsmoothed:
+        methods.append(SFPTMethod(a.weights, device=a.device, batch_size=a.batch_size, name="sfpt_unsmoothed"))
+        methods[-1].model.skinning.piece_smoothing = False
     res = evaluate(methods, sets, out, batch_size=a.batch_size)
     targets = check_targets(res)
     names = [m.name for m in methods]

@@ -191,19 +191,25 @@ def vertex_normals_torch(verts: torch.Tensor, faces: torch.Tensor) -> torch.Tens
 # Collation
 
 
-def largest_piece_fraction(mesh: MeshBatch) -> np.ndarray:
-    """(B,) float64: the share of each mesh's vertices in its largest connected piece (components
-    of the face graph, ``sfpt_warp.mesh.validate.connected_component_labels``; 1.0 for a single
-    piece). Host work: the faces are read from the device."""
+def piece_labels(mesh: MeshBatch) -> list[np.ndarray]:
+    """Per mesh: (n,) int labels of its connected pieces (components of the face graph,
+    ``sfpt_warp.mesh.validate.connected_component_labels``) over its n valid vertices. Host work:
+    the faces are read from the device."""
     from sfpt_warp.mesh.validate import connected_component_labels
 
     faces, n_faces, n_verts = (x.detach().cpu().numpy() for x in (mesh.faces, mesh.n_faces, mesh.n_verts))
-    out = np.ones(len(faces))
+    out = []
     for b in range(len(faces)):
         n = int(n_verts[b]) if len(n_verts) == len(faces) else int(n_verts[0])
-        _, lab = connected_component_labels(n, faces[b, : int(n_faces[b])])
-        out[b] = np.bincount(lab, minlength=1).max() / max(n, 1)
+        out.append(connected_component_labels(n, faces[b, : int(n_faces[b])])[1])
     return out
+
+
+def largest_piece_fraction(mesh: MeshBatch, labels: list[np.ndarray] | None = None) -> np.ndarray:
+    """(B,) float64: the share of each mesh's vertices in its largest connected piece (1.0 for a
+    single piece), from :func:`piece_labels` (computed when not given)."""
+    labels = piece_labels(mesh) if labels is None else labels
+    return np.array([np.bincount(lab, minlength=1).max() / max(len(lab), 1) for lab in labels], dtype=np.float64)
 
 
 def _check_finite(verts: np.ndarray, what: str) -> None:

@@ -512,15 +512,23 @@ class SkinningPredictor(nn.Module):
         self.mlp1 = MLP([448, 256])
         self.mlp2 = MLP([256, 256, 128])
         self.head = nn.Linear(128, num_parts)
+        self.piece_smoothing = True  # eval mode: sfpt_warp.piece_smoothing on meshes in many pieces
 
     def forward(self, mesh: MeshBatch) -> tuple[torch.Tensor, torch.Tensor, torch.Tensor]:
         """Returns (logits (B, N, K), W (B, N, K) rows on the simplex, W̃ (B, N, K) columns summing
-        to 1 over valid vertices); all zero on padded rows."""
+        to 1 over valid vertices); all zero on padded rows. In eval mode with
+        :attr:`piece_smoothing`, W of a mesh in many pieces is smoothed over its edges and across
+        touching pieces (``sfpt_warp.piece_smoothing``); W̃, the encoder's pooling, stays raw."""
         h = self.mlp2(self.mlp1(self.gcu(mesh), mesh.mask, mesh.valid_rows), mesh.mask, mesh.valid_rows)
         mask = mesh.mask.unsqueeze(-1).to(h.dtype)
         logits = _full_precision(self.head(h)) * mask
         W = torch.softmax(logits, dim=-1) * mask
-        return logits, W, column_normalise(W, mesh.mask)
+        W_pool = column_normalise(W, mesh.mask)
+        if self.piece_smoothing and not self.training:
+            from sfpt_warp.piece_smoothing import smooth_piece_weights
+
+            W = smooth_piece_weights(W, mesh)
+        return logits, W, W_pool
 
 
 class MeshEncoder(nn.Module):
