@@ -8,7 +8,8 @@ pieces that touch; linear blend skinning then throws those vertices far out (spi
 :func:`smooth_piece_weights` averages each vertex's weights with its neighbours' (mesh edges,
 plus pairs of vertices of different pieces closer than :data:`BRIDGE` median edge lengths) for
 :data:`ITERATIONS` rounds, on meshes whose largest piece holds less than
-``sfpt_warp.model.WHOLE_PIECE`` (half) of the vertices only: a body in one main piece (every anny body; the fox) keeps its weights bit for bit.
+``sfpt_warp.model.WHOLE_PIECE`` (half) of the vertices only: a body in one main piece (every
+anny body; the fox) keeps its weights bit for bit.
 
 Measured (docs/results.md, session 25): on the test humanoids the mean edge-length change falls
 from 30.7 % to 9.5 % (the ground truth's own 4.35 %) and PMD from 4.694 to 4.655; every
@@ -63,8 +64,8 @@ def smooth_piece_weights(W: torch.Tensor, mesh, iterations: int = ITERATIONS, br
 
     Each round replaces every vertex's weights by the mean over itself and its neighbours in
     :func:`smoothing_graph` (rows stay on the simplex: a mean of simplex rows). Meshes whose
-    largest piece holds at least ``sfpt_warp.model.WHOLE_PIECE`` of the vertices, and padded rows, are
-    returned unchanged; so is everything with ``iterations`` 0."""
+    largest piece holds at least ``sfpt_warp.model.WHOLE_PIECE`` of the vertices, and padded
+    rows, are returned unchanged; so is everything with ``iterations`` 0."""
     from sfpt_warp.batch import largest_piece_fraction, piece_labels
     from sfpt_warp.model import WHOLE_PIECE
 

@@ -175,12 +175,12 @@ def _normal_equations(v, y, r, off, sets) -> tuple[list[tuple[np.ndarray, np.nda
         B += (np.swapaxes(yc, 0, 1).reshape(n, -1) @ M.transpose(0, 2, 1, 3).reshape(-1, 4 * K)).reshape(n, K, 4)
         yy += np.einsum("tni,tni->n", yc, yc)
     b_all = np.einsum("nka,na->nk", B, vh)  # (N, K)
+    G_flat = G.transpose(2, 3, 0, 1).reshape(16, K * K)
     out = []
     for S in sets:
         m = S.shape[1]
         A = np.empty((n, m, m))
         pair = (S[:, :, None] * K + S[:, None, :]).reshape(n, m * m)
-        G_flat = G.transpose(2, 3, 0, 1).reshape(16, K * K)
         for lo in range(0, n, 2048):  # ṽᵀ G_jl ṽ for every part pair, a block of vertices at a time
             hi = min(lo + 2048, n)
             vv = (vh[lo:hi, :, None] * vh[lo:hi, None, :]).reshape(hi - lo, 16)
