@@ -151,3 +151,41 @@ def test_a_kitbashed_character_loses_its_spikes():
         raw = stretched(pt.transfer(*args))
     assert raw[0] > 200 and smooth[0] < 20, (raw, smooth)
     assert smooth[1] < 0.05 < raw[1], (raw, smooth)
+
+
+def test_halves_of_a_kitbashed_mesh_batched_with_a_body_equal_each_alone(device):
+    """What a CUDA transfer runs (``mesh_halves``: the source and the target in one padded network
+    pass) gives each mesh's own half, the smoothing included, for the shipped network on a
+    one-piece body and a mesh of 12 separate pieces; the pieces' weights are the smoothed ones."""
+    import warnings
+
+    import trimesh
+
+    from sfpt_warp.batch import largest_piece_fraction
+    from sfpt_warp.demo import ASSETS_DIR
+    from sfpt_warp.halves import mesh_half, mesh_halves
+    from sfpt_warp.transfer import PoseTransfer
+
+    with warnings.catch_warnings():
+        warnings.simplefilter("ignore")
+        pt = PoseTransfer.from_pretrained(device=device, precision="float32")
+        parts = [trimesh.creation.box((0.3, 0.25, 0.3)).subdivide().subdivide()]  # a trunk and 11 boxes round it
+        for k in range(11):
+            box = trimesh.creation.box((0.12, 0.35, 0.12)).subdivide()
+            a = 2 * np.pi * k / 11
+            box.apply_translation((0.22 * np.cos(a), 0.1 * (k % 3) - 0.1, 0.22 * np.sin(a)))
+            parts.append(box)
+        many = trimesh.util.concatenate(parts)
+        body, kit = pt._batch(pt.prepare(ASSETS_DIR / "source_rest.ply", "source rest")), pt._batch(pt.prepare(many))
+    assert largest_piece_fraction(kit)[0] < 0.5 <= largest_piece_fraction(body)[0]
+    for got, b in zip(mesh_halves(pt.model, [body, kit]), (body, kit)):
+        want = mesh_half(pt.model, b)
+        for k in ("W", "W_pool", "z", "centres"):
+            torch.testing.assert_close(getattr(got, k), getattr(want, k), atol=1e-5, rtol=1e-4)
+    pt.model.skinning.piece_smoothing = False
+    with torch.no_grad():
+        raw = pt.model.skinning(kit)[1]
+    pt.model.skinning.piece_smoothing = True
+    half = mesh_half(pt.model, kit)
+    torch.testing.assert_close(half.W, smooth_piece_weights(raw, kit), atol=1e-5, rtol=1e-4)
+    assert (half.W - raw).abs().max() > 1e-2
