@@ -91,7 +91,7 @@ def _skin(v, r, off, idx, a) -> np.ndarray:
 
 
 class _Targets:
-    """The meshes a skin should reproduce, as a lazy sequence over the frames ``frames``: the
+    """The meshes a skin should reproduce on the frames ``frames``, handed out in chunks: the
     given (T, N, 3) targets, or the LBS of the full weights w with the parts' motions (r, off)
     computed when asked for (a long animation of a large mesh is never held whole)."""
 
@@ -103,9 +103,9 @@ class _Targets:
     def __len__(self) -> int:
         return len(self.frames)
 
-    def __getitem__(self, i: int) -> np.ndarray:
-        f = self.frames[i]
-        return self.given[f] if self.given is not None else _full_lbs(self.v, self.w, self.r[f], self.off[f])
+    def chunk(self, lo: int, hi: int) -> np.ndarray:
+        """(hi − lo, N, 3) the meshes of this sequence's frames lo … hi − 1."""
+        return self.at(self.frames[lo:hi]).stack()
 
     def at(self, frames) -> "_Targets":
         """The same targets on the frames ``frames`` (indices into the whole animation)."""
@@ -120,7 +120,7 @@ class _Targets:
 
 def _choose_weights(v, w, y, r, off, idx, a, lam, search: bool) -> tuple[np.ndarray, np.ndarray]:
     """Per vertex, the k weights (and with ``search`` the k parts) that best land the skin on the
-    frames y (a sequence of T (N, 3) arrays) with the parts' motions (r (T, K, 3, 3), off (T, K, 3)):
+    frames y (T (N, 3) meshes: an array or ``_Targets``) with the parts' motions (r (T, K, 3, 3), off (T, K, 3)):
     ``min_a Σ_t ||Σ_{j∈S} a_j q_j(t) − y(t)||² + λ ||a − w_S||²`` with ``Σ a = 1``, ``a ≥ 0``
     (:func:`_constrained_fit`); S = the current parts idx (N, k), or with ``search`` the best of
     every k-subset of the vertex's top 2k parts (when at most :data:`MAX_SUBSETS`; callers search
@@ -154,8 +154,8 @@ def _choose_weights(v, w, y, r, off, idx, a, lam, search: bool) -> tuple[np.ndar
 
 
 def _normal_equations(v, y, r, off, sets) -> tuple[list[tuple[np.ndarray, np.ndarray]], np.ndarray]:
-    """The least-squares terms of every vertex's blend over the frames y (a sequence of T (N, 3)
-    meshes) with the parts' motions (r (T, K, 3, 3), off (T, K, 3)): per part set S (N, m) of
+    """The least-squares terms of every vertex's blend over the frames y (T (N, 3) meshes: an
+    array or ``_Targets``) with the parts' motions (r (T, K, 3, 3), off (T, K, 3)): per part set S (N, m) of
     ``sets``, A (N, m, m) = ``Σ_t q_j(t) · q_l(t)`` and b (N, m) = ``Σ_t q_j(t) · y(t)`` where
     ``q_j(t) = R_j v + o_j`` (j, l ∈ S); and yy (N,) = ``Σ_t ||y(t)||²``.
     With ``M_j(t) = [R_j | o_j]`` and ``ṽ = (v, 1)``: ``q_j · q_l = ṽᵀ (Σ_t M_jᵀ M_l) ṽ`` and
@@ -166,10 +166,9 @@ def _normal_equations(v, y, r, off, sets) -> tuple[list[tuple[np.ndarray, np.nda
     G = np.zeros((K, K, 4, 4))
     B = np.zeros((n, K, 4))
     yy = np.zeros(n)
-    frames = getattr(y, "frames", np.arange(len(y)))
     for lo in range(0, len(y), FIT_FRAMES):  # chunks of frames (memory ~N·3 a frame)
         fr = np.arange(lo, min(lo + FIT_FRAMES, len(y)))
-        yc = y.at(frames[fr]).stack() if isinstance(y, _Targets) else np.asarray(y[lo:lo + len(fr)])
+        yc = y.chunk(lo, lo + len(fr)) if isinstance(y, _Targets) else np.asarray(y[lo:lo + len(fr)])
         M = np.concatenate([r[fr], off[fr][..., None]], axis=-1)  # (t, K, 3, 4)
         G += np.einsum("tjia,tlib->jlab", M, M)
         B += (np.swapaxes(yc, 0, 1).reshape(n, -1) @ M.transpose(0, 2, 1, 3).reshape(-1, 4 * K)).reshape(n, K, 4)
@@ -291,12 +290,12 @@ def skin_errors(v, w, c, r, t, *skins, targets=None) -> list[np.ndarray]:
 
 def _errors(v, r, off, y, skins, rows=None) -> list[tuple[np.ndarray, np.ndarray]]:
     """Per skin (idx, a) moved by the motions (r, off): its largest distance to the targets y (a
-    sequence, one per frame of r; restricted to ``rows`` when given) per vertex (N,) and per frame
-    (T,), in one pass over the frames."""
+    ``_Targets``, one mesh per frame of r; restricted to ``rows`` when given) per vertex (N,) and
+    per frame (T,), in one pass over the frames."""
     out = [(np.zeros(len(v)), np.zeros(len(y))) for _ in skins]
     for lo in range(0, len(y), FIT_FRAMES):  # chunks of frames: one product each (memory ~T·N·3 a chunk)
         fr = np.arange(lo, min(lo + FIT_FRAMES, len(y)))
-        yc = y.at(y.frames[fr]).stack()
+        yc = y.chunk(lo, lo + len(fr))
         yc = yc if rows is None else yc[:, rows]
         for (per_vertex, per_frame), (idx, a) in zip(out, skins):
             d = np.linalg.norm(_skin(v, r[fr], off[fr], idx, a) - yc, axis=-1)
