@@ -3,8 +3,9 @@
 A BVH file holds a skeleton and its motion but no mesh, and the network transfers poses between
 meshes. So the clip is retargeted onto the anny body model by bone directions
 (``sfpt_warp.rig.retarget``: CMU and Bandai Namco skeletons, the ones the network was trained
-with, and Mixamo's rig, the names of most BVH exported from Mixamo) and anny's reference body (its default phenotype, the body the training motion bank is
-retargeted onto) is skinned in every frame. The source's rest is that body in anny's A-pose.
+with, and Mixamo's rig, the names of most BVH exported from Mixamo) and anny's reference body
+(its default phenotype, the body the training motion bank is retargeted onto) is skinned in every
+frame. The source's rest is that body in anny's A-pose.
 
 Frames keep the clip's root motion (the hips' travel in the body's leg lengths, from the clip's
 first frame), turned so that frame 0 faces +Z; ``PoseTransfer``'s root travel
