@@ -423,8 +423,8 @@ def fit_skin(v, w, c, r, t, idx, w_top, reg: float = 1e-4, targets=None, rounds:
     frame's correction of the network's motion (or the network's, where that lands closer: a cut),
     and those that then land farther than the worst fitted frame get :data:`BETWEEN_ROUNDS`
     motion rounds with the final weights (each keeping its best), in chunks of :data:`FIT_FRAMES`. A mesh of more than
-    :data:`MOTION_VERTICES` vertices fits the motions on that many of them (its worst and an even
-    spread: :func:`_motion_vertices`), then every vertex's weights once for them. Each joint's motion is
+    :data:`MOTION_VERTICES` vertices fits the motions on that many of them (spread evenly over its
+    surface: :func:`_motion_vertices`), then every vertex's weights once for them. Each joint's motion is
     held near the network's by 6 anchor points where its vertices do not decide it (a part
     moving only a few vertices, or none: those keep the network's transform), and it remains a
     rotation and a translation (engines take no shear, and a rig should pose anew).
@@ -451,35 +451,37 @@ def fit_skin(v, w, c, r, t, idx, w_top, reg: float = 1e-4, targets=None, rounds:
     h = max(float(np.ptp(v[:, 1])), 1e-12)
     anchor_p, anchor_q = _anchors(c, r, off0, h)
     searchable = bool((w_top > 0).all())
-    sub = _motion_vertices(err0)  # the vertices the motions are fitted on
+    sub = _motion_vertices(v)  # the vertices the motions are fitted on
     v_s, w_s = v[sub], w[sub]
 
     def rounds_on(frames, parts, a, choose: bool, start=None, n_rounds: int = rounds):
         """``n_rounds`` rounds on the frames and the vertices ``sub`` (parts, a: theirs): the
         motions (from ``start``, default the network's), then (choose) the weights; returns the
-        motions and the weights. With the weights fixed (not ``choose``), each frame keeps its
-        best motions of all the rounds (the reweighting does not promise to descend)."""
+        best motions and weights of all the rounds, the start included (the reweighting does not
+        promise to descend): with the weights fitted too (``choose``), the round whose worst
+        vertex and frame lands closest; with the weights fixed, each frame its best motions."""
         y = tg.at(frames).stack()[:, sub]
         rf, of = (r[frames], off0[frames]) if start is None else start
         lam = _regulariser(v, len(frames), reg)
         best = None
-        for i in range(n_rounds + (not choose)):
-            err = np.linalg.norm(_skin(v_s, rf, of, parts, a) - y, axis=-1)
-            if not choose:
-                worst = err.max(1)
-                if best is None:
-                    best = worst, rf, of
-                else:
-                    keep = best[0] <= worst
-                    best = (np.minimum(best[0], worst), np.where(keep[:, None, None, None], best[1], rf),
-                            np.where(keep[:, None, None], best[2], of))
-                if i == n_rounds:
-                    return best[1], best[2], parts, a
-            rf, of = _fit_motions(v_s, parts, a, y, rf, of, (anchor_p, anchor_q[frames]), _minimax_weights(err))
+        for i in range(n_rounds + 1):
+            worst = np.linalg.norm(_skin(v_s, rf, of, parts, a) - y, axis=-1)
+            per_frame = worst.max(1)
+            if choose:
+                if best is None or per_frame.max() < best[0].max():
+                    best = per_frame, rf, of, parts, a
+            elif best is None:
+                best = per_frame, rf, of, parts, a
+            else:
+                keep = best[0] <= per_frame
+                best = (np.minimum(best[0], per_frame), np.where(keep[:, None, None, None], best[1], rf),
+                        np.where(keep[:, None, None], best[2], of), parts, a)
+            if i == n_rounds:
+                return best[1:]
+            rf, of = _fit_motions(v_s, parts, a, y, rf, of, (anchor_p, anchor_q[frames]), _minimax_weights(worst))
             if choose:
                 parts, a = _choose_weights(v_s, w_s, y, rf, of, parts, a, lam,
                                            search=searchable and i % SEARCH_EVERY == SEARCH_EVERY - 1)
-        return rf, of, parts, a
 
     r_out, off_out = r.copy(), off0.copy()
     r_out[fit], off_out[fit], parts_s, a_s = rounds_on(fit, parts0[sub], a0[sub], choose=True)
@@ -520,14 +522,26 @@ def fit_skin(v, w, c, r, t, idx, w_top, reg: float = 1e-4, targets=None, rounds:
     return SkinFit(parts, a, r_out, t_out, err, True)
 
 
-def _motion_vertices(err: np.ndarray) -> np.ndarray:
+def _motion_vertices(v: np.ndarray) -> np.ndarray:
     """The vertices the joints' motions are fitted on: all of them up to
-    :data:`MOTION_VERTICES`; beyond, the half of that many the weights-only refit leaves worst
-    and an even spread of the rest (the motions are K · T rigid fits: a few thousand vertices
-    decide them; every vertex's weights are fitted afterwards)."""
-    n = len(err)
+    :data:`MOTION_VERTICES`; beyond, an even spread over the surface — the first vertex of each
+    occupied cell of a cubic grid whose cell is sized to leave between 0.8 and 1 times that many
+    cells (the motions are K · T rigid fits: a few thousand vertices decide them; every vertex's
+    weights are fitted afterwards). Even in space, not in index or in error: a mesh's detail
+    (hands, face, a kitbashed piece) is dense in vertices, and a subset that follows the density
+    or the weights-only fit's worst vertices leaves the large parts' motions to a few (the 24k-vertex
+    Mesh2Motion human's walk: 3.21 % → 1.13 % at the worst vertex, docs/export.md)."""
+    n = len(v)
     if n <= MOTION_VERTICES:
         return np.arange(n)
-    worst = np.argsort(-err, kind="stable")[:MOTION_VERTICES // 2]
-    spread = np.linspace(0, n - 1, MOTION_VERTICES - len(worst)).round().astype(np.int64)
-    return np.union1d(worst, spread)
+    lo = v.min(0)
+    size = max(float(np.ptp(v, axis=0).max()), 1e-12) / 10
+    best = None
+    for _ in range(40):
+        _, first = np.unique(np.floor((v - lo) / size).astype(np.int64), axis=0, return_index=True)
+        if len(first) <= MOTION_VERTICES and (best is None or len(first) > len(best)):
+            best = first
+        if 0.8 * MOTION_VERTICES <= len(first) <= MOTION_VERTICES:
+            break
+        size *= (len(first) / (0.9 * MOTION_VERTICES)) ** 0.5  # occupied cells of a surface ∝ size⁻²
+    return np.sort(best) if best is not None else np.linspace(0, n - 1, MOTION_VERTICES).round().astype(np.int64)

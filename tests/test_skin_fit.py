@@ -144,6 +144,51 @@ def test_long_animation_with_a_cut_and_a_large_mesh(monkeypatch):
     _valid(fit, w)
 
 
+def test_rounds_return_their_best_iterate(monkeypatch):
+    """The rounds keep their best state: with every motion sweep after the second spoilt (the
+    joints turned 30°, far worse), 15 rounds return exactly what 2 rounds return."""
+    v, w, c, r, t, meshes, _ = _sparse_truth()
+    idx, w4, _ = top_k_weights(w, 4)
+    two = fit_skin(v, w, c, r, t, idx, w4, targets=meshes, rounds=2)
+    sweep, calls = si._fit_motions, []
+
+    def spoilt(*args):
+        calls.append(1)
+        rf, of = sweep(*args)
+        if len(calls) > 2:
+            rf = Rotation.from_euler("x", 30, degrees=True).as_matrix() @ rf
+        return rf, of
+
+    monkeypatch.setattr(si, "_fit_motions", spoilt)
+    many = fit_skin(v, w, c, r, t, idx, w4, targets=meshes, rounds=15)
+    assert len(calls) == 15
+    for a, b in zip((two.parts, two.weights, two.rotations, two.translations, two.errors),
+                    (many.parts, many.weights, many.rotations, many.translations, many.errors)):
+        np.testing.assert_array_equal(a, b)
+
+
+def test_motion_vertices_spread_evenly_in_space(monkeypatch):
+    """A mesh whose vertices crowd one end (a dense sphere beside a sparse one of the same size):
+    the motions' vertices are between 0.8 and 1 times MOTION_VERTICES, distinct, and spread by
+    area — each sphere gets about half of them, not its share of the vertices (0.94 / 0.06) — and
+    every vertex lies within two cells of one of them; small meshes keep all their vertices."""
+    import trimesh
+    from scipy.spatial import cKDTree
+
+    monkeypatch.setattr(si, "MOTION_VERTICES", 400)
+    dense = trimesh.creation.icosphere(subdivisions=5).vertices  # 10242
+    sparse = trimesh.creation.icosphere(subdivisions=3).vertices + [3.0, 0.0, 0.0]  # 642
+    v = np.concatenate([dense, sparse])
+    sub = si._motion_vertices(v)
+    assert 320 <= len(sub) <= 400 and len(np.unique(sub)) == len(sub)
+    share = np.mean(sub < len(dense))
+    assert 0.35 < share < 0.65, share
+    gap = cKDTree(v[sub]).query(v)[0].max()
+    cell = np.sqrt(4 * np.pi * 2 / len(sub))  # the side of a square cell of the two spheres' area
+    assert gap < 2 * cell, (gap, cell)
+    np.testing.assert_array_equal(si._motion_vertices(sparse[:400]), np.arange(400))
+
+
 def test_glb_file_carries_the_fitted_motion(tmp_path):
     """export_rigged_glb(refit="motion"), the default: the written file's skin (skinned back from its
     joints' animation) lands on the targets as closely as the summary says, and closer than
