@@ -112,6 +112,19 @@ def test_skin_fit_flag(files, tmp_path, capsys):
     assert e.value.code == 2
 
 
+def test_precision_choices_are_the_model_s():
+    """The CLI spells --precision's choices itself (it imports no torch before a command runs):
+    every subcommand that takes the flag offers exactly sfpt_warp.model.PRECISIONS."""
+    import argparse
+
+    from sfpt_warp.cli import build_parser
+    from sfpt_warp.model import PRECISIONS
+
+    sub = next(a for a in build_parser()._actions if isinstance(a, argparse._SubParsersAction))
+    found = [a.choices for cmd in sub.choices.values() for a in cmd._actions if "--precision" in a.option_strings]
+    assert found and all(tuple(c) == PRECISIONS for c in found), found
+
+
 def test_precision_flag(files, tmp_path, capsys):
     """--precision float32 / bfloat16 give the API's results with that precision (the model line
     names it); bfloat16 differs from float32 by rounding only; a bad value is a usage error."""
