@@ -8,7 +8,7 @@ Used to choose between inference / architecture variants before anything touches
     python benchmarks/val_variants.py --shared-dir ../shared [--weights W ...] [--anchor both]
         [--correction 0,0 1,1 0.5,1] [--source-fit 0,0 3,0 3,1] [--fit-whole off 0.03] [--upright 0,0 40,80]
         [--mirror both] [--heading both --turn 0,0 10,10 15,-15] [--travel both --root-motion]
-        [--piece-smoothing both]
+        [--piece-smoothing both] [--skinning both]
 """
 
 from __future__ import annotations
@@ -67,6 +67,8 @@ def main(argv=None) -> int:
                         "SFPTMethod(travel=True))")
     p.add_argument("--root-motion", action="store_true",
                    help="also score the two anny sets with the clips' horizontal root motion kept (-rm)")
+    p.add_argument("--skinning", choices=["linear", "rotation", "both"], default="linear",
+                   help="the target posed by LBS (the default) or by the rotation blend (sfpt_warp.rotation_skinning)")
     p.add_argument("--piece-smoothing", choices=["off", "on", "both"], default="on",
                    help="the weights of meshes in many pieces smoothed (sfpt_warp.piece_smoothing; the default)")
     p.add_argument("--precision", choices=["float32", "bfloat16", "both"], default="float32",
@@ -105,20 +107,22 @@ def main(argv=None) -> int:
     switch = {"off": [False], "on": [True], "both": [False, True]}  # --anchor / --mirror values
     anchors, mirrors, headings, travels = switch[a.anchor], switch[a.mirror], switch[a.heading], switch[a.travel]
     smoothings = switch[a.piece_smoothing]
+    skinnings = ["linear", "rotation"] if a.skinning == "both" else [a.skinning]
     precisions = ["float32", "bfloat16"] if a.precision == "both" else [a.precision]
     turns = [(0.0, 0.0)] if a.turn is None else [tuple(map(float, v)) for v in a.turn]
     corrections, fits, uprights = ([None] if v is None else v for v in (a.correction, a.source_fit, a.upright))
     wholes = ["own"] if a.fit_whole is None else a.fit_whole  # "own": leave the weights' setting
     labelled_sets = [n for n in sets if n.startswith("anny") and not n.endswith("-rm")]
     print("| weights | anchor | self-correction | source fit | fit whole | upright | mirror | heading | travel | precision | "
-          "piece smoothing | turn | "
+          "piece smoothing | skinning | turn | "
           + " | ".join(sets) + "".join(f" | {n} P→G / G→P" for n in labelled_sets) + " |")
-    print("|---|---|---|---|---|---|---|---|---|---|---|---|" + "---|" * (len(sets) + len(labelled_sets)))
+    print("|---|---|---|---|---|---|---|---|---|---|---|---|---|" + "---|" * (len(sets) + len(labelled_sets)))
     for w in a.weights:
         m = SFPTMethod(weights=w, device="cpu")
-        for anchor, corr, fit, whole, up, mirror, heading, travel, precision, smooth, turn in itertools.product(
-                anchors, corrections, fits, wholes, uprights, mirrors, headings, travels, precisions, smoothings, turns):
-            m.mirror, m.heading, m.travel = mirror, heading, travel
+        for anchor, corr, fit, whole, up, mirror, heading, travel, precision, smooth, skin, turn in itertools.product(
+                anchors, corrections, fits, wholes, uprights, mirrors, headings, travels, precisions, smoothings,
+                skinnings, turns):
+            m.mirror, m.heading, m.travel, m.skinning = mirror, heading, travel, skin
             m.model.skinning.piece_smoothing = smooth
             m.model.set_message_precision(precision)
             if whole != "own":
@@ -145,7 +149,7 @@ def main(argv=None) -> int:
             print(f"| {w or 'shipped'} | {anchor} | {m.model.decoder.correction} | {m.model.source_fit_setting} | "
                   f"{m.model.source_fit_whole} | "
                   f"{m.model.upright_setting} | {'on' if mirror else 'off'} | {'on' if heading else 'off'} | "
-                  f"{'on' if travel else 'off'} | {precision} | {'on' if smooth else 'off'} | "
+                  f"{'on' if travel else 'off'} | {precision} | {'on' if smooth else 'off'} | {skin} | "
                   f"{turn[0]:g}, {turn[1]:g} | "
                   + " | ".join(row + sem) + f" |  ({time.time() - t0:.0f} s)")
     return 0

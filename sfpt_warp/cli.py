@@ -83,6 +83,11 @@ frames are given: name_0000.obj, ...) or .glb (a skinned, animated glTF 2.0 asse
                    help="also run the network on the pair mirrored left-right and average the two predictions "
                         "(on human bodies a little more accurate, on rigged characters a little less; less "
                         "stretching on both; ~1.8x the time)")
+    p.add_argument("--skinning", default="linear", choices=("linear", "rotation"),
+                   help="how the target is posed by its part transforms: linear (default: linear blend "
+                        "skinning, the method's) or rotation (one blended rotation per vertex: no collapse "
+                        "where parts turn far apart, e.g. a head spun round; a little less accurate "
+                        "otherwise). A transfer warns when linear skinning collapses vertices")
     p.add_argument("--no-heading", action="store_true",
                    help="do not correct the heading: by default a source or target turned up to 30 degrees away "
                         "from the front axis (read off its left-right symmetry) is turned to face it for the "

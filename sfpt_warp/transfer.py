@@ -314,6 +314,30 @@ def _warn_cycle(errs: np.ndarray, tgt: Prepared) -> None:
                       stacklevel=4)
 
 
+COLLAPSE_WARN = 0.05
+"""Warn when linear blend skinning collapses at least this share of the target's vertices in a
+frame (``sfpt_warp.rotation_skinning.collapse_share``)."""
+
+
+def _warn_collapse(pred: Prediction, tgt: Prepared) -> None:
+    """Warn (``TransferWarning``) when LBS collapses a share of the target's vertices in some frame
+    (parts turned far against their neighbours: a head spun round, a limb twisted) and say what
+    poses them without collapsing."""
+    from sfpt_warp.rotation_skinning import COLLAPSED_BELOW, collapse_share
+
+    share = _np(collapse_share(pred.weights, pred.quats))
+    bad = np.flatnonzero(share >= COLLAPSE_WARN)
+    if len(bad):
+        where = f"{tgt.mesh.path}: " if tgt.mesh.path else ""
+        frames = ("" if len(share) == 1 else f" in frame {bad[0]} of {len(share)}" if len(bad) == 1 else
+                  f" in {len(bad)} of {len(share)} frames (first: frame {bad[0]}, worst: frame {int(share.argmax())})")
+        warnings.warn(f"{where}linear blend skinning collapses up to {share.max() * 100:.0f} % of the "
+                      f"target's vertices{frames}: parts turned far against their neighbours (e.g. a head "
+                      f"spun round) squash the vertices blended between them (shrunk below "
+                      f"{COLLAPSED_BELOW:g} of their size); --skinning rotation (skinning=\"rotation\") "
+                      f"poses them with one rotation each, without collapsing", TransferWarning, stacklevel=4)
+
+
 class PoseTransfer:
     """Pose transfer between two characters with a trained SFPT network.
 
@@ -352,6 +376,15 @@ class PoseTransfer:
             (docs/usage.md, "Root travel"). "in-place": the same, but the travel is not put back
             (the target stays within ~0.2 of its height of its rest place: an in-place clip, as
             engines want for locomotion driven by code). "off" (or False): the source as it is.
+        skinning: "linear" (default): the target posed by linear blend skinning about the part
+            centres, the method's model, what the network was trained with; a transfer warns when
+            it collapses a share of the vertices (parts turned far apart, e.g. a robot's head spun
+            180°: the blend of the turned and the still parts squashes what lies between).
+            "rotation": each vertex posed by one rotation, its parts' quaternions blended, about its
+            blended part centre (``sfpt_warp.rotation_skinning``): no collapse, equal to LBS where
+            a vertex's parts share a rotation, a little worse than LBS on the validation split
+            otherwise (anny 1.6736 → 1.6807 PMD, fox 9.02 → 9.34, cyberpunk 5.52 → 5.42;
+            docs/usage.md). The rigged GLB stays a linear skin, fitted to the meshes posed so.
     Example:
         >>> pt = PoseTransfer.from_pretrained()
         >>> res = pt.transfer("src_rest.obj", "src_pose.obj", "target.glb")
@@ -360,7 +393,7 @@ class PoseTransfer:
 
     def __init__(self, model, device=None, max_faces: int = DEFAULT_MAX_FACES,
                  batch_size: int = 8, cache: int = 8, mirror: bool = False, heading: bool = True,
-                 precision: str = "auto", travel: bool | str = True):
+                 precision: str = "auto", travel: bool | str = True, skinning: str = "linear"):
         from sfpt_warp.model import SFPT
 
         if not isinstance(model, SFPT):
@@ -378,6 +411,7 @@ class PoseTransfer:
         self.mirror = bool(mirror)
         self.heading = bool(heading)
         self.travel = travel
+        self.skinning = skinning
         self._prepared: OrderedDict[str, Prepared] = OrderedDict()
         self._halves: OrderedDict[str, MeshHalf] = OrderedDict()
         self._batches: OrderedDict[str, Any] = OrderedDict()
@@ -400,6 +434,20 @@ class PoseTransfer:
             self._travel = modes[value]
         else:
             raise InputError(f"travel must be 'keep', 'in-place' or 'off' (or True / False), got {value!r}")
+
+    @property
+    def skinning(self) -> str:
+        """How the target is posed by its part transforms: "linear" (LBS, the method's) or
+        "rotation" (``sfpt_warp.rotation_skinning``); see the class."""
+        return self._skinning
+
+    @skinning.setter
+    def skinning(self, value) -> None:
+        from sfpt_warp.rotation_skinning import SKINNINGS
+
+        if value not in SKINNINGS:
+            raise InputError(f"skinning must be one of {', '.join(SKINNINGS)}, got {value!r}")
+        self._skinning = value
 
     def clear_cache(self) -> None:
         """Forget the prepared meshes, their collated batches and rest halves kept for repeated transfers."""
@@ -637,7 +685,8 @@ class PoseTransfer:
 
     def pose(self, tgt: Prepared, pred: Prediction, quats=None, translations=None
              ) -> tuple[np.ndarray, np.ndarray]:
-        """LBS of the target's network mesh, mapped back to the file.
+        """The target's network mesh posed (LBS, or with :attr:`skinning` "rotation" the rotation
+        blend of ``sfpt_warp.rotation_skinning``), mapped back to the file.
 
         Returns:
             (T, N, 3) float64 file-space vertices (file order, axes, units) and
@@ -648,7 +697,12 @@ class PoseTransfer:
         t = pred.translations if translations is None else torch.as_tensor(
             translations, dtype=pred.quats.dtype, device=pred.quats.device)
         verts = torch.as_tensor(tgt.net.vertices, dtype=q.dtype, device=q.device)
-        posed = _np(lbs_frames(verts, pred.weights, pred.centres, q, t))
+        if self.skinning == "rotation":
+            from sfpt_warp.rotation_skinning import rotation_blend_frames
+
+            posed = _np(rotation_blend_frames(verts, pred.weights, pred.centres, q, t))
+        else:
+            posed = _np(lbs_frames(verts, pred.weights, pred.centres, q, t))
         if not np.isfinite(posed).all():  # never hand out a NaN mesh
             raise InputError("the network produced non-finite positions for this target (check "
                              "the weights file and the meshes)", tgt.mesh.path)
@@ -746,6 +800,8 @@ class PoseTransfer:
             _warn_cycle(errs, tgt)
         if shift is not None and self.travel == "keep":
             pred = self._travelled(pred, src, tgt, shift)
+        if self.skinning == "linear":
+            _warn_collapse(pred, tgt)
         return src, tgt, proj, pred, timings
 
     def _travel_shift(self, src: Prepared, net: Sequence[np.ndarray]) -> np.ndarray | None:

@@ -166,7 +166,8 @@ def transfer_cli(args) -> int:
                                           heading=not getattr(args, "no_heading", False),
                                           travel="off" if getattr(args, "no_travel", False) else
                                           "in-place" if getattr(args, "in_place", False) else "keep",
-                                          precision=getattr(args, "precision", "auto"))
+                                          precision=getattr(args, "precision", "auto"),
+                                          skinning=getattr(args, "skinning", "linear"))
         source_rest, frames, fps, what = _source_inputs(args.source_posed, getattr(args, "clip", None), fps,
                                                         args.source_rest)
         t_load = time.perf_counter() - t0

@@ -112,17 +112,20 @@ def test_skin_fit_flag(files, tmp_path, capsys):
     assert e.value.code == 2
 
 
-def test_precision_choices_are_the_model_s():
-    """The CLI spells --precision's choices itself (it imports no torch before a command runs):
-    every subcommand that takes the flag offers exactly sfpt_warp.model.PRECISIONS."""
+def test_choices_are_the_library_s():
+    """The CLI spells --precision's and --skinning's choices itself (it imports no torch before a
+    command runs): every subcommand that takes them offers exactly sfpt_warp.model.PRECISIONS and
+    sfpt_warp.rotation_skinning.SKINNINGS."""
     import argparse
 
     from sfpt_warp.cli import build_parser
     from sfpt_warp.model import PRECISIONS
+    from sfpt_warp.rotation_skinning import SKINNINGS
 
     sub = next(a for a in build_parser()._actions if isinstance(a, argparse._SubParsersAction))
-    found = [a.choices for cmd in sub.choices.values() for a in cmd._actions if "--precision" in a.option_strings]
-    assert found and all(tuple(c) == PRECISIONS for c in found), found
+    for flag, want in (("--precision", PRECISIONS), ("--skinning", SKINNINGS)):
+        found = [a.choices for cmd in sub.choices.values() for a in cmd._actions if flag in a.option_strings]
+        assert found and all(tuple(c) == want for c in found), (flag, found)
 
 
 def test_precision_flag(files, tmp_path, capsys):
@@ -348,3 +351,18 @@ def test_clip_and_fps_flags(files, tmp_path, capsys):
     # --fps on mesh frames: the output animation's rate
     assert _run(files, "--fps", "8", posed=[str(files["dir"] / "frames")], out=tmp_path / "f.glb") == 0
     assert "3 frames at 8 fps" in capsys.readouterr().out
+
+
+def test_skinning_flag(files, tmp_path):
+    """--skinning rotation gives the API's rotation-blend result (not the LBS one); a bad value is
+    a usage error."""
+    for sk in ("linear", "rotation"):
+        assert _run(files, "--skinning", sk, "--precision", "float32", out=tmp_path / f"{sk}.obj") == 0
+        api = PoseTransfer(files["model"], "cpu", precision="float32", skinning=sk)
+        want = api.transfer(files["rest"], files["pose"], files["target"]).vertices
+        np.testing.assert_allclose(load_mesh(tmp_path / f"{sk}.obj").vertices, want, atol=1e-6)
+    a, b = (load_mesh(tmp_path / f"{sk}.obj").vertices for sk in ("linear", "rotation"))
+    assert np.abs(a - b).max() > 1e-4
+    with pytest.raises(SystemExit) as e:
+        _run(files, "--skinning", "dq", out=tmp_path / "x.obj")
+    assert e.value.code == 2

@@ -155,3 +155,21 @@ def test_refined_method_is_batched_like_single_cases_and_changes_the_prediction(
 
     assert np.mean([edge_err(s, pb.verts) for s, pb in zip(pairs, batched)]) <= \
         np.mean([edge_err(s, p0.verts) for s, p0 in zip(pairs, base)]) * 1.001
+
+
+def test_rotation_skinning_method_is_batched_like_single_cases(device):
+    """SFPTMethod(skinning="rotation"): padded batches give what single cases give, the same
+    weights as LBS and a pose near it but not equal (the tubes bend, their parts turn apart);
+    a bad value is an InputError."""
+    pairs = _mixed_sizes()
+    plain = SFPTMethod(device=device, batch_size=4)
+    rot = SFPTMethod(model=plain.model, device=device, batch_size=4, skinning="rotation")
+    batched, base = rot.predict_batch(pairs), plain.predict_batch(pairs)
+    for s, pb, p0 in zip(pairs, batched, base):
+        np.testing.assert_allclose(pb.verts, rot.predict(s).verts, atol=2e-5)
+        np.testing.assert_array_equal(pb.weights, p0.weights)
+        h = np.ptp(s.tgt.rest[:, 1])
+        assert np.abs(pb.verts - p0.verts).max() < 0.2 * h
+    assert max(np.abs(pb.verts - p0.verts).max() for pb, p0 in zip(batched, base)) > 1e-4
+    with pytest.raises(InputError, match="skinning"):
+        SFPTMethod(model=plain.model, skinning="dq")

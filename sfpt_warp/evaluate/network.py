@@ -52,13 +52,16 @@ class SFPTMethod:
         travel: give the network each source in place and put its horizontal travel back on the
             target, scaled by the hip heights (``sfpt_warp.travel``, as ``PoseTransfer`` runs it;
             a no-op for sources within 0.2 of their height of their rest place, or lying down).
+        skinning: "linear" (default: LBS, the method's) or "rotation" (one blended rotation per
+            vertex, ``sfpt_warp.rotation_skinning``, as ``PoseTransfer(skinning="rotation")``).
     Raises:
         InputError: missing / unreadable weights, or weights that do not fit the network.
     """
 
     def __init__(self, weights=None, device="cpu", batch_size: int = 8, name: str = "sfpt", model=None,
                  refine: bool = False, refine_options: dict | None = None, mirror: bool = False,
-                 heading: bool = False, precision: str = "float32", travel: bool = False):
+                 heading: bool = False, precision: str = "float32", travel: bool = False,
+                 skinning: str = "linear"):
         from sfpt_warp.transfer import _pick_device, load_model
 
         if batch_size < 1:
@@ -68,6 +71,11 @@ class SFPTMethod:
         self.mirror = bool(mirror)
         self.heading = bool(heading)
         self.travel = bool(travel)
+        from sfpt_warp.rotation_skinning import SKINNINGS
+
+        if skinning not in SKINNINGS:
+            raise InputError(f"SFPTMethod: skinning must be one of {', '.join(SKINNINGS)}, got {skinning!r}")
+        self.skinning = skinning
         self.refine_options = dict(refine_options or {})
         self.batch_size = int(batch_size)
         self.device = _pick_device(device)
@@ -121,12 +129,9 @@ class SFPTMethod:
                 parts, source = (W, C, q, t), turn_parts(turns, None, source[0], None, source[1])[1::2]
         tgt = batch.tgt_rest
         if self.refine:
-            pred = self._refined(parts, source, tgt, self.refine_options)
-        else:
-            from sfpt_warp.model import OPS
-
-            with torch.no_grad():
-                pred = OPS.lbs(tgt.verts, *parts, n_verts=tgt.n_verts)
+            parts = self._refined(parts, source, tgt, self.refine_options)
+        with torch.no_grad():
+            pred = self._pose(tgt, *parts)
         if shift is not None:  # the source's travel, put back on the target (every vertex: Σ_k w_k = 1)
             move = self._target_travel(shift, net_batch, out.src_centres, tgt, parts[1], src_turns, turns)
             pred = (pred + move[:, None].to(pred.dtype)) * tgt.mask[..., None].to(pred.dtype)
@@ -178,15 +183,27 @@ class SFPTMethod:
                                           n_verts=batch.tgt_rest.n_verts)
         return W, C, q[:, 0], t[:, 0]
 
-    @staticmethod
-    def _refined(parts, source, tgt, options: dict) -> torch.Tensor:
-        """(B, Nt, 3) LBS of the refined target transforms (padded targets, counts respected);
-        parts = (weights, centres, quats, trans) of the target, source = its (rotations, translations)."""
+    def _pose(self, tgt, W, C, q, t) -> torch.Tensor:
+        """(B, Nt, 3) the targets posed by their part transforms (padded rows zero): LBS, or with
+        :attr:`skinning` "rotation" the rotation blend, target by target."""
         from sfpt_warp.model import OPS
+
+        if self.skinning == "linear":
+            return OPS.lbs(tgt.verts, W, C, q, t, n_verts=tgt.n_verts)
+        from sfpt_warp.rotation_skinning import rotation_blend_frames
+
+        out = torch.zeros_like(tgt.verts)
+        for b, n in enumerate(tgt.n_verts.tolist()):
+            out[b, :n] = rotation_blend_frames(tgt.verts[b, :n], W[b, :n], C[b], q[b:b + 1], t[b:b + 1])[0]
+        return out
+
+    @staticmethod
+    def _refined(parts, source, tgt, options: dict) -> tuple:
+        """The parts (weights, centres, quats, trans) of the target with refined transforms (padded
+        targets, counts respected); source = its (rotations, translations)."""
         from sfpt_warp.refine import refine_transforms
 
         W, C, q0, t0 = parts
         q, t, _ = refine_transforms(tgt.verts, W, C, q0, t0, tgt.edges, n_verts=tgt.n_verts,
                                     n_edges=tgt.n_edges, source=source, **options)
-        with torch.no_grad():
-            return OPS.lbs(tgt.verts, W, C, q, t, n_verts=tgt.n_verts)
+        return W, C, q, t

@@ -1,0 +1,73 @@
+"""Rotation-blend skinning, and how far linear blend skinning collapses a pose.
+
+Linear blend skinning (LBS, the method's model and what the network was trained with) poses a
+vertex by ``M_i v + o_i`` with ``M_i = Σ_k w_ik R_k``: a blend of rotations that is no rotation.
+Where a vertex's parts turn far apart — a robot's head spun 180° on a body that stays, with soft
+weights over head and body — ``M_i`` loses rank and the vertex falls onto the axis between them
+(the "candy wrapper"): a head squashed flat. :func:`lbs_shrink` measures it per vertex (the
+smallest singular value of ``M_i``: 1 for a rigid part, 0 for a full collapse).
+
+:func:`rotation_blend_frames` poses the vertex with one proper rotation instead: the vertex's
+part quaternions blended (each turned into the hemisphere of its largest part's; xyzw) and
+normalised, applied about a pivot ``p_i = Σ_k w_ik C_k`` (its parts' centres, blended), which
+itself goes where LBS takes it:
+
+    v'_i = R(q̄_i) (v_i − p_i) + Σ_k w_ik (R_k (p_i − C_k) + C_k + t_k)
+
+It equals LBS wherever a vertex's parts share one rotation (a rigid part, a still pose) and keeps
+every vertex's distance to its pivot (no collapse). It is *not* the network's model: the network
+learnt its transforms under LBS, so on the validation split it does a little worse on the anny
+bodies and the fox (docs/usage.md); it is an option (``PoseTransfer(skinning="rotation")``,
+``sfpt transfer --skinning rotation``) for poses that turn parts far against their neighbours.
+Shapes: verts (M, 3), weights (M, K), centres (K, 3), quats (T, K, 4) xyzw, trans (T, K, 3).
+"""
+
+from __future__ import annotations
+
+import torch
+
+__all__ = ["COLLAPSED_BELOW", "SKINNINGS", "collapse_share", "lbs_shrink", "rotation_blend_frames"]
+
+SKINNINGS = ("linear", "rotation")
+COLLAPSED_BELOW = 0.3
+"""A vertex whose LBS blend keeps less than this share of its size along some direction
+(:func:`lbs_shrink`) counts as collapsed (a straight bend of 90° between two parts blended
+50 / 50 keeps 0.71; a turn of 180° blended 50 / 50 keeps 0)."""
+
+
+def _matrices(quats: torch.Tensor) -> torch.Tensor:
+    from sfpt_warp.model import quaternion_to_matrix
+
+    return quaternion_to_matrix(quats)
+
+
+def lbs_shrink(weights: torch.Tensor, quats: torch.Tensor) -> torch.Tensor:
+    """(T, M): per frame and vertex, the smallest singular value of ``Σ_k w_ik R_k`` — how much
+    of its size LBS keeps along its most squashed direction (1: rigid, 0: collapsed).
+
+    weights (M, K) rows on the simplex; quats (T, K, 4) xyzw."""
+    M = torch.einsum("nk,tkij->tnij", weights.to(quats.dtype), _matrices(quats))
+    return torch.linalg.svdvals(M)[..., -1]
+
+
+def collapse_share(weights: torch.Tensor, quats: torch.Tensor) -> torch.Tensor:
+    """(T,) the share of the vertices LBS collapses in each frame (:func:`lbs_shrink` below
+    :data:`COLLAPSED_BELOW`)."""
+    return (lbs_shrink(weights, quats) < COLLAPSED_BELOW).to(quats.dtype).mean(-1)
+
+
+def rotation_blend_frames(verts: torch.Tensor, weights: torch.Tensor, centres: torch.Tensor,
+                          quats: torch.Tensor, trans: torch.Tensor) -> torch.Tensor:
+    """(T, M, 3) one rest mesh posed by T frames of part transforms with one blended rotation per
+    vertex about its blended part centre (the module's formula); the pivots' own motion is the
+    LBS (Warp op). Any float dtype shared by the inputs; not meant for gradients (inference)."""
+    from sfpt_warp.halves import lbs_frames
+
+    w = weights.to(verts.dtype)
+    pivots = w @ centres  # (M, 3)
+    moved = lbs_frames(pivots, w, centres, quats, trans)  # (T, M, 3): each pivot with its vertex's weights
+    ref = quats[:, w.argmax(1)]  # (T, M, 4) each vertex's largest part's quaternion
+    sign = torch.where(torch.einsum("tnd,tkd->tnk", ref, quats) < 0, -1.0, 1.0).to(w.dtype)
+    blend = torch.einsum("nk,tnk,tkd->tnd", w, sign, quats)  # · ref ≥ that part's weight > 0
+    R = _matrices(blend)
+    return torch.einsum("tnij,nj->tni", R, verts - pivots) + moved
