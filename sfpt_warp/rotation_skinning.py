@@ -45,15 +45,24 @@ def lbs_shrink(weights: torch.Tensor, quats: torch.Tensor) -> torch.Tensor:
     """(T, M): per frame and vertex, the smallest singular value of ``Σ_k w_ik R_k`` — how much
     of its size LBS keeps along its most squashed direction (1: rigid, 0: collapsed).
 
-    weights (M, K) rows on the simplex; quats (T, K, 4) xyzw."""
-    M = torch.einsum("nk,tkij->tnij", weights.to(quats.dtype), _matrices(quats))
-    return torch.linalg.svdvals(M)[..., -1]
+    weights (M, K) rows on the simplex; quats (T, K, 4) xyzw. Frames in chunks of 64 (memory
+    ~64 · M · 9 floats)."""
+    w = weights.to(quats.dtype)
+    out = []
+    for lo in range(0, quats.shape[0], 64):
+        M = torch.einsum("nk,tkij->tnij", w, _matrices(quats[lo:lo + 64]))
+        out.append(torch.linalg.svdvals(M)[..., -1])
+    return torch.cat(out) if out else quats.new_zeros(0, len(w))
 
 
 def collapse_share(weights: torch.Tensor, quats: torch.Tensor) -> torch.Tensor:
     """(T,) the share of the vertices LBS collapses in each frame (:func:`lbs_shrink` below
-    :data:`COLLAPSED_BELOW`)."""
-    return (lbs_shrink(weights, quats) < COLLAPSED_BELOW).to(quats.dtype).mean(-1)
+    :data:`COLLAPSED_BELOW`). Only vertices whose largest weight w₁ is below
+    (1 + COLLAPSED_BELOW) / 2 are measured: ``σ_min(Σ w_k R_k) ≥ w₁ − (1 − w₁)``, so the others
+    cannot collapse."""
+    may = weights.max(1).values < (1.0 + COLLAPSED_BELOW) / 2
+    n = max(len(weights), 1)
+    return (lbs_shrink(weights[may], quats) < COLLAPSED_BELOW).to(quats.dtype).sum(-1) / n
 
 
 def rotation_blend_frames(verts: torch.Tensor, weights: torch.Tensor, centres: torch.Tensor,
