@@ -334,8 +334,9 @@ def _warn_collapse(pred: Prediction, tgt: Prepared) -> None:
         warnings.warn(f"{where}linear blend skinning collapses up to {share.max() * 100:.0f} % of the "
                       f"target's vertices{frames}: parts turned far against their neighbours (e.g. a head "
                       f"spun round) squash the vertices blended between them (shrunk below "
-                      f"{COLLAPSED_BELOW:g} of their size); --skinning rotation (skinning=\"rotation\") "
-                      f"poses them with one rotation each, without collapsing", TransferWarning, stacklevel=4)
+                      f"{COLLAPSED_BELOW:g} of their size); look at the result. --skinning rotation "
+                      f"(skinning=\"rotation\") poses them with one rotation each, without collapsing "
+                      f"(not the network's model: not always closer)", TransferWarning, stacklevel=4)
 
 
 class PoseTransfer:
