@@ -51,7 +51,8 @@ WORST_FRAMES = 16  # fit_skin: a longer clip's frames the weights-only skin land
 SEARCH_EVERY = 3  # fit_skin: every third round the weights' parts are chosen anew (else only re-solved)
 MINIMAX_POWER = 2.0  # fit_skin: a vertex counts (its error / the mean error)^this much in the motion fit
 ANCHOR_WEIGHT = 0.1  # fit_skin: weight of each of a joint's 6 anchor points (a vertex of weight a: a²)
-BETWEEN_ROUNDS = 15  # fit_skin: motion rounds of a frame between the fitted ones that needs them
+BETWEEN_ROUNDS = 30  # fit_skin: motion rounds (at most) of a frame between the fitted ones that needs them
+STALE_ROUNDS = 3  # fit_skin: ... ended when the worst of their frames has not come 0.1 % closer in this many
 MOTION_VERTICES = 4000  # fit_skin: larger meshes fit the joints' motions on this many of their vertices
 ANCHOR_RADIUS = 0.05  # fit_skin: the anchor points' distance from the part centre, × the mesh's height
 
@@ -459,7 +460,9 @@ def fit_skin(v, w, c, r, t, idx, w_top, reg: float = 1e-4, targets=None, rounds:
         motions (from ``start``, default the network's), then (choose) the weights; returns the
         best motions and weights of all the rounds, the start included (the reweighting does not
         promise to descend): with the weights fitted too (``choose``), the round whose worst
-        vertex and frame lands closest; with the weights fixed, each frame its best motions."""
+        vertex and frame lands closest; with the weights fixed, each frame its best motions, the
+        rounds ended early once the worst of those bests has not come 0.1 % closer in
+        :data:`STALE_ROUNDS` rounds."""
         y = tg.at(frames).stack()[:, sub]
         rf, of = (r[frames], off0[frames]) if start is None else start
         lam = _regulariser(v, len(frames), reg)
@@ -471,12 +474,13 @@ def fit_skin(v, w, c, r, t, idx, w_top, reg: float = 1e-4, targets=None, rounds:
                 if best is None or per_frame.max() < best[0].max():
                     best = per_frame, rf, of, parts, a
             elif best is None:
-                best = per_frame, rf, of, parts, a
+                best, stale = (per_frame, rf, of, parts, a), 0
             else:
                 keep = best[0] <= per_frame
+                stale = stale + 1 if np.minimum(best[0], per_frame).max() > (1 - 1e-3) * best[0].max() else 0
                 best = (np.minimum(best[0], per_frame), np.where(keep[:, None, None, None], best[1], rf),
                         np.where(keep[:, None, None], best[2], of), parts, a)
-            if i == n_rounds:
+            if i == n_rounds or (not choose and stale >= STALE_ROUNDS):
                 return best[1:]
             rf, of = _fit_motions(v_s, parts, a, y, rf, of, (anchor_p, anchor_q[frames]), _minimax_weights(worst))
             if choose:
