@@ -46,6 +46,7 @@ def test_equals_lbs_where_a_vertex_s_parts_share_a_rotation(device):
     rigid = np.einsum("tij,nj->tni", R, (v - c[2]).cpu().numpy()) + (c[2] + t[:, None, 2]).cpu().numpy()
     np.testing.assert_allclose(rotation_blend_frames(v, one, c, q, t).cpu(), rigid, atol=1e-12)
     np.testing.assert_allclose(lbs_shrink(one, q).cpu(), 1.0, atol=1e-12)
+    np.testing.assert_array_equal(collapse_share(one, q).cpu(), 0.0)  # no vertex can collapse: none measured
 
 
 def test_a_180_degree_twist_collapses_lbs_but_not_the_rotation_blend(device):
