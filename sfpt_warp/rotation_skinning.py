@@ -15,7 +15,8 @@ itself goes where LBS takes it:
     v'_i = R(q̄_i) (v_i − p_i) + Σ_k w_ik (R_k (p_i − C_k) + C_k + t_k)
 
 It equals LBS wherever a vertex's parts share one rotation (a rigid part, a still pose) and keeps
-every vertex's distance to its pivot (no collapse). It is *not* the network's model: the network
+every vertex's distance to its pivot (no collapse); where the blended rotation turns fast across
+the surface (between parts spun far apart) the surface stretches instead. It is *not* the network's model: the network
 learnt its transforms under LBS, so on the validation split it does a little worse on the anny
 bodies and the fox (docs/usage.md); it is an option (``PoseTransfer(skinning="rotation")``,
 ``sfpt transfer --skinning rotation``) for poses that turn parts far against their neighbours.

@@ -138,3 +138,38 @@ def test_api_switch_and_collapse_warning(bundled):
     squash = (lbs - moved_p).norm(dim=-1)[s] / (verts - pivots).norm(dim=-1)[s]
     np.testing.assert_allclose(keep.numpy(), 1.0, atol=1e-5)  # float32
     assert float(squash.median()) < 0.6, float(squash.median())
+
+
+def test_real_clip_that_spins_a_head_round(shared_dir, bundled):
+    """RobotExpressive's Dance onto Quaternius' Platformer character (real files): in frame 22
+    the robot's head turns 180°; the transfer warns for that frame only (of 20 and 22), LBS
+    collapses ≥ 5 % of the network mesh there (none in frame 20) and flattens those vertices, and
+    the rotation blend (what --skinning rotation writes) keeps their thickness."""
+    from sfpt_warp.inputs import clip_frames
+    from sfpt_warp.transfer import TransferWarning
+
+    pt, _ = bundled
+    chars = shared_dir / "data" / "characters"
+    src, tgt = chars / "singles" / "RobotExpressive.glb", chars / "quaternius" / "misc" / "Platformer_Character.glb"
+    if not (src.is_file() and tgt.is_file()):
+        pytest.skip("RobotExpressive / Platformer_Character not in the shared folder")
+    frames, _, _ = clip_frames(src, 10, "Dance")
+    with pytest.warns(TransferWarning, match=r"collapses .* in frame 1 of 2"):
+        _, t, _, pred, _ = pt.run(src, [frames[20], frames[22]], tgt)
+    share = collapse_share(pred.weights, pred.quats).numpy()
+    assert share[0] == 0 and share[1] >= 0.05, share
+    verts = torch.as_tensor(t.net.vertices, dtype=pred.quats.dtype)
+    s = lbs_shrink(pred.weights, pred.quats)[1] < COLLAPSED_BELOW
+    rot = rotation_blend_frames(verts, pred.weights, pred.centres, pred.quats, pred.translations)[1]
+    lbs = lbs_frames(verts, pred.weights, pred.centres, pred.quats, pred.translations)[1]
+    pivots = pred.weights.to(verts.dtype) @ pred.centres
+    moved = lbs_frames(pivots, pred.weights, pred.centres, pred.quats, pred.translations)[1]
+    size = (verts - pivots).norm(dim=-1)[s]
+    np.testing.assert_allclose(((rot - moved).norm(dim=-1)[s] / size).numpy(), 1.0, atol=1e-4)
+    # the collapsed vertices as a cloud: LBS flattens it (its thinnest principal extent less than
+    # half the rest's), the rotation blend keeps its thickness
+    def extents(x):
+        return torch.linalg.svdvals(x[s] - x[s].mean(0)).numpy()
+
+    e0, e_lin, e_rot = extents(verts), extents(lbs), extents(rot)
+    assert e_lin[2] < 0.5 * e0[2] and e_rot[2] > 0.8 * e0[2], (e0, e_lin, e_rot)
