@@ -70,14 +70,19 @@ def rotation_blend_frames(verts: torch.Tensor, weights: torch.Tensor, centres: t
                           quats: torch.Tensor, trans: torch.Tensor) -> torch.Tensor:
     """(T, M, 3) one rest mesh posed by T frames of part transforms with one blended rotation per
     vertex about its blended part centre (the module's formula); the pivots' own motion is the
-    LBS (Warp op). Any float dtype shared by the inputs; not meant for gradients (inference)."""
+    LBS (Warp op). Any float dtype shared by the inputs; not meant for gradients (inference).
+    Frames in chunks of 64 (memory ~64 · M · K floats)."""
     from sfpt_warp.halves import lbs_frames
 
     w = weights.to(verts.dtype)
     pivots = w @ centres  # (M, 3)
-    moved = lbs_frames(pivots, w, centres, quats, trans)  # (T, M, 3): each pivot with its vertex's weights
-    ref = quats[:, w.argmax(1)]  # (T, M, 4) each vertex's largest part's quaternion
-    sign = torch.where(torch.einsum("tnd,tkd->tnk", ref, quats) < 0, -1.0, 1.0).to(w.dtype)
-    blend = torch.einsum("nk,tnk,tkd->tnd", w, sign, quats)  # · ref ≥ that part's weight > 0
-    R = _matrices(blend)
-    return torch.einsum("tnij,nj->tni", R, verts - pivots) + moved
+    largest = w.argmax(1)
+    out = []
+    for lo in range(0, quats.shape[0], 64):
+        q, t = quats[lo:lo + 64], trans[lo:lo + 64]
+        moved = lbs_frames(pivots, w, centres, q, t)  # (T, M, 3): each pivot with its vertex's weights
+        ref = q[:, largest]  # (T, M, 4) each vertex's largest part's quaternion
+        sign = torch.where(torch.einsum("tnd,tkd->tnk", ref, q) < 0, -1.0, 1.0).to(w.dtype)
+        blend = torch.einsum("nk,tnk,tkd->tnd", w, sign, q)  # · ref ≥ that part's weight > 0
+        out.append(torch.einsum("tnij,nj->tni", _matrices(blend), verts - pivots) + moved)
+    return torch.cat(out) if out else verts.new_zeros(0, *verts.shape)

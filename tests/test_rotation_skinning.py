@@ -173,3 +173,15 @@ def test_real_clip_that_spins_a_head_round(shared_dir, bundled):
 
     e0, e_lin, e_rot = extents(verts), extents(lbs), extents(rot)
     assert e_lin[2] < 0.5 * e0[2] and e_rot[2] > 0.8 * e0[2], (e0, e_lin, e_rot)
+
+
+def test_long_clips_in_chunks_equal_frame_by_frame():
+    """70 frames (two chunks of the blend, two of the shrink): each frame as if alone."""
+    v, w, c, _ = _case("cpu", seed=5)
+    rng = np.random.default_rng(4)
+    q = _quats(rng.normal(size=(70, 5, 3)), "cpu")
+    t = torch.as_tensor(rng.normal(scale=0.1, size=(70, 5, 3)))
+    both, shrink = rotation_blend_frames(v, w, c, q, t), lbs_shrink(w, q)
+    for i in (0, 63, 64, 69):
+        np.testing.assert_allclose(both[i], rotation_blend_frames(v, w, c, q[i:i + 1], t[i:i + 1])[0], atol=1e-12)
+        np.testing.assert_allclose(shrink[i], lbs_shrink(w, q[i:i + 1])[0], atol=1e-12)
