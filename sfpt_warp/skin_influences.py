@@ -305,6 +305,21 @@ def _errors(v, r, off, y, skins, rows=None) -> list[tuple[np.ndarray, np.ndarray
     return out
 
 
+def _closer_per_frame(v, first, second, y, skin) -> tuple[np.ndarray, np.ndarray]:
+    """The skin (idx, a) moved by two sets of motions ((r, off) each) and compared with the
+    targets y (a ``_Targets``) frame by frame, in one pass: (T,) True where ``second`` lands
+    closer at the frame's worst vertex, and (N,) each vertex's largest distance over the frames
+    with each frame's closer motions."""
+    per_vertex, pick = np.zeros(len(v)), np.zeros(len(y), dtype=bool)
+    for lo in range(0, len(y), FIT_FRAMES):
+        fr = np.arange(lo, min(lo + FIT_FRAMES, len(y)))
+        yc = y.chunk(lo, lo + len(fr))
+        d1, d2 = (np.linalg.norm(_skin(v, r[fr], off[fr], *skin) - yc, axis=-1) for r, off in (first, second))
+        pick[fr] = d2.max(1) < d1.max(1)
+        np.maximum(per_vertex, np.where(pick[fr][:, None], d2, d1).max(0), out=per_vertex)
+    return pick, per_vertex
+
+
 # ------------------------------------------------------------------------ the joints' motion
 
 
@@ -515,11 +530,8 @@ def fit_skin(v, w, c, r, t, idx, w_top, reg: float = 1e-4, targets=None, rounds:
         r_out[fr], off_out[fr], _, _ = rounds_on(fr, parts[sub], a[sub], False, (r_out[fr], off_out[fr]),
                                                  BETWEEN_ROUNDS)
     # per frame, the fitted motions only where they beat the network's (with the final weights)
-    e_fit = _errors(v, r_out, off_out, tg, [(parts, a)])[0][1]
-    e_net = _errors(v, r, off0, tg, [(parts, a)])[0][1]
-    net = e_net < e_fit
+    net, err = _closer_per_frame(v, (r_out, off_out), (r, off0), tg, (parts, a))
     r_out[net], off_out[net] = r[net], off0[net]
-    ((err, _),) = _errors(v, r_out, off_out, tg, [(parts, a)])
     if err.max() >= err0.max():
         return SkinFit(parts0, a0, r, t, err0, False)
     t_out = off_out - c + np.einsum("tkij,kj->tki", r_out, c)

@@ -189,6 +189,26 @@ def test_motion_vertices_spread_evenly_in_space(monkeypatch):
     np.testing.assert_array_equal(si._motion_vertices(sparse[:400]), np.arange(400))
 
 
+def test_closer_per_frame_matches_frame_by_frame(monkeypatch):
+    """The final choice between the fitted and the network's motions, made in one pass over the
+    frames (in chunks): the same frames picked and the same per-vertex errors as skinning every
+    frame both ways on its own."""
+    monkeypatch.setattr(si, "FIT_FRAMES", 4)  # several chunks
+    v, w, c, r, t, meshes, (parts, a) = _sparse_truth(frames=10)
+    off = si._offsets(c, r, t)
+    rng = np.random.default_rng(3)
+    spoilt = Rotation.from_rotvec(rng.normal(scale=0.1, size=(10 * len(c), 3))).as_matrix().reshape(r.shape) @ r
+    r1, r2 = r.copy(), r.copy()
+    r1[::2], r2[1::2] = spoilt[::2], spoilt[1::2]  # each set of motions spoilt on half the frames
+    pick, err = si._closer_per_frame(v, (r1, off), (r2, off), si._Targets(v, w, r, off, meshes), (parts, a))
+    d1 = np.linalg.norm(si._skin(v, r1, off, parts, a) - meshes, axis=-1)
+    d2 = np.linalg.norm(si._skin(v, r2, off, parts, a) - meshes, axis=-1)
+    want = d2.max(1) < d1.max(1)
+    assert 0 < want.sum() < len(want)  # both kinds of frame occur
+    np.testing.assert_array_equal(pick, want)
+    np.testing.assert_allclose(err, np.where(want[:, None], d2, d1).max(0), atol=1e-15)
+
+
 def test_glb_file_carries_the_fitted_motion(tmp_path):
     """export_rigged_glb(refit="motion"), the default: the written file's skin (skinned back from its
     joints' animation) lands on the targets as closely as the summary says, and closer than
