@@ -154,6 +154,15 @@ def _choose_weights(v, w, y, r, off, idx, a, lam, search: bool) -> tuple[np.ndar
     return best_idx, best_a
 
 
+def _chunks(y, rows=None):
+    """(frames (t,), meshes (t, N, 3)) of the targets y (a ``_Targets`` or a (T, N, 3) array),
+    :data:`FIT_FRAMES` frames at a time (memory ~N·3 a frame), restricted to ``rows`` when given."""
+    for lo in range(0, len(y), FIT_FRAMES):
+        fr = np.arange(lo, min(lo + FIT_FRAMES, len(y)))
+        yc = y.chunk(lo, lo + len(fr)) if isinstance(y, _Targets) else np.asarray(y[lo:lo + len(fr)])
+        yield fr, (yc if rows is None else yc[:, rows])
+
+
 def _normal_equations(v, y, r, off, sets) -> tuple[list[tuple[np.ndarray, np.ndarray]], np.ndarray]:
     """The least-squares terms of every vertex's blend over the frames y (T (N, 3) meshes: an
     array or ``_Targets``) with the parts' motions (r (T, K, 3, 3), off (T, K, 3)): per part set S (N, m) of
@@ -167,9 +176,7 @@ def _normal_equations(v, y, r, off, sets) -> tuple[list[tuple[np.ndarray, np.nda
     G = np.zeros((K, K, 4, 4))
     B = np.zeros((n, K, 4))
     yy = np.zeros(n)
-    for lo in range(0, len(y), FIT_FRAMES):  # chunks of frames (memory ~N·3 a frame)
-        fr = np.arange(lo, min(lo + FIT_FRAMES, len(y)))
-        yc = y.chunk(lo, lo + len(fr)) if isinstance(y, _Targets) else np.asarray(y[lo:lo + len(fr)])
+    for fr, yc in _chunks(y):
         M = np.concatenate([r[fr], off[fr][..., None]], axis=-1)  # (t, K, 3, 4)
         G += np.einsum("tjia,tlib->jlab", M, M)
         B += (np.swapaxes(yc, 0, 1).reshape(n, -1) @ M.transpose(0, 2, 1, 3).reshape(-1, 4 * K)).reshape(n, K, 4)
@@ -294,10 +301,7 @@ def _errors(v, r, off, y, skins, rows=None) -> list[tuple[np.ndarray, np.ndarray
     ``_Targets``, one mesh per frame of r; restricted to ``rows`` when given) per vertex (N,) and
     per frame (T,), in one pass over the frames."""
     out = [(np.zeros(len(v)), np.zeros(len(y))) for _ in skins]
-    for lo in range(0, len(y), FIT_FRAMES):  # chunks of frames: one product each (memory ~T·N·3 a chunk)
-        fr = np.arange(lo, min(lo + FIT_FRAMES, len(y)))
-        yc = y.chunk(lo, lo + len(fr))
-        yc = yc if rows is None else yc[:, rows]
+    for fr, yc in _chunks(y, rows):  # one product per chunk of frames
         for (per_vertex, per_frame), (idx, a) in zip(out, skins):
             d = np.linalg.norm(_skin(v, r[fr], off[fr], idx, a) - yc, axis=-1)
             np.maximum(per_vertex, d.max(0), out=per_vertex)
@@ -305,19 +309,19 @@ def _errors(v, r, off, y, skins, rows=None) -> list[tuple[np.ndarray, np.ndarray
     return out
 
 
-def _closer_per_frame(v, first, second, y, skin) -> tuple[np.ndarray, np.ndarray]:
+def _closer_per_frame(v, first, second, y, skin, rows=None) -> tuple[np.ndarray, np.ndarray, np.ndarray]:
     """The skin (idx, a) moved by two sets of motions ((r, off) each) and compared with the
-    targets y (a ``_Targets``) frame by frame, in one pass: (T,) True where ``second`` lands
-    closer at the frame's worst vertex, and (N,) each vertex's largest distance over the frames
-    with each frame's closer motions."""
-    per_vertex, pick = np.zeros(len(v)), np.zeros(len(y), dtype=bool)
-    for lo in range(0, len(y), FIT_FRAMES):
-        fr = np.arange(lo, min(lo + FIT_FRAMES, len(y)))
-        yc = y.chunk(lo, lo + len(fr))
+    targets y (a ``_Targets``; restricted to ``rows`` when given) frame by frame, in one pass:
+    (T,) True where ``second`` lands closer at the frame's worst vertex; with each frame's closer
+    motions, (N,) each vertex's largest distance over the frames and (T,) each frame's largest."""
+    per_vertex, pick, per_frame = np.zeros(len(v)), np.zeros(len(y), dtype=bool), np.zeros(len(y))
+    for fr, yc in _chunks(y, rows):
         d1, d2 = (np.linalg.norm(_skin(v, r[fr], off[fr], *skin) - yc, axis=-1) for r, off in (first, second))
         pick[fr] = d2.max(1) < d1.max(1)
-        np.maximum(per_vertex, np.where(pick[fr][:, None], d2, d1).max(0), out=per_vertex)
-    return pick, per_vertex
+        closer = np.where(pick[fr][:, None], d2, d1)
+        np.maximum(per_vertex, closer.max(0), out=per_vertex)
+        per_frame[fr] = closer.max(1)
+    return pick, per_vertex, per_frame
 
 
 # ------------------------------------------------------------------------ the joints' motion
@@ -518,19 +522,18 @@ def fit_skin(v, w, c, r, t, idx, w_top, reg: float = 1e-4, targets=None, rounds:
     carried_r = turn @ r[rest]
     carried_o = np.einsum("tkij,tkj->tki", turn, off0[rest] - off0[near]) + off_out[near]
     sub_skin = (parts[sub], a[sub])
-    e_net = _errors(v_s, r[rest], off0[rest], tg.at(rest), [sub_skin], sub)[0][1]
-    e_car = _errors(v_s, carried_r, carried_o, tg.at(rest), [sub_skin], sub)[0][1]
-    better = e_car < e_net
+    better, _, e_rest = _closer_per_frame(v_s, (r[rest], off0[rest]), (carried_r, carried_o), tg.at(rest),
+                                          sub_skin, sub)
     r_out[rest] = np.where(better[:, None, None, None], carried_r, r[rest])
     off_out[rest] = np.where(better[:, None, None], carried_o, off0[rest])
     goal = _errors(v_s, r_out[fit], off_out[fit], tg.at(fit), [sub_skin], sub)[0][1].max()
-    todo = rest[np.minimum(e_car, e_net) > goal]
+    todo = rest[e_rest > goal]
     for start in range(0, len(todo), FIT_FRAMES):
         fr = todo[start:start + FIT_FRAMES]
         r_out[fr], off_out[fr], _, _ = rounds_on(fr, parts[sub], a[sub], False, (r_out[fr], off_out[fr]),
                                                  BETWEEN_ROUNDS)
     # per frame, the fitted motions only where they beat the network's (with the final weights)
-    net, err = _closer_per_frame(v, (r_out, off_out), (r, off0), tg, (parts, a))
+    net, err, _ = _closer_per_frame(v, (r_out, off_out), (r, off0), tg, (parts, a))
     r_out[net], off_out[net] = r[net], off0[net]
     if err.max() >= err0.max():
         return SkinFit(parts0, a0, r, t, err0, False)

@@ -190,9 +190,10 @@ def test_motion_vertices_spread_evenly_in_space(monkeypatch):
 
 
 def test_closer_per_frame_matches_frame_by_frame(monkeypatch):
-    """The final choice between the fitted and the network's motions, made in one pass over the
-    frames (in chunks): the same frames picked and the same per-vertex errors as skinning every
-    frame both ways on its own."""
+    """The choice between two sets of motions frame by frame (the fitted and the network's, the
+    carried and the network's), made in one pass over the frames (in chunks): the same frames
+    picked and the same per-vertex and per-frame errors as skinning every frame both ways on its
+    own, also on a subset of the vertices."""
     monkeypatch.setattr(si, "FIT_FRAMES", 4)  # several chunks
     v, w, c, r, t, meshes, (parts, a) = _sparse_truth(frames=10)
     off = si._offsets(c, r, t)
@@ -200,13 +201,20 @@ def test_closer_per_frame_matches_frame_by_frame(monkeypatch):
     spoilt = Rotation.from_rotvec(rng.normal(scale=0.1, size=(10 * len(c), 3))).as_matrix().reshape(r.shape) @ r
     r1, r2 = r.copy(), r.copy()
     r1[::2], r2[1::2] = spoilt[::2], spoilt[1::2]  # each set of motions spoilt on half the frames
-    pick, err = si._closer_per_frame(v, (r1, off), (r2, off), si._Targets(v, w, r, off, meshes), (parts, a))
+    pick, err, per_frame = si._closer_per_frame(v, (r1, off), (r2, off), si._Targets(v, w, r, off, meshes),
+                                                (parts, a))
     d1 = np.linalg.norm(si._skin(v, r1, off, parts, a) - meshes, axis=-1)
     d2 = np.linalg.norm(si._skin(v, r2, off, parts, a) - meshes, axis=-1)
     want = d2.max(1) < d1.max(1)
     assert 0 < want.sum() < len(want)  # both kinds of frame occur
     np.testing.assert_array_equal(pick, want)
     np.testing.assert_allclose(err, np.where(want[:, None], d2, d1).max(0), atol=1e-15)
+    np.testing.assert_allclose(per_frame, np.minimum(d1.max(1), d2.max(1)), atol=1e-15)
+    rows = np.arange(0, len(v), 3)  # restricted to some vertices: the same on those
+    pick_r, err_r, _ = si._closer_per_frame(v[rows], (r1, off), (r2, off), si._Targets(v, w, r, off, meshes),
+                                            (parts[rows], a[rows]), rows)
+    np.testing.assert_array_equal(pick_r, d2[:, rows].max(1) < d1[:, rows].max(1))
+    np.testing.assert_allclose(err_r, np.where(pick_r[:, None], d2, d1)[:, rows].max(0), atol=1e-15)
 
 
 def test_glb_file_carries_the_fitted_motion(tmp_path):
