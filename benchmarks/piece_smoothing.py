@@ -24,7 +24,9 @@ POSES = ("wave", "arms_up", "lunge")
 def edge_stats(res) -> tuple[int, float, float]:
     """(edges stretched > 5×, the largest growth in % of the height, the mean |Δ length| in %)."""
     v0, v1, f = res.network_vertices, res.network_posed, res.network_faces
-    e = np.unique(np.sort(np.concatenate([f[:, [0, 1]], f[:, [1, 2]], f[:, [2, 0]]]), 1), axis=0)
+    from sfpt_warp.mesh.topology import unique_edges
+
+    e = unique_edges(f, len(v0))
     l0, l1 = (np.linalg.norm(x[e[:, 0]] - x[e[:, 1]], axis=1) for x in (v0, v1))
     return int((l1 > 5 * l0).sum()), float((l1 - l0).max() * 100), float((np.abs(l1 - l0) / l0).mean() * 100)
 

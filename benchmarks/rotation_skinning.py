@@ -33,8 +33,9 @@ def main(argv=None) -> int:
 
     from sfpt_warp.inputs import clip_frames
     from sfpt_warp.render import render_views
+    from sfpt_warp.halves import lbs_frames
     from sfpt_warp.rotation_skinning import lbs_shrink, rotation_blend_frames
-    from sfpt_warp.transfer import PoseTransfer, lbs_frames
+    from sfpt_warp.transfer import PoseTransfer
 
     warnings.simplefilter("ignore")
     src_path, tgt_path = a.shared_dir / "data" / a.source, a.shared_dir / "data" / a.target

@@ -133,11 +133,12 @@ def test_a_kitbashed_character_loses_its_spikes():
     import warnings
 
     from sfpt_warp.demo import ASSETS_DIR
+    from sfpt_warp.mesh.topology import unique_edges
     from sfpt_warp.transfer import PoseTransfer
 
     def stretched(res):
         v0, v1, f = res.network_vertices, res.network_posed, res.network_faces
-        e = np.unique(np.sort(np.concatenate([f[:, [0, 1]], f[:, [1, 2]], f[:, [2, 0]]]), 1), axis=0)
+        e = unique_edges(f, len(v0))
         l0, l1 = (np.linalg.norm(x[e[:, 0]] - x[e[:, 1]], axis=1) for x in (v0, v1))
         return int((l1 > 5 * l0).sum()), float((l1 - l0).max())
 
