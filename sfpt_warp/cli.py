@@ -61,7 +61,8 @@ examples:
   # and look at it: source | target at rest | result, coloured by part
   sfpt transfer --source-rest r.obj --source-posed pose.obj --target t.obj --out out.obj --preview out.png
   # one clip ("Run", or its index) of a character's animated glTF, at 24 fps, onto a target
-  sfpt transfer --source-rest hero.glb --source-posed hero.glb --clip Run --fps 24 --target t.glb --out run.glb
+  # (the file's bind pose is the source's rest unless --source-rest names another)
+  sfpt transfer --source-posed hero.glb --clip Run --fps 24 --target t.glb --out run.glb
   # motion capture (BVH) onto a character: the clip is posed on anny's reference body first
   sfpt transfer --source-posed walk.bvh --target t.glb --out walk.glb
 
@@ -70,7 +71,8 @@ frames are given: name_0000.obj, ...) or .glb (a skinned, animated glTF 2.0 asse
 """,
     )
     p.add_argument("--source-rest", default=None,
-                   help="source character at rest (mesh file); not with a BVH --source-posed")
+                   help="source character at rest (mesh file); not with a BVH --source-posed; default for an "
+                        "animated glTF --source-posed: that file's bind pose")
     p.add_argument(
         "--source-posed", required=True, nargs="+",
         help="source in the pose(s) to transfer: mesh file(s), a folder of frames, an animated glTF, or a "

@@ -38,7 +38,8 @@ def _has_animation(path: Path) -> bool:
 def _source_inputs(items: Sequence[str], clip=None, fps: float | None = None, source_rest=None):
     """--source-rest and --source-posed values -> (source rest, list of frame inputs, fps or None,
     description); ``clip`` and ``fps`` (--clip, --fps) pick and sample the clip of an animated
-    glTF source. A BVH clip brings its own source (anny's reference body, ``sfpt_warp.bvh_source``)."""
+    glTF source. A BVH clip brings its own source (anny's reference body, ``sfpt_warp.bvh_source``);
+    an animated glTF without ``source_rest`` its own bind pose (the file as ``load_mesh`` reads it)."""
     paths = [Path(p) for p in items]
     bvh = [p for p in paths if p.suffix.lower() == ".bvh"]
     if bvh:
@@ -54,16 +55,20 @@ def _source_inputs(items: Sequence[str], clip=None, fps: float | None = None, so
 
         src = bvh_source(bvh[0], fps)
         return src.rest_mesh, list(src.frames), src.fps, src.describe()  # its own axes, whatever --up
+    if len(paths) == 1 and paths[0].suffix.lower() in (".glb", ".gltf") and paths[0].is_file() \
+            and _has_animation(paths[0]):
+        frames, fps, name = clip_frames(paths[0], fps, clip)  # (N, 3) arrays in the file's axes
+        what = f"clip {name!r} of {paths[0]} ({len(frames)} frames at {fps:g} fps)"
+        if source_rest is None:  # the file's own bind pose (load_mesh of it) is the clip's rest
+            return str(paths[0]), frames, fps, what + ", its bind pose as the rest"
+        return source_rest, frames, fps, what
     if source_rest is None:
         raise InputError("--source-rest is needed: the source character at rest, with the vertices of "
-                         "--source-posed (only a BVH clip as --source-posed brings its own body)")
+                         "--source-posed (only a BVH clip or an animated glTF as --source-posed brings "
+                         "its own rest)")
     if len(paths) == 1 and paths[0].is_dir():
         files = _frame_files(paths[0])
         what = f"{len(files)} frames from {paths[0]}"
-    elif len(paths) == 1 and paths[0].suffix.lower() in (".glb", ".gltf") and paths[0].is_file() \
-            and _has_animation(paths[0]):
-        frames, fps, name = clip_frames(paths[0], fps, clip)  # (N, 3) arrays in the file's axes
-        return source_rest, frames, fps, f"clip {name!r} of {paths[0]} ({len(frames)} frames at {fps:g} fps)"
     else:
         for p in paths:
             if p.is_dir():

@@ -351,6 +351,13 @@ def test_clip_and_fps_flags(files, tmp_path, capsys):
     # --fps on mesh frames: the output animation's rate
     assert _run(files, "--fps", "8", posed=[str(files["dir"] / "frames")], out=tmp_path / "f.glb") == 0
     assert "3 frames at 8 fps" in capsys.readouterr().out
+    # without --source-rest the animated glTF's own bind pose is the rest: the same animation as
+    # naming the file twice (mesh frames without --source-rest: tests/test_bvh_source.py)
+    own = ["transfer", "--source-posed", str(anim), "--clip", "Twist", "--target", files["target"],
+           "--weights", files["weights"], "--device", "cpu", "--out", str(tmp_path / "own.glb")]
+    assert main(own) == 0
+    assert "its bind pose as the rest" in capsys.readouterr().out
+    np.testing.assert_array_equal(skin_glb(load_rigged_glb(tmp_path / "own.glb")), twist)
 
 
 def test_skinning_flag(files, tmp_path):
