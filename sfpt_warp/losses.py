@@ -37,6 +37,7 @@ __all__ = [
     "farthest_point_sampling",
     "chamfer_squared",
     "centre_spread_loss",
+    "influence_loss",
     "total_loss",
 ]
 
@@ -57,6 +58,8 @@ class LossConfig:
     contrastive_margin: float = 4.0  # nats of symmetric KL that different parts must be apart
     contrastive_samples: int = 256  # confident vertices drawn per mesh (all pairs among them)
     spread_samples_per_part: int = 4  # FPS samples = this × K
+    influence: float = 0.0  # × the weight beyond each vertex's largest ``influences`` (0 = the authors': off)
+    influences: int = 4  # what a rigged GLB keeps per vertex (JOINTS_0 / WEIGHTS_0)
 
 
 def _vertex_mask(n_verts: torch.Tensor, N: int) -> torch.Tensor:
@@ -265,6 +268,17 @@ def centre_spread_loss(rest: torch.Tensor, centres: torch.Tensor, n_verts: torch
     return chamfer_squared(pts, valid, centres).mean()
 
 
+def influence_loss(weights: torch.Tensor, mask: torch.Tensor, influences: int = 4) -> torch.Tensor:
+    """Sparsity term: the skinning weight each vertex holds beyond its ``influences`` largest parts,
+    ``L_inf = mean_b (1/n_b) Σ_i (1 − Σ_{k ∈ top_m(W_i)} W_ik)``, in [0, 1 − m/K]; 0 where every
+    vertex has at most m parts (what a rigged GLB's 4 joints per vertex reproduce exactly).
+    The gradient reaches every weight beyond the top m (and, through the softmax, the top m too).
+    weights: (B, N, K) rows on the simplex; mask: (B, N) valid rows."""
+    m = min(int(influences), weights.shape[-1])
+    beyond = 1.0 - weights.topk(m, dim=-1).values.sum(-1)
+    return masked_mesh_mean(beyond, mask)
+
+
 def total_loss(out: SFPTOutput, batch: PairBatch, cfg: LossConfig | None = None,
                generator: torch.Generator | None = None) -> tuple[torch.Tensor, dict[str, torch.Tensor]]:
     """Weighted sum of every term that applies to the batch.
@@ -272,7 +286,8 @@ def total_loss(out: SFPTOutput, batch: PairBatch, cfg: LossConfig | None = None,
     - rec, transformation: paired samples (``batch.paired``);
     - cycle, pseudo: unpaired samples, when ``out.cycle_src_pred`` was computed;
     - contrastive: vertices with confident labels, on both characters;
-    - edge: predicted target vs its rest mesh; centre spread: both rest meshes.
+    - edge: predicted target vs its rest mesh; centre spread: both rest meshes;
+    - influence (only with a weight > 0): both characters' skinning weights.
     Returns:
         (total scalar, {term name: unweighted value, detached; "total" included}).
     """
@@ -306,8 +321,12 @@ def total_loss(out: SFPTOutput, batch: PairBatch, cfg: LossConfig | None = None,
     terms["centre_spread"] = (
         centre_spread_loss(s.verts, out.src_centres, s.n_verts, cfg.spread_samples_per_part, fps[0])
         + centre_spread_loss(t.verts, out.tgt_centres, t.n_verts, cfg.spread_samples_per_part, fps[1])) / 2
+    if cfg.influence > 0:
+        terms["influence"] = (influence_loss(out.src_weights, s.mask, cfg.influences)
+                              + influence_loss(out.tgt_weights, t.mask, cfg.influences)) / 2
     weights = {"rec": cfg.rec, "transformation": cfg.transformation, "cycle": cfg.cycle, "pseudo": cfg.pseudo,
-               "contrastive": cfg.contrastive, "edge": cfg.edge, "centre_spread": cfg.centre_spread}
+               "contrastive": cfg.contrastive, "edge": cfg.edge, "centre_spread": cfg.centre_spread,
+               "influence": cfg.influence}
     total = sum(weights[k] * v for k, v in terms.items())
     logged = {k: v.detach() for k, v in terms.items()}
     logged["total"] = total.detach()

@@ -11,7 +11,7 @@ import trimesh
 from sfpt_warp.batch import collate_meshes, collate_pairs
 from sfpt_warp.data.sample import Character, PairSample
 from sfpt_warp.losses import (
-    LossConfig, centre_spread_loss, chamfer_squared, cycle_loss, edge_loss, farthest_point_sampling,
+    LossConfig, centre_spread_loss, chamfer_squared, cycle_loss, edge_loss, farthest_point_sampling, influence_loss,
     masked_mesh_mean, pseudo_ground_truth, pseudo_loss, quaternion_l1, reconstruction_loss,
     skinning_contrastive_loss, symmetric_kl_matrix, total_loss, transformation_loss, transformation_targets,
 )
@@ -259,6 +259,37 @@ def test_total_loss_terms_and_weights():
     # the reconstruction term is exactly the L1 to the ground truth
     assert terms["rec"].item() == pytest.approx(
         (out.tgt_pred[0] - paired.tgt_posed[0]).abs().sum(-1).mean().item(), rel=1e-6)
+    # the influence term: only with a weight, both characters' weights, added with that weight
+    cfg_i = LossConfig(influence=0.5, influences=3)
+    total_i, terms_i = total_loss(out, paired, cfg_i, generator=torch.Generator().manual_seed(0))
+    mask = lambda m: torch.ones(m.shape[:2], dtype=torch.bool)  # one mesh each: no padding
+    want = (influence_loss(out.src_weights, mask(out.src_weights), 3)
+            + influence_loss(out.tgt_weights, mask(out.tgt_weights), 3)) / 2
+    assert terms_i["influence"].item() == pytest.approx(want.item(), rel=1e-6) and want.item() > 0
+    assert total_i.item() == pytest.approx(total.item() + 0.5 * want.item(), rel=1e-6)
+
+
+def test_influence_loss_known_values_padding_and_gradient():
+    """The weight beyond each vertex's top m parts: 0 for ≤ m parts, 1 − m/K for uniform rows,
+    padded rows ignored, each mesh counted equally; its gradient matches finite differences."""
+    K = 40
+    one_hot = torch.nn.functional.one_hot(torch.tensor([[3, 7, 0]]), K).to(DT)
+    four = torch.zeros(1, 2, K, dtype=DT)
+    four[0, :, :4] = torch.tensor([0.4, 0.3, 0.2, 0.1], dtype=DT)
+    mask3 = torch.ones(1, 3, dtype=torch.bool)
+    assert influence_loss(one_hot, mask3).item() == 0.0
+    assert influence_loss(four, mask3[:, :2]).item() == pytest.approx(0.0, abs=1e-15)
+    assert influence_loss(four, mask3[:, :2], influences=2).item() == pytest.approx(0.3)
+    uniform = torch.full((1, 3, K), 1.0 / K, dtype=DT)
+    assert influence_loss(uniform, mask3).item() == pytest.approx(1 - 4 / K)
+    # mesh 0: two valid uniform rows and a padded one-hot row; mesh 1: one valid one-hot row
+    W = torch.cat([uniform, torch.cat([one_hot[:, :1], uniform[:, :2]], 1)])
+    mask = torch.tensor([[True, True, False], [True, False, False]])
+    assert influence_loss(W, mask).item() == pytest.approx((1 - 4 / K + 0) / 2)
+    # gradient through the softmax (distinct logits: the top 4 is unique, the term smooth there)
+    logits = torch.randn(2, 5, K, dtype=DT, generator=torch.Generator().manual_seed(1)).requires_grad_()
+    m5 = torch.tensor([[True] * 5, [True] * 3 + [False] * 2])
+    assert torch.autograd.gradcheck(lambda x: influence_loss(x.softmax(-1), m5), (logits,))
 
 
 def test_numpy_fps_matches_torch_fps_and_feeds_the_spread_loss():
