@@ -50,7 +50,7 @@ def test_components_unreferenced_and_scale_warnings():
     v2 = np.vstack([V, V + [5, 0, 0], [[9, 9, 9]]])
     f2 = np.vstack([F, F + 4])
     w = check_mesh(v2, f2, name="source")
-    assert any("the source mesh has 2 connected components" in x for x in w)
+    assert any("the source mesh has 2 connected components" in x and "the largest holds 50 %" in x for x in w)
     assert any("1 of 9 vertices are not used" in x for x in w)
     n, lab = connected_component_labels(len(v2), f2)
     assert n == 3 and len(set(lab[:4])) == 1 and lab[0] != lab[4] != lab[8]
@@ -69,3 +69,20 @@ def test_check_pair():
         check_pair(V, np.full((4, 3), np.nan))
     with pytest.raises(InputError, match=r"\(N, 3\)"):
         check_pair(V, V.reshape(-1))
+
+
+def test_seams_split_by_duplicated_vertices_are_one_piece():
+    """A surface cut along a seam into islands of duplicated vertices (what UV seams do to a game
+    asset) is one piece once coincident vertices merge: no components warning; a real second
+    piece still warns."""
+    import trimesh
+
+    m = trimesh.creation.icosphere(2)
+    v, f = np.asarray(m.vertices), np.asarray(m.faces)
+    top = v[f].mean(1)[:, 1] > 0  # the upper faces get their own copies of their corners
+    v2 = np.vstack([v, v])
+    f2 = np.where(top[:, None], f + len(v), f)
+    assert connected_component_labels(len(v2), f2)[0] > 1  # apart before merging
+    assert not any("connected components" in x for x in check_mesh(v2, f2))
+    w = check_mesh(np.vstack([v2, v * 0.1 + 3]), np.vstack([f2, f + 2 * len(v)]))
+    assert any("2 connected components" in x and "the largest holds 50 %" in x for x in w), w

@@ -4,7 +4,8 @@ Fatal (``InputError``, message = file + problem + what to do): no vertices, no f
 NaN / Inf coordinates, face indices out of range, malformed arrays.
 Warnings (returned as strings; the pipeline logs them and goes on): degenerate faces (dropped
 from the graph by ``drop_degenerate_faces``), unreferenced vertices (mapped back by closest
-point), several connected components, a tiny or huge scale.
+point), several connected components (counted with coincident vertices merged, as the network
+sees the mesh), a tiny or huge scale.
 """
 
 from __future__ import annotations
@@ -14,6 +15,7 @@ from scipy.sparse import coo_matrix
 from scipy.sparse.csgraph import connected_components
 
 from sfpt_warp.errors import InputError
+from sfpt_warp.mesh.weld import weld
 
 MIN_HEIGHT = 1e-4
 MAX_HEIGHT = 1e4
@@ -103,12 +105,17 @@ def check_mesh(vertices, faces, path: str | None = None, name: str = "target") -
         warnings.append(f"{what}: {int((~used).sum())} of {len(v)} vertices are not used by any "
                         "face; they follow the nearest surface point")
     good = f[~deg]
-    if len(good):
-        n_comp, labels = connected_component_labels(len(v), good)
-        n_comp = len(np.unique(labels[used])) if used.any() else 0
-        if n_comp > 1:
-            warnings.append(f"{what} has {n_comp} connected components (before welding; split UV "
-                            "seams count as separate pieces until welded)")
+    if len(good) and used.any():
+        # pieces as the network sees them: coincident vertices merged (UV / normal seams split
+        # a game asset's surface into many islands that are one piece once welded)
+        _, welded, to_welded = weld(v, good)
+        n_comp, labels = connected_component_labels(int(to_welded.max()) + 1, welded)
+        sizes = np.bincount(labels[np.unique(to_welded[used])], minlength=n_comp)  # merged vertices
+        sizes = sizes[sizes > 0]
+        if len(sizes) > 1:
+            warnings.append(f"{what} has {len(sizes)} connected components (coincident vertices "
+                            f"merged; the largest holds {100 * sizes.max() / sizes.sum():.0f} % of "
+                            "the vertices)")
     height = float(np.ptp(v[:, 1]))
     if height < MIN_HEIGHT:
         warnings.append(f"{what} is only {height:.3g} units tall (Y extent): is the up axis "
