@@ -39,6 +39,7 @@ def main(argv=None) -> int:
                     help="child / heavy / cartoon (bundled) or a path under data/ (repeatable)")
     ap.add_argument("--influences", type=int, default=4, choices=(4, 8))
     ap.add_argument("--modes", default="off,weights,motion")
+    ap.add_argument("--weights", default=None, help="weights file (default: the shipped ones)")
     args = ap.parse_args(argv)
 
     from sfpt_warp.bvh_source import bvh_source
@@ -48,7 +49,7 @@ def main(argv=None) -> int:
     from sfpt_warp.transfer import PoseTransfer
 
     warnings.simplefilter("ignore")
-    pt = PoseTransfer.from_pretrained(device="cpu")
+    pt = PoseTransfer.from_pretrained(args.weights, device="cpu")  # None: the shipped weights
     modes = args.modes.split(",")
     print(f"| clip | target | vertices × frames | " + " | ".join(f"{m}: max / mean %, s" for m in modes) + " |")
     print("|---|---|---|" + "---|" * len(modes))

@@ -8,7 +8,7 @@ Used to choose between inference / architecture variants before anything touches
     python benchmarks/val_variants.py --shared-dir ../shared [--weights W ...] [--anchor both]
         [--correction 0,0 1,1 0.5,1] [--source-fit 0,0 3,0 3,1] [--fit-whole off 0.03] [--upright 0,0 40,80]
         [--mirror both] [--heading both --turn 0,0 10,10 15,-15] [--travel both --root-motion]
-        [--piece-smoothing both] [--skinning both]
+        [--piece-smoothing both] [--skinning both] [--beyond-top 4]
 """
 
 from __future__ import annotations
@@ -83,6 +83,9 @@ def main(argv=None) -> int:
     p.add_argument("--centred", action="store_true",
                    help="score centred PMD (each mesh's vertex mean subtracted: the pose, not where it stands)")
     p.add_argument("--digits", type=int, default=2, help="decimals of the PMD columns (4 to break ties)")
+    p.add_argument("--beyond-top", type=int, default=0, metavar="M",
+                   help="also print, per set, the mean skinning weight a target vertex holds beyond its M "
+                        "largest parts (what a rigged GLB with M joints per vertex cannot hold; 0: off)")
     a = p.parse_args(argv)
 
     from eval_test import rest_self_pairs  # benchmarks/eval_test.py, beside this script
@@ -113,10 +116,11 @@ def main(argv=None) -> int:
     corrections, fits, uprights = ([None] if v is None else v for v in (a.correction, a.source_fit, a.upright))
     wholes = ["own"] if a.fit_whole is None else a.fit_whole  # "own": leave the weights' setting
     labelled_sets = [n for n in sets if n.startswith("anny") and not n.endswith("-rm")]
+    beyond = [f" | {n} beyond top {a.beyond_top}" for n in sets] if a.beyond_top > 0 else []
     print("| weights | anchor | self-correction | source fit | fit whole | upright | mirror | heading | travel | precision | "
           "piece smoothing | skinning | turn | "
-          + " | ".join(sets) + "".join(f" | {n} P→G / G→P" for n in labelled_sets) + " |")
-    print("|---|---|---|---|---|---|---|---|---|---|---|---|---|" + "---|" * (len(sets) + len(labelled_sets)))
+          + " | ".join(sets) + "".join(f" | {n} P→G / G→P" for n in labelled_sets) + "".join(beyond) + " |")
+    print("|---|---|---|---|---|---|---|---|---|---|---|---|---|" + "---|" * (len(sets) + len(labelled_sets) + len(beyond)))
     for w in a.weights:
         m = SFPTMethod(weights=w, device="cpu")
         for anchor, corr, fit, whole, up, mirror, heading, travel, precision, smooth, skin, turn in itertools.product(
@@ -135,7 +139,7 @@ def main(argv=None) -> int:
             if up is not None:
                 m.model.upright_setting = up
             t0 = time.time()
-            row, sem = [], []
+            row, sem, spread = [], [], []
             for name, data in sets.items():
                 data = [turned(s, *turn) for s in data] if turn != (0.0, 0.0) else data
                 preds = m.predict_batch(data)
@@ -146,12 +150,14 @@ def main(argv=None) -> int:
                         note_labels(first, s, pr.weights)
                     c = labelled_consistency(first)
                     sem.append(f"{c['pred_to_gt']:.3f} / {c['gt_to_pred']:.3f}")
+                if a.beyond_top > 0:  # each case's mean over its vertices, then over the cases
+                    spread.append(f"{np.mean([1 - np.sort(pr.weights, 1)[:, -a.beyond_top:].sum(1).mean() for pr in preds]):.3f}")
             print(f"| {w or 'shipped'} | {anchor} | {m.model.decoder.correction} | {m.model.source_fit_setting} | "
                   f"{m.model.source_fit_whole} | "
                   f"{m.model.upright_setting} | {'on' if mirror else 'off'} | {'on' if heading else 'off'} | "
                   f"{'on' if travel else 'off'} | {precision} | {'on' if smooth else 'off'} | {skin} | "
                   f"{turn[0]:g}, {turn[1]:g} | "
-                  + " | ".join(row + sem) + f" |  ({time.time() - t0:.0f} s)")
+                  + " | ".join(row + sem + spread) + f" |  ({time.time() - t0:.0f} s)")
     return 0
 
 
