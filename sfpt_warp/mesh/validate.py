@@ -105,9 +105,10 @@ def check_mesh(vertices, faces, path: str | None = None, name: str = "target") -
         warnings.append(f"{what}: {int((~used).sum())} of {len(v)} vertices are not used by any "
                         "face; they follow the nearest surface point")
     good = f[~deg]
-    if len(good) and used.any():
+    if len(good) and used.any() and len(np.unique(connected_component_labels(len(v), good)[1][used])) > 1:
         # pieces as the network sees them: coincident vertices merged (UV / normal seams split
-        # a game asset's surface into many islands that are one piece once welded)
+        # a game asset's surface into many islands that are one piece once welded); a mesh in one
+        # piece before merging is one after it (the weld only for those that are not)
         _, welded, to_welded = weld(v, good)
         n_comp, labels = connected_component_labels(int(to_welded.max()) + 1, welded)
         sizes = np.bincount(labels[np.unique(to_welded[used])], minlength=n_comp)  # merged vertices
