@@ -27,13 +27,23 @@ from __future__ import annotations
 
 import torch
 
-__all__ = ["COLLAPSED_BELOW", "SKINNINGS", "collapse_share", "lbs_shrink", "rotation_blend_frames"]
+__all__ = ["COLLAPSED_BELOW", "SKINNINGS", "check_skinning", "collapse_share", "lbs_shrink", "rotation_blend_frames"]
 
 SKINNINGS = ("linear", "rotation")
 COLLAPSED_BELOW = 0.3
 """A vertex whose LBS blend keeps less than this share of its size along some direction
 (:func:`lbs_shrink`) counts as collapsed (a straight bend of 90° between two parts blended
 50 / 50 keeps 0.71; a turn of 180° blended 50 / 50 keeps 0)."""
+
+
+def check_skinning(value, who: str = "") -> str:
+    """``value`` if it is one of :data:`SKINNINGS`, else ``InputError`` ("<who>: skinning must be
+    one of ..."), for ``PoseTransfer(skinning=)`` and ``SFPTMethod(skinning=)``."""
+    if value not in SKINNINGS:
+        from sfpt_warp.errors import InputError
+
+        raise InputError(f"{who + ': ' if who else ''}skinning must be one of {', '.join(SKINNINGS)}, got {value!r}")
+    return value
 
 
 def _matrices(quats: torch.Tensor) -> torch.Tensor:

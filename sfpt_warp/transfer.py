@@ -444,11 +444,9 @@ class PoseTransfer:
 
     @skinning.setter
     def skinning(self, value) -> None:
-        from sfpt_warp.rotation_skinning import SKINNINGS
+        from sfpt_warp.rotation_skinning import check_skinning
 
-        if value not in SKINNINGS:
-            raise InputError(f"skinning must be one of {', '.join(SKINNINGS)}, got {value!r}")
-        self._skinning = value
+        self._skinning = check_skinning(value)
 
     def clear_cache(self) -> None:
         """Forget the prepared meshes, their collated batches and rest halves kept for repeated transfers."""

@@ -71,11 +71,9 @@ class SFPTMethod:
         self.mirror = bool(mirror)
         self.heading = bool(heading)
         self.travel = bool(travel)
-        from sfpt_warp.rotation_skinning import SKINNINGS
+        from sfpt_warp.rotation_skinning import check_skinning
 
-        if skinning not in SKINNINGS:
-            raise InputError(f"SFPTMethod: skinning must be one of {', '.join(SKINNINGS)}, got {skinning!r}")
-        self.skinning = skinning
+        self.skinning = check_skinning(skinning, "SFPTMethod")
         self.refine_options = dict(refine_options or {})
         self.batch_size = int(batch_size)
         self.device = _pick_device(device)
