@@ -6,6 +6,11 @@ import os
 from pathlib import Path
 
 import pytest
+import warp as wp
+
+# Tests whose reference runs Warp kernels on the CPU: skipped where Warp was installed without its
+# CPU (LLVM) backend, as on the GPU lending machine (its Warp is CUDA-only).
+needs_warp_cpu = pytest.mark.skipif(not wp.is_cpu_available(), reason="Warp's CPU backend is not installed")
 
 
 def _shared_dir() -> Path | None:

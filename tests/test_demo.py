@@ -12,6 +12,7 @@ import numpy as np
 import pytest
 import torch
 
+from conftest import needs_warp_cpu
 from sfpt_warp.cli import main as cli_main
 from sfpt_warp.demo import ASSETS_DIR, load_assets, run_demo
 from sfpt_warp.errors import InputError
@@ -263,6 +264,7 @@ def test_demo_bad_device_exits_2(tmp_path, capsys):
 
 @pytest.mark.cuda
 @pytest.mark.skipif(not torch.cuda.is_available(), reason="needs CUDA")
+@needs_warp_cpu
 def test_demo_on_cuda_matches_cpu(demo_run, tmp_path, assets):
     out_cpu, _, _ = demo_run
     rep = run_demo(tmp_path, device="cuda", verbose=False)

@@ -35,7 +35,8 @@ def test_values_statistics_and_gradients_equal_torch(device, dtype):
     torch.testing.assert_close(y, y_ref, **tol)
     torch.testing.assert_close(mean, mean_ref, **tol)
     torch.testing.assert_close(var, var_ref, **tol)
-    assert var[3] == 0 and var[7] == 0 and torch.allclose(y[:, 3], b[3].expand(1000))  # off: y = β
+    # off everywhere: exactly 0 (r = 0); constant: 0 up to the rounding of a parallel mean (CUDA: ~1e-18)
+    assert var[3] == 0 and abs(float(var[7])) < 1e-12 and torch.allclose(y[:, 3], b[3].expand(1000))  # off: y = β
     gy = torch.randn(1000, 21, generator=torch.Generator().manual_seed(3)).to(device=device, dtype=dtype)
     grads = torch.autograd.grad(y, xs, gy)
     grads_ref = torch.autograd.grad(y_ref, xr, gy)

@@ -69,10 +69,10 @@ def _case(device, K=3, N=200, T=2, seed=2):
     g = torch.Generator().manual_seed(seed)
     V = torch.randn(1, N, 3, dtype=torch.float64, generator=g)
     W = torch.softmax(3 * torch.randn(1, N, K, dtype=torch.float64, generator=g), -1)
-    C = OPS.part_centroids(V, W)
     q = _unit(torch.randn(1, T, K, 4, dtype=torch.float64, generator=g))
     t = 0.1 * torch.randn(1, T, K, 3, dtype=torch.float64, generator=g)
-    return [x.to(device) for x in (V, W, C, q, t)]
+    V, W, q, t = (x.to(device) for x in (V, W, q, t))
+    return V, W, OPS.part_centroids(V, W), q, t
 
 
 def test_average_of_a_prediction_with_its_permuted_copy_is_itself(device):

@@ -9,6 +9,7 @@ import math
 import pytest
 import torch
 
+from conftest import needs_warp_cpu
 from sfpt_warp.model import SFPT, quaternion_to_matrix, with_optional_state
 from sfpt_warp.reference import lbs, part_centroids, weighted_procrustes
 from sfpt_warp.reference import source_fit as torch_fit
@@ -311,6 +312,7 @@ def test_train_config_source_fit_is_validated():
             TrainConfig(source_fit=bad)
 
 
+@needs_warp_cpu
 def test_every_device_matches_the_float64_cpu_fit(device):
     """The fit on each test device (float32 in, float64 inside) equals the CPU float64 one."""
     x, W, C, R_true, t_true, g = _case(B=2, N=150, K=6, seed=11)
