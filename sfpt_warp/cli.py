@@ -152,18 +152,21 @@ def _add_train(sub) -> None:
         "train",
         help="train the network from a config (checkpoints and resumes)",
         formatter_class=argparse.RawDescriptionHelpFormatter,
-        epilog="example:\n  sfpt train --config configs/train.json --out runs/main\n",
+        epilog="examples:\n  sfpt train --config configs/train.json --out runs/main\n"
+               "  sfpt train --config configs/train_gpu_skinning.json --seed 43 --out runs/skinning_s43\n",
     )
     p.add_argument("--config", required=True, help="training config (JSON)")
     p.add_argument("--out", default=None, help="run folder (default: from the config)")
     p.add_argument("--max-minutes", type=float, default=None, help="stop (after a checkpoint) after this long")
+    p.add_argument("--seed", type=int, default=None,
+                   help="seed of the data, the initialisation and the validation samples (default: the config's; resume with the same one)")
     p.set_defaults(func=_run_train)
 
 
 def _run_train(args) -> int:
     from .train import train_from_config
 
-    train_from_config(args.config, out_dir=args.out, max_minutes=args.max_minutes)
+    train_from_config(args.config, out_dir=args.out, max_minutes=args.max_minutes, seed=args.seed)
     return EXIT_OK
 
 

@@ -549,13 +549,16 @@ def train(cfg: TrainConfig, sources: dict | None = None, val_sets: dict | None =
     return TrainResult(state, model)
 
 
-def train_from_config(path: str, out_dir: str | None = None, max_minutes: float | None = None) -> TrainResult:
-    """CLI entry: load the JSON config, apply overrides, train (or resume)."""
+def train_from_config(path: str, out_dir: str | None = None, max_minutes: float | None = None,
+                      seed: int | None = None) -> TrainResult:
+    """CLI entry: load the JSON config, apply overrides (run folder, time limit, seed), train (or resume)."""
     cfg = TrainConfig.from_json(path)
     if out_dir:
         cfg.out_dir = out_dir
     if max_minutes is not None:
         cfg.max_minutes = max_minutes
+    if seed is not None:
+        cfg.seed = seed
     return train(cfg)
 
 
@@ -564,9 +567,10 @@ def main(argv: list[str] | None = None) -> int:
     ap.add_argument("--config", required=True)
     ap.add_argument("--out", default=None)
     ap.add_argument("--max-minutes", type=float, default=None)
+    ap.add_argument("--seed", type=int, default=None, help="overrides the config's seed")
     a = ap.parse_args(argv)
     try:
-        train_from_config(a.config, a.out, a.max_minutes)
+        train_from_config(a.config, a.out, a.max_minutes, a.seed)
     except InputError as e:
         print(f"sfpt train: error: {e}", file=sys.stderr)
         return 2

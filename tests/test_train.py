@@ -141,6 +141,25 @@ def test_bad_config_is_a_clear_error(tmp_path):
         TrainConfig.from_json(tmp_path / "missing.json")
 
 
+def test_cli_seed_overrides_the_config(tmp_path):
+    """`sfpt train --seed N` trains with seed N (saved in the run's config.json), the config file untouched."""
+    import dataclasses
+
+    from sfpt_warp.cli import main as cli_main
+
+    cfg = dataclasses.asdict(_cfg(tmp_path, steps=2, ckpt_every=2, val_every=2, seed=3))
+    p = tmp_path / "c.json"
+    p.write_text(json.dumps(cfg))
+    runs = {}
+    for seed in (None, 5):
+        out = tmp_path / f"run_{seed}"
+        assert cli_main(["train", "--config", str(p), "--out", str(out)] + ([] if seed is None else ["--seed", str(seed)])) == 0
+        assert json.loads((out / "config.json").read_text())["seed"] == (3 if seed is None else 5)
+        runs[seed] = load_tensors(out / "last.safetensors")
+    assert json.loads(p.read_text())["seed"] == 3
+    assert any(not torch.equal(v, runs[5][k]) for k, v in runs[None].items() if v.is_floating_point())  # another init
+
+
 @pytest.mark.slow
 def test_ddp_gloo_two_processes_match_one(tmp_path):
     """torchrun, 2 CPU processes, gloo: same global batch → parameters identical across ranks and

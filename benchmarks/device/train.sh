@@ -1,6 +1,6 @@
 #!/usr/bin/env bash
 # On the GPU machine: train for MINUTES (resuming the run folder kept on that machine), then copy
-# the small files of the run to $OUT. Usage: [RUN_NAME=name] bash benchmarks/device/train.sh MINUTES [CONFIG]
+# the small files of the run to $OUT. Usage: [RUN_NAME=name] [SEED=n] bash benchmarks/device/train.sh MINUTES [CONFIG]
 set -uo pipefail
 minutes=${1:-8}
 config=${2:-configs/train_gpu_finetune.json}
@@ -10,7 +10,7 @@ run="$(python3 -c 'import tempfile; print(tempfile.gettempdir())')/${RUN_NAME:-s
 if [ -d .resume ] && [ ! -f "$run/last.json" ]; then  # a fresh machine: continue a run from carried checkpoint files
   mkdir -p "$run" && cp .resume/* "$run"/
 fi
-python3 -m sfpt_warp.train --config "$config" --out "$run" --max-minutes "$minutes" 2>&1 \
+python3 -m sfpt_warp.train --config "$config" ${SEED:+--seed "$SEED"} --out "$run" --max-minutes "$minutes" 2>&1 \
   | tr '\r' '\n' | grep -v "^Module" | awk 'NR % 20 == 1 || /sfpt|Error|error|Traceback/' | tail -60
 out=${OUT:-device_out}
 mkdir -p "$out"
