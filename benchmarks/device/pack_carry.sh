@@ -24,7 +24,7 @@ if [ ! -f .annyslim/anny-slim.tar.gz ]; then
   list=$(mktemp)
   (cd "$parent" && find anny -type f ! -name '*.pyc' -print | while read -r f; do
      size=$(stat -c %s "$f")
-     if [ "$size" -le 20480 ] || [[ "$f" == *.py ]] || [[ "$f" =~ $keep ]]; then echo "$f"; fi  # every module: some grew past 20 kB (anny 0.3)
+     if [ "$size" -le 20480 ] || [[ "$f" == *.py ]] || [[ "$f" =~ $keep ]]; then echo "$f"; fi  # every module: some grew past 20 kB (anny 0.6.2)
    done) > "$list"
   mkdir -p .annyslim
   tar czf .annyslim/anny-slim.tar.gz -C "$parent" -T "$list" \
