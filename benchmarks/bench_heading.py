@@ -14,30 +14,16 @@ from __future__ import annotations
 
 import argparse
 import platform
-import statistics
-import time
 import warnings
 
 import numpy as np
 import torch
 import trimesh
 
+from _timing import median_ms  # benchmarks/_timing.py, beside this script
 from sfpt_warp.demo import ASSETS_DIR
 from sfpt_warp.heading import estimate_heading, rotation_about_y
 from sfpt_warp.mesh.prepare import prepare_for_network
-
-
-def _time(fn, device: str, reps: int) -> float:
-    out = []
-    for _ in range(reps):
-        if device.startswith("cuda"):
-            torch.cuda.synchronize()
-        t0 = time.perf_counter()
-        fn()
-        if device.startswith("cuda"):
-            torch.cuda.synchronize()
-        out.append(time.perf_counter() - t0)
-    return 1e3 * statistics.median(out)
 
 
 def main(argv=None) -> int:
@@ -60,9 +46,7 @@ def main(argv=None) -> int:
     print("| mesh | " + " | ".join(f"{d} ms" for d in devices) + " | " + " | ".join(f"{d} (deg, score)" for d in devices) + " |")
     print("|---|" + "---:|" * len(devices) + "---|" * len(devices))
     for name, v in meshes.items():
-        for d in devices:
-            estimate_heading(v, d)  # warm-up (CUDA context, kernels)
-        ms = [_time(lambda d=d: estimate_heading(v, d), d, a.reps) for d in devices]
+        ms = [median_ms(lambda d=d: estimate_heading(v, d), d, a.reps) for d in devices]  # after a warm-up call
         est = [estimate_heading(v, d) for d in devices]
         print(f"| {name} | " + " | ".join(f"{t:.2f}" for t in ms) + " | "
               + " | ".join(f"{deg:+.3f}, {score:.3f}" for deg, score in est) + " |")

@@ -16,13 +16,12 @@ from __future__ import annotations
 import argparse
 import collections
 import platform
-import statistics
-import time
 
 import torch
 import warp as wp
 from torch.utils._python_dispatch import TorchDispatchMode
 
+from _timing import median_ms  # benchmarks/_timing.py, beside this script
 from sfpt_warp import ops
 from sfpt_warp.reference import lbs
 from sfpt_warp.reference import source_fit as torch_fit
@@ -69,20 +68,6 @@ def make_case(B: int, N: int, device: str, seed: int = 0):
     p = lbs(x, W, C, R_true, 0.05 * torch.randn(B, K, 3, generator=g)) + 0.01 * torch.randn(B, N, 3, generator=g)
     R0, t0 = ops.weighted_procrustes(x, p, W)
     return [v.to(device) for v in (x, p, W, C, R0, t0)]
-
-
-def median_ms(fn, device: str, reps: int) -> float:
-    fn()
-    times = []
-    for _ in range(reps):
-        if device.startswith("cuda"):
-            torch.cuda.synchronize()
-        t0 = time.perf_counter()
-        fn()
-        if device.startswith("cuda"):
-            torch.cuda.synchronize()
-        times.append(time.perf_counter() - t0)
-    return 1e3 * statistics.median(times)
 
 
 def main(argv=None) -> int:
