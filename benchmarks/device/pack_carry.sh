@@ -38,4 +38,14 @@ if [ ! -f .gpu/characters_train.safetensors ]; then
   python3 -m sfpt_warp.data.sources --pack-characters .gpu/characters_train.safetensors --split train
 fi
 mkdir -p .gpuz && tar czf .gpuz/gpu.tar.gz -C .gpu .
+# the slim anny must build a body from the compact cache on its own, as the GPU machine will
+# (session 28: a module over the size limit was left out, and the lease's first training call failed)
+check=$(mktemp -d)
+tar xzf .annyslim/anny-slim.tar.gz -C "$check"
+PYTHONPATH="$check:$PWD" ANNY_CACHE_DIR=.gpu/anny_cache SFPT_ANNY_SKINNING=lbs python3 -c "
+import anny, sys
+assert anny.__file__.startswith(sys.argv[1]), anny.__file__
+from sfpt_warp.data.anny_bodies import load_anny
+load_anny()" "$check" || { echo "pack_carry.sh: the slim anny in .annyslim cannot build a body (see above)" >&2; rm -rf "$check"; exit 1; }
+rm -rf "$check"
 du -sh .gpuwhl_min .annyslim .gpuz .gpu
