@@ -138,7 +138,8 @@ class TransferResult:
             unreliable. None without the check. ``cycle_source``: (N_s,) the round trip's
             distance per source vertex (same units), shown by :meth:`preview`.
         target_mesh: the target ``Mesh`` as read (its file and pieces): a ``.glb`` output keeps a
-            glTF target's materials, textures and texture coordinates (``sfpt_warp.mesh.gltf_look``).
+            glTF target's materials, textures and texture coordinates (``sfpt_warp.mesh.gltf_look``),
+            an OBJ target's MTL colours (``sfpt_warp.mesh.obj_look``).
     """
 
     vertices: np.ndarray
@@ -184,7 +185,8 @@ class TransferResult:
         and faces. ``.glb``: a rigged asset (one joint per part at its centre, skin weights,
         a one-frame animation, nodes in the posed frame), +Y up as glTF requires, file units;
         with ``look`` a glTF target keeps its materials, textures and texture coordinates (one
-        primitive per piece of its file), else one matte material. Its skin is fitted to land on
+        primitive per piece of its file) and an OBJ target its MTL colours (one primitive per
+        material run), else one matte material. Its skin is fitted to land on
         this result's mesh (``refit``: ``"motion"``, ``"weights"`` or ``"off"``, as
         ``sfpt_warp.export.export_rigged_glb``).
         """
@@ -243,10 +245,9 @@ def _file_space(R, C, t, prep: Prepared):
 def _save_rigged(path: Path, res, rotations, translations, fps, influences, node_pose="rest", look=True,
                  refit="motion"):
     """export_rigged_glb in the project frame (glTF: +Y up), file units, for 1 or T frames; with
-    ``look``, a glTF target's materials, textures and texture coordinates (``gltf_look``); the skin
-    fitted to the result's meshes (``refit``: ``export_rigged_glb``'s)."""
+    ``look``, the target file's look (:func:`_target_look`); the skin fitted to the result's meshes
+    (``refit``: ``export_rigged_glb``'s)."""
     from sfpt_warp.export import export_rigged_glb
-    from sfpt_warp.mesh.gltf_look import gltf_look
 
     rest = to_project_frame(res.rest_vertices, res.up, res.front)
     s, c = res.norm_scale, res.norm_centre
@@ -254,8 +255,23 @@ def _save_rigged(path: Path, res, rotations, translations, fps, influences, node
     posed = to_project_frame(posed.reshape(-1, 3), res.up, res.front).reshape(posed.shape)
     export_rigged_glb(path, rest, res.faces, res.weights, res.centres * s + c, rotations,
                       np.asarray(translations) * s, fps=fps, influences=influences, node_pose=node_pose,
-                      look=gltf_look(res.target_mesh) if look and res.target_mesh is not None else None,
+                      look=_target_look(res.target_mesh) if look and res.target_mesh is not None else None,
                       targets=posed, refit=refit)
+
+
+def _target_look(mesh):
+    """What the GLB keeps of the target file's look: a glTF's materials, textures and texture
+    coordinates (``gltf_look``), or an OBJ's MTL colours (``obj_look``, whose notes on what it
+    could not keep become TransferWarnings); None for other files."""
+    from sfpt_warp.mesh.gltf_look import gltf_look
+    from sfpt_warp.mesh.obj_look import obj_look
+
+    look = gltf_look(mesh)
+    if look is None:
+        look, notes = obj_look(mesh)
+        for note in notes:
+            warnings.warn(note, TransferWarning, stacklevel=3)
+    return look
 
 
 # ----------------------------------------------------------------------------------------------

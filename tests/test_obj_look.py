@@ -1,0 +1,150 @@
+"""An OBJ target's look (its MTL materials' colours) read on the triangles of its loaded mesh and
+kept by the rigged GLB export, on hand-made files: material runs, colours, alpha, and the notes on
+what cannot be kept (a missing library, an undefined material, texture maps)."""
+
+from __future__ import annotations
+
+import json
+import subprocess
+
+import numpy as np
+import pytest
+
+from sfpt_warp.mesh import load_mesh
+from sfpt_warp.mesh.gltf_file import read_gltf
+from sfpt_warp.mesh.obj_look import obj_look
+from test_export import _VALIDATE_JS, _validator_env
+
+pytestmark = pytest.mark.filterwarnings("ignore::sfpt_warp.transfer.TransferWarning")
+
+MTL = """# two colours, one half transparent, one textured
+newmtl red
+Kd 0.8 0.1 0.05
+d 1.0
+newmtl glass blue
+Kd 0.1 0.2 0.9
+d 0.5
+newmtl printed
+Kd 0.9 0.9 0.9
+map_Kd printed.png
+"""
+
+
+def _quads(nx=4, ny=7):
+    """(nx·ny, 3) vertices of an upright grid (1 unit tall), its (nx−1)(ny−1) quads row by row."""
+    x, y = np.meshgrid(np.linspace(-0.2, 0.2, nx), np.linspace(0.0, 1.0, ny))
+    v = np.stack([x.ravel(), y.ravel(), 0.05 * np.sin(3 * y.ravel())], 1)
+    i = np.arange(nx * ny).reshape(ny, nx)
+    quads = np.stack([i[:-1, :-1], i[:-1, 1:], i[1:, 1:], i[1:, :-1]], -1).reshape(-1, 4)
+    return v, quads
+
+
+def _write(path, v, polys, blocks, mtllib="look.mtl", mtl=MTL):
+    """An OBJ of ``v`` and the polygons, ``blocks`` = [(usemtl name or None, number of polygons)]."""
+    lines = [f"mtllib {mtllib}"] if mtllib else []
+    lines += [f"v {a!r} {b!r} {c!r}" for a, b, c in v.tolist()]
+    k = 0
+    for name, count in blocks:
+        if name is not None:
+            lines.append(f"usemtl {name}")
+        lines += ["f " + " ".join(f"{int(j) + 1}/{int(j) + 1}" for j in p) for p in polys[k:k + count]]
+        k += count
+    path.write_text("\n".join(lines) + "\n")
+    if mtl is not None and mtllib:
+        (path.parent / mtllib).write_text(mtl)
+    return path
+
+
+def test_materials_on_the_loaded_triangles(tmp_path):
+    """Quads (two triangles each) in blocks: no material, red, half-transparent blue, red again;
+    the runs cover the loaded faces in order, one glTF material per MTL material used."""
+    v, quads = _quads()
+    path = _write(tmp_path / "t.obj", v, quads, [(None, 2), ("red", 5), ("glass blue", 6), ("red", 5)])
+    mesh = load_mesh(path)
+    look, notes = obj_look(mesh)
+    assert notes == [] and len(mesh.faces) == 2 * len(quads)
+    assert look.primitives == [(0, 4, None), (4, 10, 0), (14, 12, 1), (26, 10, 0)]
+    assert sum(c for _, c, _ in look.primitives) == len(mesh.faces)
+    red, blue = look.materials
+    assert red["name"] == "red" and red["pbrMetallicRoughness"]["baseColorFactor"] == [0.8, 0.1, 0.05, 1.0]
+    assert "alphaMode" not in red
+    assert blue["name"] == "glass blue" and blue["pbrMetallicRoughness"]["baseColorFactor"] == [0.1, 0.2, 0.9, 0.5]
+    assert blue["alphaMode"] == "BLEND" and blue["pbrMetallicRoughness"]["metallicFactor"] == 0.0
+    assert look.uvs == {} and look.images == [] and look.textures == []
+
+
+def test_pentagons_fan_like_the_loader(tmp_path):
+    """A pentagon is three triangles for the loader and for the material runs."""
+    v = np.array([[np.cos(a), 1 + np.sin(a), 0.0] for a in np.linspace(0, 2 * np.pi, 6)[:-1]] + [[3, 0, 0], [3, 1, 0], [4, 0, 0]])
+    path = _write(tmp_path / "p.obj", v, [[0, 1, 2, 3, 4], [5, 6, 7]], [("red", 1), ("glass blue", 1)])
+    look, _ = obj_look(load_mesh(path))
+    assert look.primitives == [(0, 3, 0), (3, 1, 1)]
+
+
+def test_notes_and_nothing_to_keep(tmp_path):
+    v, quads = _quads()
+    # texture maps: the colour is kept, the map is not, and the note says so
+    look, notes = obj_look(load_mesh(_write(tmp_path / "a.obj", v, quads, [("printed", len(quads))])))
+    assert look.materials[0]["pbrMetallicRoughness"]["baseColorFactor"] == [0.9, 0.9, 0.9, 1.0]
+    assert len(notes) == 1 and "texture maps of 1 material are not carried" in notes[0] and "a.obj" in notes[0]
+    # a material the library does not define: white, named in the note
+    look, notes = obj_look(load_mesh(_write(tmp_path / "b.obj", v, quads, [("red", 3), ("chrome", len(quads) - 3)])))
+    assert look.materials[1] == {"name": "chrome", "pbrMetallicRoughness": {
+        "baseColorFactor": [1.0, 1.0, 1.0, 1.0], "metallicFactor": 0.0, "roughnessFactor": 1.0}}
+    assert len(notes) == 1 and "chrome is not defined" in notes[0]
+    # the library missing: every material white, one note naming it
+    look, notes = obj_look(load_mesh(_write(tmp_path / "c.obj", v, quads, [("red", len(quads))],
+                                            mtllib="gone.mtl", mtl=None)))
+    assert look.materials[0]["pbrMetallicRoughness"]["baseColorFactor"] == [1.0, 1.0, 1.0, 1.0]
+    assert len(notes) == 1 and "gone.mtl was not found" in notes[0]
+    # nothing to keep: no usemtl; another format; a file changed since it was loaded
+    assert obj_look(load_mesh(_write(tmp_path / "d.obj", v, quads, [(None, len(quads))]))) == (None, [])
+    from sfpt_warp.mesh.io import save_mesh
+
+    save_mesh(tmp_path / "e.ply", v, load_mesh(tmp_path / "d.obj").faces)
+    assert obj_look(load_mesh(tmp_path / "e.ply")) == (None, [])
+    changed = load_mesh(tmp_path / "a.obj")
+    _write(tmp_path / "a.obj", v, quads[:-1], [("printed", len(quads) - 1)])
+    assert obj_look(changed) == (None, [])
+
+
+def test_transfer_result_keeps_the_obj_colours(tmp_path, capsys):
+    """A transfer onto the OBJ, saved as .glb: one primitive per material run, the MTL colours, the
+    skin on the file's vertices; the CLI says the look was kept and warns about texture maps."""
+    from _transfer_meshes import save_weights, seeded_model
+    from sfpt_warp.cli import main
+    from sfpt_warp.export import load_rigged_glb
+    from sfpt_warp.mesh.io import save_mesh
+    from sfpt_warp.transfer import PoseTransfer, TransferWarning
+
+    v, quads = _quads(6, 12)
+    target = _write(tmp_path / "t.obj", v, quads, [("red", 20), ("glass blue", 20), ("printed", len(quads) - 40)])
+    posed = v + np.array([0.0, 0.0, 0.1]) * v[:, 1:2]
+    faces = load_mesh(target).faces
+    with pytest.warns(TransferWarning, match="texture maps of 1 material"):
+        res = PoseTransfer(seeded_model(1), "cpu").transfer((v, faces), (posed, faces), target)
+        res.save(tmp_path / "r.glb")
+    js = read_gltf(tmp_path / "r.glb").json
+    assert [p.get("material") for p in js["meshes"][0]["primitives"]] == [0, 1, 2]
+    assert [m["name"] for m in js["materials"]] == ["red", "glass blue", "printed"]
+    assert js["materials"][1]["pbrMetallicRoughness"]["baseColorFactor"] == [0.1, 0.2, 0.9, 0.5]
+    assert load_rigged_glb(tmp_path / "r.glb").vertices.shape == v.shape  # the file's vertices, no more
+    found = _validator_env()  # the Khronos validator, where it is installed (docs/export.md)
+    if found is not None:
+        node, env = found
+        out = subprocess.run([node, "-e", _VALIDATE_JS, str(tmp_path / "r.glb")], env=env, capture_output=True,
+                             text=True, timeout=60)
+        assert out.returncode == 0, out.stderr
+        issues = json.loads(out.stdout)
+        assert issues["numErrors"] == 0 and issues["numWarnings"] == 0, issues["messages"]
+    res.save(tmp_path / "plain.glb", look=False)
+    assert [m["name"] for m in read_gltf(tmp_path / "plain.glb").json["materials"]] == ["matte"]
+    rest, pose = tmp_path / "rest.obj", tmp_path / "pose.obj"
+    save_mesh(rest, v, faces)
+    save_mesh(pose, posed, faces)
+    weights = save_weights(seeded_model(1), tmp_path / "w.safetensors")
+    assert main(["transfer", "--source-rest", str(rest), "--source-posed", str(pose), "--target", str(target),
+                 "--out", str(tmp_path / "o.glb"), "--weights", weights, "--device", "cpu"]) == 0
+    cap = capsys.readouterr()
+    assert "the target's look kept: 3 materials, 0 images, 3 primitives" in cap.out
+    assert "texture maps of 1 material are not carried" in cap.err
