@@ -187,7 +187,7 @@ class SequenceResult:
 
     def save(self, path, influences: int = 4, look: bool = True, refit="motion") -> list[Path]:
         """``.glb``: one animated rigged asset (T keyframes at ``fps``; with ``look`` a glTF
-        target's materials, textures and texture coordinates or an OBJ's MTL colours, as
+        target's materials, textures and texture coordinates or an OBJ's MTL materials, as
         ``TransferResult.save``; its
         skin and joint animation fitted to land on these meshes, ``refit`` as
         ``sfpt_warp.export.export_rigged_glb``);

@@ -139,7 +139,7 @@ class TransferResult:
             distance per source vertex (same units), shown by :meth:`preview`.
         target_mesh: the target ``Mesh`` as read (its file and pieces): a ``.glb`` output keeps a
             glTF target's materials, textures and texture coordinates (``sfpt_warp.mesh.gltf_look``),
-            an OBJ target's MTL colours (``sfpt_warp.mesh.obj_look``).
+            an OBJ target's MTL materials (``sfpt_warp.mesh.obj_look``).
     """
 
     vertices: np.ndarray
@@ -185,7 +185,7 @@ class TransferResult:
         and faces. ``.glb``: a rigged asset (one joint per part at its centre, skin weights,
         a one-frame animation, nodes in the posed frame), +Y up as glTF requires, file units;
         with ``look`` a glTF target keeps its materials, textures and texture coordinates (one
-        primitive per piece of its file) and an OBJ target its MTL colours (one primitive per
+        primitive per piece of its file) and an OBJ target its MTL materials (one primitive per
         material run), else one matte material. Its skin is fitted to land on
         this result's mesh (``refit``: ``"motion"``, ``"weights"`` or ``"off"``, as
         ``sfpt_warp.export.export_rigged_glb``).
@@ -261,7 +261,7 @@ def _save_rigged(path: Path, res, rotations, translations, fps, influences, node
 
 def _target_look(mesh):
     """What the GLB keeps of the target file's look: a glTF's materials, textures and texture
-    coordinates (``gltf_look``), or an OBJ's MTL colours (``obj_look``, whose notes on what it
+    coordinates (``gltf_look``), or an OBJ's MTL materials (``obj_look``, whose notes on what it
     could not keep become TransferWarnings); None for other files."""
     from sfpt_warp.mesh.gltf_look import gltf_look
     from sfpt_warp.mesh.obj_look import obj_look

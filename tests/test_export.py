@@ -330,20 +330,29 @@ v.validateBytes(new Uint8Array(fs.readFileSync(process.argv[1])), {maxIssues: 50
 """
 
 
-@pytest.mark.parametrize("n_frames, influences", [(1, 4), (4, 4), (3, 8)])
-def test_khronos_validator(tmp_path, n_frames, influences):
+def assert_valid_glb(path) -> bool:
+    """Khronos glTF-Validator on a written file finds no errors and no warnings, where it is
+    installed; returns whether it ran."""
     found = _validator_env()
     if found is None:
-        pytest.skip("node or the npm package gltf-validator not found (set NODE_PATH)")
+        return False
     node, env = found
+    res = subprocess.run([node, "-e", _VALIDATE_JS, str(path)], env=env, capture_output=True, text=True, timeout=60)
+    assert res.returncode == 0, res.stderr
+    issues = json.loads(res.stdout)
+    assert issues["numErrors"] == 0 and issues["numWarnings"] == 0, issues["messages"]
+    return True
+
+
+@pytest.mark.parametrize("n_frames, influences", [(1, 4), (4, 4), (3, 8)])
+def test_khronos_validator(tmp_path, n_frames, influences):
+    if _validator_env() is None:
+        pytest.skip("node or the npm package gltf-validator not found (set NODE_PATH)")
     v, f, w, c = chain_parts()
     rots, trans = random_motion(8, n_frames, seed=11)
     out = tmp_path / "chain.glb"
     export_rigged_glb(out, v, f, w, c, rots, trans, colors=np.full((len(v), 3), 0.5), influences=influences)
-    res = subprocess.run([node, "-e", _VALIDATE_JS, str(out)], env=env, capture_output=True, text=True, timeout=60)
-    assert res.returncode == 0, res.stderr
-    issues = json.loads(res.stdout)
-    assert issues["numErrors"] == 0 and issues["numWarnings"] == 0, issues["messages"]
+    assert assert_valid_glb(out)
 
 
 def test_real_character_round_trip(shared_dir, tmp_path):

@@ -5,7 +5,6 @@ from __future__ import annotations
 
 import io
 import json
-import subprocess
 
 import numpy as np
 import pytest
@@ -16,7 +15,7 @@ from sfpt_warp.export import _Bin, _glb_bytes, export_rigged_glb, load_rigged_gl
 from sfpt_warp.mesh import load_mesh
 from sfpt_warp.mesh.gltf_file import read_gltf
 from sfpt_warp.mesh.gltf_look import gltf_look, image_mime
-from test_export import _VALIDATE_JS, _validator_env
+from test_export import assert_valid_glb
 
 _FLOAT, _UINT = 5126, 5125
 pytestmark = pytest.mark.filterwarnings("ignore::sfpt_warp.transfer.TransferWarning")
@@ -142,13 +141,7 @@ def test_export_keeps_the_look(textured, tmp_path):
     export_rigged_glb(plain, v, f, w, c, quats, np.zeros((2, 2, 3)))
     np.testing.assert_allclose(skin_glb(rig), skin_glb(load_rigged_glb(plain)), atol=1e-6)
     assert "images" not in json.loads(json.dumps(read_gltf(plain).json))
-    found = _validator_env()
-    if found is not None:
-        node, env = found
-        res = subprocess.run([node, "-e", _VALIDATE_JS, str(out)], env=env, capture_output=True, text=True, timeout=60)
-        assert res.returncode == 0, res.stderr
-        issues = json.loads(res.stdout)
-        assert issues["numErrors"] == 0 and issues["numWarnings"] == 0, issues["messages"]
+    assert_valid_glb(out)  # where the Khronos validator is installed
 
 
 def test_nothing_to_keep_and_broken_images(textured, tmp_path):

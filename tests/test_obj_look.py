@@ -4,16 +4,14 @@ what cannot be kept (a missing library, an undefined material, texture maps)."""
 
 from __future__ import annotations
 
-import json
-import subprocess
-
 import numpy as np
 import pytest
 
 from sfpt_warp.mesh import load_mesh
 from sfpt_warp.mesh.gltf_file import read_gltf
 from sfpt_warp.mesh.obj_look import obj_look
-from test_export import _VALIDATE_JS, _validator_env
+from test_export import assert_valid_glb
+from test_gltf_look import _png
 
 pytestmark = pytest.mark.filterwarnings("ignore::sfpt_warp.transfer.TransferWarning")
 
@@ -39,10 +37,12 @@ def _quads(nx=4, ny=7):
     return v, quads
 
 
-def _write(path, v, polys, blocks, mtllib="look.mtl", mtl=MTL):
-    """An OBJ of ``v`` and the polygons, ``blocks`` = [(usemtl name or None, number of polygons)]."""
+def _write(path, v, polys, blocks, mtllib="look.mtl", mtl=MTL, uv=None):
+    """An OBJ of ``v`` and the polygons, ``blocks`` = [(usemtl name or None, number of polygons)];
+    ``uv``: (N, 2) one ``vt`` per vertex (corner j/j), else the corners name vt lines that do not exist."""
     lines = [f"mtllib {mtllib}"] if mtllib else []
     lines += [f"v {a!r} {b!r} {c!r}" for a, b, c in v.tolist()]
+    lines += [f"vt {a!r} {b!r}" for a, b in ([] if uv is None else np.asarray(uv).tolist())]
     k = 0
     for name, count in blocks:
         if name is not None:
@@ -108,6 +108,40 @@ def test_notes_and_nothing_to_keep(tmp_path):
     assert obj_look(changed) == (None, [])
 
 
+def test_a_texture_is_kept_where_every_vertex_has_one_uv(tmp_path):
+    """One vt per vertex (vertices split at seams, as glTF tools write OBJ): the map's image is
+    embedded, the coordinates go per vertex with v flipped, the factor is white (the map replaces
+    Kd). A vertex with two different vt, no vt at all, or a missing image: colour only, a note."""
+    v, quads = _quads()
+    uv = np.random.default_rng(0).uniform(0, 1, (len(v), 2))
+    png = _png((200, 30, 10))
+    (tmp_path / "printed.png").write_bytes(png)
+    blocks = [("red", 6), ("printed", len(quads) - 6)]
+    look, notes = obj_look(load_mesh(_write(tmp_path / "t.obj", v, quads, blocks, uv=uv)))
+    assert notes == [] and look.images == [(png, "image/png", "printed.png")]
+    assert look.textures == [{"sampler": 0, "source": 0}] and len(look.samplers) == 1
+    np.testing.assert_allclose(look.uvs[0], np.stack([uv[:, 0], 1 - uv[:, 1]], 1), atol=1e-7)
+    red, printed = look.materials
+    assert "baseColorTexture" not in red["pbrMetallicRoughness"]
+    assert printed["pbrMetallicRoughness"]["baseColorTexture"] == {"index": 0}
+    assert printed["pbrMetallicRoughness"]["baseColorFactor"] == [1.0, 1.0, 1.0, 1.0]
+    # a seam on a shared vertex: the last face names another vt for vertex 1
+    text = (tmp_path / "t.obj").read_text() + "vt 0.5 0.5\nf 1/1 2/-1 6/6\n"
+    (tmp_path / "seam.obj").write_text(text)
+    look, notes = obj_look(load_mesh(tmp_path / "seam.obj"))
+    assert look.images == [] and look.uvs == {}
+    assert len(notes) == 1 and "shared across UV seams" in notes[0]
+    assert look.materials[1]["pbrMetallicRoughness"]["baseColorFactor"] == [0.9, 0.9, 0.9, 1.0]
+    # no texture coordinates at all
+    _, notes = obj_look(load_mesh(_write(tmp_path / "none.obj", v, quads, blocks)))
+    assert len(notes) == 1 and "have no texture coordinates" in notes[0]
+    # the image missing
+    (tmp_path / "printed.png").unlink()
+    look, notes = obj_look(load_mesh(_write(tmp_path / "t.obj", v, quads, blocks, uv=uv)))
+    assert look.images == [] and look.materials[1]["pbrMetallicRoughness"]["baseColorFactor"] == [0.9, 0.9, 0.9, 1.0]
+    assert len(notes) == 1 and "texture image of material printed is missing" in notes[0]
+
+
 def test_transfer_result_keeps_the_obj_colours(tmp_path, capsys):
     """A transfer onto the OBJ, saved as .glb: one primitive per material run, the MTL colours, the
     skin on the file's vertices; the CLI says the look was kept and warns about texture maps."""
@@ -129,14 +163,7 @@ def test_transfer_result_keeps_the_obj_colours(tmp_path, capsys):
     assert [m["name"] for m in js["materials"]] == ["red", "glass blue", "printed"]
     assert js["materials"][1]["pbrMetallicRoughness"]["baseColorFactor"] == [0.1, 0.2, 0.9, 0.5]
     assert load_rigged_glb(tmp_path / "r.glb").vertices.shape == v.shape  # the file's vertices, no more
-    found = _validator_env()  # the Khronos validator, where it is installed (docs/export.md)
-    if found is not None:
-        node, env = found
-        out = subprocess.run([node, "-e", _VALIDATE_JS, str(tmp_path / "r.glb")], env=env, capture_output=True,
-                             text=True, timeout=60)
-        assert out.returncode == 0, out.stderr
-        issues = json.loads(out.stdout)
-        assert issues["numErrors"] == 0 and issues["numWarnings"] == 0, issues["messages"]
+    assert_valid_glb(tmp_path / "r.glb")  # where the Khronos validator is installed
     res.save(tmp_path / "plain.glb", look=False)
     assert [m["name"] for m in read_gltf(tmp_path / "plain.glb").json["materials"]] == ["matte"]
     rest, pose = tmp_path / "rest.obj", tmp_path / "pose.obj"
@@ -148,3 +175,30 @@ def test_transfer_result_keeps_the_obj_colours(tmp_path, capsys):
     cap = capsys.readouterr()
     assert "the target's look kept: 3 materials, 0 images, 3 primitives" in cap.out
     assert "texture maps of 1 material are not carried" in cap.err
+
+
+def test_transfer_result_keeps_the_obj_texture(tmp_path):
+    """The same onto a textured OBJ with one vt per vertex: the GLB embeds the image and carries
+    TEXCOORD_0 on the file's vertices (and passes the Khronos validator where it is installed)."""
+    from _transfer_meshes import seeded_model
+    from sfpt_warp.export import load_rigged_glb
+    from sfpt_warp.transfer import PoseTransfer
+
+    v, quads = _quads(6, 12)
+    uv = np.random.default_rng(1).uniform(0, 1, (len(v), 2))
+    png = _png((10, 200, 30))
+    (tmp_path / "printed.png").write_bytes(png)
+    target = _write(tmp_path / "t.obj", v, quads, [("red", 20), ("printed", len(quads) - 20)], uv=uv)
+    faces = load_mesh(target).faces
+    posed = v + np.array([0.0, 0.0, 0.1]) * v[:, 1:2]
+    res = PoseTransfer(seeded_model(1), "cpu").transfer((v, faces), (posed, faces), target)
+    res.save(tmp_path / "r.glb")
+    doc = read_gltf(tmp_path / "r.glb")
+    js = doc.json
+    assert len(js["images"]) == 1 and js["textures"] == [{"sampler": 0, "source": 0}]
+    prims = js["meshes"][0]["primitives"]
+    assert [p["material"] for p in prims] == [0, 1]
+    np.testing.assert_allclose(doc.accessor(prims[0]["attributes"]["TEXCOORD_0"]),
+                               np.stack([uv[:, 0], 1 - uv[:, 1]], 1), atol=1e-6)
+    assert load_rigged_glb(tmp_path / "r.glb").vertices.shape == v.shape
+    assert_valid_glb(tmp_path / "r.glb")  # where the Khronos validator is installed
