@@ -5,7 +5,8 @@ glTF / GLB (own reader: accessors, scene-graph flattening, node transforms). Wha
 vertex order" means per format (docs/meshes.md):
 
 - OBJ: the ``v`` lines in file order, all of them (unreferenced ones included); ``vt``/``vn``
-  indices are ignored, so vertices are never split at UV seams on load.
+  indices are ignored, so vertices are never split at UV seams on load (the GLB export reads
+  the materials and, where each vertex has one, the texture coordinates: ``obj_look``).
 - OFF, PLY: the vertex list in file order.
 - STL: a triangle soup; the vertices are the 3F triangle corners in file order (vertex
   ``3f + c`` is corner ``c`` of facet ``f``). Weld them (``sfpt_warp.mesh.weld``) for a graph.
