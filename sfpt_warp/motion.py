@@ -30,8 +30,8 @@ import numpy as np
 import torch
 
 from sfpt_warp.errors import InputError
-from sfpt_warp.transfer import (MESH_OUTPUTS, PoseTransfer, TransferResult, _np, _save_rigged)
-from sfpt_warp.mesh import save_mesh, to_project_frame
+from sfpt_warp.transfer import (MESH_OUTPUTS, PoseTransfer, TransferResult, _np, _save_mesh_output, _save_rigged)
+from sfpt_warp.mesh import to_project_frame
 from sfpt_warp.quaternions import align_quaternion_signs, quat_conj, quat_exp, quat_log, quat_mul
 
 __all__ = [
@@ -191,7 +191,8 @@ class SequenceResult:
         ``TransferResult.save``; its
         skin and joint animation fitted to land on these meshes, ``refit`` as
         ``sfpt_warp.export.export_rigged_glb``);
-        ``.obj`` / ``.ply`` / ``.off``: one file per frame, ``name_0000.obj`` ... beside ``path``.
+        ``.obj`` / ``.ply`` / ``.off``: one file per frame, ``name_0000.obj`` ... beside ``path``
+        (an OBJ target's to .obj: posed copies of its file, as ``TransferResult.save``).
         Returns the files."""
         path = Path(path)
         ext = path.suffix.lower()
@@ -205,8 +206,7 @@ class SequenceResult:
         out = []
         for i, v in enumerate(self.vertices):
             p = path.with_name(f"{path.stem}_{i:04d}{ext}")
-            save_mesh(p, to_project_frame(v, self.up, self.front), self.faces, up=self.up,
-                      front=self.front)
+            _save_mesh_output(p, v, self, look, mtl_name=f"{path.stem}.mtl")  # one materials copy for the frames
             out.append(p)
         return out
 

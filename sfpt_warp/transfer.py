@@ -182,7 +182,9 @@ class TransferResult:
         """Write the result; the format follows the extension.
 
         ``.obj`` / ``.ply`` / ``.off``: exactly the target's vertices (file order, axes, units)
-        and faces. ``.glb``: a rigged asset (one joint per part at its centre, skin weights,
+        and faces; with ``look`` an OBJ target written to ``.obj`` is a copy of its file with the
+        new positions (materials, texture coordinates, groups and polygons kept, normals
+        dropped: ``sfpt_warp.mesh.obj_posed``). ``.glb``: a rigged asset (one joint per part at its centre, skin weights,
         a one-frame animation, nodes in the posed frame), +Y up as glTF requires, file units;
         with ``look`` a glTF target keeps its materials, textures and texture coordinates (one
         primitive per piece of its file) and an OBJ target its MTL materials (one primitive per
@@ -193,7 +195,7 @@ class TransferResult:
         path = Path(path)
         ext = path.suffix.lower()
         if ext in MESH_OUTPUTS:
-            save_mesh(path, self.project_vertices(), self.faces, up=self.up, front=self.front)
+            _save_mesh_output(path, self.vertices, self, look)
         elif ext == ".glb":
             _save_rigged(path, self, self.rotations[None], self.translations[None], fps,
                          influences, node_pose="first", look=look, refit=refit)
@@ -257,6 +259,24 @@ def _save_rigged(path: Path, res, rotations, translations, fps, influences, node
                       np.asarray(translations) * s, fps=fps, influences=influences, node_pose=node_pose,
                       look=_target_look(res.target_mesh) if look and res.target_mesh is not None else None,
                       targets=posed, refit=refit)
+
+
+def _save_mesh_output(path: Path, vertices, res, look: bool = True, mtl_name: str | None = None) -> None:
+    """A mesh output (.obj / .ply / .off) of ``vertices`` (N, 3, the target file's axes and units):
+    with ``look``, an OBJ target written to .obj as a posed copy of its own file
+    (``save_posed_obj``: materials, texture coordinates, groups, polygons kept; ``mtl_name`` its
+    materials' copy in another folder); else, or where that file has changed since it was read
+    (a TransferWarning then), ``save_mesh``'s plain file."""
+    from sfpt_warp.mesh.obj_posed import save_posed_obj
+
+    src = getattr(res.target_mesh, "path", None)
+    if look and path.suffix.lower() == ".obj" and src and Path(src).suffix.lower() == ".obj" and Path(src).is_file():
+        if save_posed_obj(path, src, vertices, mtl_name):
+            return
+        warnings.warn(f"{src}: the target file no longer has {len(vertices)} vertices (it changed since it was "
+                      f"read): {path} is a plain OBJ without its materials", TransferWarning, stacklevel=3)
+    save_mesh(path, to_project_frame(np.asarray(vertices, dtype=np.float64), res.up, res.front), res.faces,
+              up=res.up, front=res.front)
 
 
 def _target_look(mesh):

@@ -202,3 +202,74 @@ def test_transfer_result_keeps_the_obj_texture(tmp_path):
                                np.stack([uv[:, 0], 1 - uv[:, 1]], 1), atol=1e-6)
     assert load_rigged_glb(tmp_path / "r.glb").vertices.shape == v.shape
     assert_valid_glb(tmp_path / "r.glb")  # where the Khronos validator is installed
+
+
+def test_posed_obj_keeps_the_target_file(tmp_path):
+    """A transfer onto an OBJ written to .obj in another folder: a copy of the target file with the
+    posed positions (vertex colours after them kept), its materials (mtllib re-pointed so it still
+    resolves), texture coordinates, groups and quads kept, normals dropped; read back, exactly the
+    result's vertices and the target's faces. ``look=False``, or a target file changed since:
+    the plain writer."""
+    from sfpt_warp.motion import transfer_sequence
+    from sfpt_warp.mesh.obj_posed import save_posed_obj
+    from sfpt_warp.transfer import PoseTransfer, TransferWarning
+    from _transfer_meshes import seeded_model
+
+    v, quads = _quads(6, 12)
+    uv = np.random.default_rng(2).uniform(0, 1, (len(v), 2))
+    lines = ["# a target", "mtllib look.mtl", "o body"] + [f"v {a!r} {b!r} {c!r} 0.5 0.25 1" for a, b, c in v.tolist()]
+    lines += [f"vt {a!r} {b!r}" for a, b in uv.tolist()] + ["vn 0 0 1"]
+    lines += ["usemtl red"] + [f"f {' '.join(f'{j + 1}/{j + 1}/1' for j in q)}" for q in quads[:20]]
+    lines += ["g rest", "usemtl glass blue"] + [f"f {' '.join(f'{j + 1}//1' for j in q)}" for q in quads[20:]]
+    target = tmp_path / "in" / "t.obj"
+    target.parent.mkdir()
+    target.write_text("\n".join(lines) + "\n")
+    (target.parent / "look.mtl").write_text(MTL)
+    tgt = load_mesh(target)
+    posed = v + np.array([0.0, 0.0, 0.1]) * v[:, 1:2]
+    pt = PoseTransfer(seeded_model(1), "cpu")
+    res = pt.transfer((v, tgt.faces), (posed, tgt.faces), target)
+    out = tmp_path / "out" / "r.obj"
+    out.parent.mkdir()
+    res.save(out)
+    text = out.read_text().splitlines()
+    assert "mtllib r.mtl" in text  # the materials copied beside it; their texture missing: re-pointed
+    assert "map_Kd ../in/printed.png" in (out.parent / "r.mtl").read_text().splitlines()
+    assert "newmtl glass blue" in (out.parent / "r.mtl").read_text()
+    png = _png((1, 2, 3))
+    (target.parent / "printed.png").write_bytes(png)  # present: copied beside the copy, named there
+    res.save(out)
+    assert "map_Kd printed.png" in (out.parent / "r.mtl").read_text().splitlines()
+    assert (out.parent / "printed.png").read_bytes() == png
+    assert [t for t in text if t.split()[:1] in (["usemtl"], ["o"], ["g"], ["vt"])] == \
+        [t for t in lines if t.split()[:1] in (["usemtl"], ["o"], ["g"], ["vt"])]
+    assert not any(t.startswith("vn") for t in text)
+    faces = [t for t in text if t.startswith("f ")]
+    assert faces[0] == "f " + " ".join(f"{j + 1}/{j + 1}" for j in quads[0]) and faces[-1] == "f " + " ".join(
+        str(j + 1) for j in quads[-1])
+    assert all(t.endswith(" 0.5 0.25 1") for t in text if t.startswith("v "))
+    back = load_mesh(out)
+    np.testing.assert_array_equal(back.vertices, res.vertices)
+    np.testing.assert_array_equal(back.faces, tgt.faces)
+    look, notes = obj_look(back)  # the copy's materials read like the original's
+    assert notes == [] and [m["name"] for m in look.materials] == ["red", "glass blue"]
+    # an animation: one posed copy per frame
+    seq = transfer_sequence(pt, (v, tgt.faces), [posed, posed * 1.01], target)
+    files = seq.save(tmp_path / "out" / "anim.obj")
+    assert [f.name for f in files] == ["anim_0000.obj", "anim_0001.obj"]
+    assert all("usemtl red" in f.read_text() and "mtllib anim.mtl" in f.read_text() for f in files)
+    assert (tmp_path / "out" / "anim.mtl").is_file()
+    # in the target's own folder the library line stays as it is, and no copy is made
+    res.save(target.parent / "posed.obj")
+    assert "mtllib look.mtl" in (target.parent / "posed.obj").read_text().splitlines()
+    assert not (target.parent / "posed.mtl").exists()
+    np.testing.assert_array_equal(load_mesh(files[1]).vertices, seq.vertices[1])
+    # look=False: the plain writer
+    res.save(tmp_path / "out" / "plain.obj", look=False)
+    assert "usemtl" not in (tmp_path / "out" / "plain.obj").read_text()
+    # the target changed since it was read: plain, with a warning; the writer itself refuses
+    assert not save_posed_obj(tmp_path / "x.obj", target, v[:-1])
+    target.write_text("\n".join(lines[:3] + lines[4:]) + "\n")
+    with pytest.warns(TransferWarning, match="changed since it was read"):
+        res.save(tmp_path / "out" / "changed.obj")
+    assert "usemtl" not in (tmp_path / "out" / "changed.obj").read_text()
