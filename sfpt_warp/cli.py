@@ -67,7 +67,10 @@ examples:
   sfpt transfer --source-posed walk.bvh --target t.glb --out walk.glb
 
 The output format follows the extension of --out: .obj, .ply (one file per frame when several
-frames are given: name_0000.obj, ...) or .glb (a skinned, animated glTF 2.0 asset).
+frames are given: name_0000.obj, ...) or .glb (a skinned, animated glTF 2.0 asset). A glTF or
+OBJ target keeps its materials and textures in the .glb (an OBJ's textures where each vertex has
+one texture coordinate); an OBJ target written to .obj is a posed copy of its own file
+(materials, texture coordinates, polygons).
 """,
     )
     p.add_argument("--source-rest", default=None,
