@@ -184,12 +184,12 @@ class TransferResult:
         ``.obj`` / ``.ply`` / ``.off``: exactly the target's vertices (file order, axes, units)
         and faces; with ``look`` an OBJ target written to ``.obj`` is a copy of its file with the
         new positions (materials, texture coordinates, groups and polygons kept, normals
-        dropped: ``sfpt_warp.mesh.obj_posed``). ``.glb``: a rigged asset (one joint per part at its centre, skin weights,
-        a one-frame animation, nodes in the posed frame), +Y up as glTF requires, file units;
-        with ``look`` a glTF target keeps its materials, textures and texture coordinates (one
-        primitive per piece of its file) and an OBJ target its MTL materials (one primitive per
-        material run), else one matte material. Its skin is fitted to land on
-        this result's mesh (``refit``: ``"motion"``, ``"weights"`` or ``"off"``, as
+        dropped: ``sfpt_warp.mesh.obj_posed``). ``.glb``: a rigged asset (one joint per part at
+        its centre, skin weights, a one-frame animation, nodes in the posed frame), +Y up as glTF
+        requires, file units; with ``look`` a glTF target keeps its materials, textures and
+        texture coordinates (one primitive per piece of its file) and an OBJ target its MTL
+        materials (one primitive per material run), else one matte material. Its skin is fitted
+        to land on this result's mesh (``refit``: ``"motion"``, ``"weights"`` or ``"off"``, as
         ``sfpt_warp.export.export_rigged_glb``).
         """
         path = Path(path)

@@ -75,7 +75,8 @@ def test_materials_on_the_loaded_triangles(tmp_path):
 
 def test_pentagons_fan_like_the_loader(tmp_path):
     """A pentagon is three triangles for the loader and for the material runs."""
-    v = np.array([[np.cos(a), 1 + np.sin(a), 0.0] for a in np.linspace(0, 2 * np.pi, 6)[:-1]] + [[3, 0, 0], [3, 1, 0], [4, 0, 0]])
+    ring = [[np.cos(a), 1 + np.sin(a), 0.0] for a in np.linspace(0, 2 * np.pi, 6)[:-1]]
+    v = np.array(ring + [[3, 0, 0], [3, 1, 0], [4, 0, 0]])
     path = _write(tmp_path / "p.obj", v, [[0, 1, 2, 3, 4], [5, 6, 7]], [("red", 1), ("glass blue", 1)])
     look, _ = obj_look(load_mesh(path))
     assert look.primitives == [(0, 3, 0), (3, 1, 1)]

@@ -9,8 +9,8 @@ lines are dropped and face corners lose their normal index (``a/b/c`` → ``a/b`
 and viewers compute normals. Written into another folder than the template's, its material
 libraries are copied into one beside it (``<name>.mtl``) and the texture maps they name are
 copied there too, so that the folder is whole: readers resolve map paths relative to the MTL
-(Blender) or to the OBJ (trimesh, which also refuses paths outside its folder). Positions use 17 significant digits (float64
-round-trips exactly), in the file's own axes and units.
+(Blender) or to the OBJ (trimesh, which also refuses paths outside its folder). Positions use 17
+significant digits (float64 round-trips exactly), in the file's own axes and units.
 """
 
 from __future__ import annotations
