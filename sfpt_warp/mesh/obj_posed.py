@@ -16,6 +16,7 @@ significant digits (float64 round-trips exactly), in the file's own axes and uni
 from __future__ import annotations
 
 import filecmp
+import functools
 import os
 import shutil
 from pathlib import Path
@@ -85,6 +86,32 @@ def _copy_mtl(libs: list[Path], dest: Path) -> None:
         fh.write("\n".join(out) + "\n")
 
 
+@functools.lru_cache(maxsize=4)
+def _template_lines(template: str, mtime_ns: int, size: int) -> tuple[tuple, int, tuple]:
+    """An OBJ prepared once per version of the file (``mtime_ns``, ``size``: the cache key, so an
+    animation's frames parse it once and an edited file is read again): its lines as ("v", what
+    follows x y z), ("mtllib", the line) or ("text", the line), ``vn`` lines dropped and face
+    corners without their normal index; the number of ``v`` lines; the libraries named."""
+    items, n_v, libs = [], 0, []
+    with open(template, encoding="utf-8", errors="replace") as fh:
+        for line in fh.read().splitlines():
+            parts = line.split()
+            tag = parts[0] if parts else ""
+            if tag == "v":
+                items.append(("v", " ".join(parts[4:])))
+                n_v += 1
+            elif tag == "vn":
+                continue
+            elif tag == "f":
+                items.append(("text", " ".join(["f"] + [_corner(t) for t in parts[1:]])))
+            elif tag == "mtllib":
+                items.append(("mtllib", line))
+                libs.extend(parts[1:])
+            else:
+                items.append(("text", line))
+    return tuple(items), n_v, tuple(libs)
+
+
 def save_posed_obj(path, template, vertices, mtl_name: str | None = None) -> bool:
     """Write ``template`` (an .obj) to ``path`` with its ``v`` positions replaced by ``vertices``
     (N, 3), in the template's axes and units; atomic. In another folder than the template's, its
@@ -93,37 +120,26 @@ def save_posed_obj(path, template, vertices, mtl_name: str | None = None) -> boo
     changed since it was read)."""
     path, template = Path(path), Path(template)
     v = np.asarray(vertices, dtype=np.float64).reshape(-1, 3)
-    with open(template, encoding="utf-8", errors="replace") as fh:
-        lines = fh.read().splitlines()
-    if sum(1 for line in lines if line.split()[:1] == ["v"]) != len(v):
+    st = template.stat()
+    items, n_v, libs = _template_lines(str(template.resolve()), st.st_mtime_ns, st.st_size)
+    if n_v != len(v):
         return False
     out = ["# sfpt-warp: posed copy of " + template.name]
     elsewhere = path.parent.resolve() != template.parent.resolve()
-    libs = [template.parent / lib for line in lines if line.split()[:1] == ["mtllib"] for lib in line.split()[1:]]
     mtl = mtl_name or f"{path.stem}.mtl"
     if elsewhere and libs:
-        _copy_mtl(libs, path.parent / mtl)
-    i = 0
-    rows = v.tolist()
-    for line in lines:
-        parts = line.split()
-        tag = parts[0] if parts else ""
-        if tag == "v":
-            a, b, c = rows[i]
-            out.append(" ".join([f"v {a!r} {b!r} {c!r}"] + parts[4:]))
-            i += 1
-        elif tag == "vn":
-            continue
-        elif tag == "f":
-            out.append(" ".join(["f"] + [_corner(t) for t in parts[1:]]))
-        elif tag == "mtllib":
-            if not elsewhere:
-                out.append(line)
-            elif mtl is not None:
+        _copy_mtl([template.parent / lib for lib in libs], path.parent / mtl)
+    rows = iter(v.tolist())
+    for kind, text in items:
+        if kind == "v":
+            a, b, c = next(rows)
+            out.append(f"v {a!r} {b!r} {c!r} {text}" if text else f"v {a!r} {b!r} {c!r}")
+        elif kind == "mtllib" and elsewhere:
+            if mtl is not None:
                 out.append(f"mtllib {mtl}")  # the first line names the copy of every library
                 mtl = None
         else:
-            out.append(line)
+            out.append(text)
     with atomic_path(path) as tmp, open(tmp, "w", encoding="utf-8") as fh:
         fh.write("\n".join(out) + "\n")
     return True
