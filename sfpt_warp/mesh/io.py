@@ -160,6 +160,12 @@ def _check_faces_in_range(faces: np.ndarray, n: int, path) -> None:
 
 
 # ----------------------------------------------------------------------------- OBJ / OFF
+def obj_index(i: int, count: int) -> int:
+    """An OBJ index (1-based, or negative: relative to the ``count`` elements read so far) as a
+    0-based one."""
+    return i - 1 if i > 0 else count + i
+
+
 def _read_obj(path: Path) -> tuple[np.ndarray, np.ndarray, list[MeshPiece]]:
     """OBJ: every ``v`` line in order; ``f`` polygons fan-triangulated; 1-based / negative indices."""
     verts: list[list[float]] = []
@@ -180,7 +186,7 @@ def _read_obj(path: Path) -> tuple[np.ndarray, np.ndarray, list[MeshPiece]]:
                     poly = []
                     for tok in parts[1:]:
                         i = int(tok.split("/")[0])
-                        poly.append(i - 1 if i > 0 else len(verts) + i)
+                        poly.append(obj_index(i, len(verts)))
                         if i == 0:
                             raise ValueError("OBJ indices start at 1")
                     if len(poly) < 3:

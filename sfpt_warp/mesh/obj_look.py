@@ -22,6 +22,7 @@ from pathlib import Path
 import numpy as np
 
 from sfpt_warp.mesh.gltf_look import GltfLook, image_mime
+from sfpt_warp.mesh.io import obj_index
 
 __all__ = ["obj_look"]
 
@@ -90,7 +91,7 @@ def _read_obj_look(path: Path, n_verts: int):
                         i, t = int(ids[0]), int(ids[1])
                     except ValueError:
                         continue
-                    i, t = (i - 1 if i > 0 else n_v + i), (t - 1 if t > 0 else len(vt) + t)
+                    i, t = obj_index(i, n_v), obj_index(t, len(vt))
                     if not (0 <= i < n_verts and 0 <= t < len(vt)):
                         continue
                     if np.isnan(uv[i, 0]):
@@ -188,9 +189,8 @@ def obj_look(mesh) -> tuple[GltfLook | None, list[str]]:
             m = per_face[start]
             primitives.append((start, i - start, None if m is None else index[m]))
             start = i
-    used = sorted({t for t in textures.values() if t is not None})
     materials = [_material(m, specs.get(m), textures.get(m)) for m in names]
-    if not used:
+    if not images:  # no texture could be read
         return GltfLook(primitives, materials=materials), notes
     flipped = np.stack([uv[:, 0], 1.0 - uv[:, 1]], 1).astype(np.float32)  # OBJ v up, glTF v down
     return GltfLook(primitives, uvs={0: flipped}, materials=materials,
