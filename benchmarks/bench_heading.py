@@ -5,7 +5,7 @@
 The meshes are those of ``bench_transfer.py`` as the network sees them: the bundled source body
 (1,229 vertices) and the bundled heavy body subdivided once and decimated to <= 5,000 faces, each
 also turned 10 deg about +Y. ``cpu`` = the KD-tree search, ``cuda`` = the brute-force torch search
-(one host read per cost evaluation). A transfer estimates both meshes of the pair (once per mesh:
+(one host read per cost evaluation: 4 an estimate). A transfer estimates both meshes of the pair (once per mesh:
 ``PoseTransfer`` keeps the turn with the mesh's preparation). Prints the median ms per estimate and
 the estimates themselves (degrees, symmetry score), which the devices must agree on.
 """

@@ -7,7 +7,8 @@ The network was trained on characters facing +Z at rest, and it is sensitive to 
 through its vertex centroid across which the mesh best matches its mirror image (mean distance of
 each of ~500 mirrored vertices to its nearest vertex: a KD-tree on the CPU, a brute-force
 nearest search with torch on a GPU; a 5° grid over ±``MAX_DEG``, its 13 angles in one
-evaluation, refined by golden-section search: 18 evaluations, on a GPU one host read each). Front
+evaluation, then three refinements of 6 angles each about the best so far, at 1.25°, 0.31° and
+0.08° spacing: 31 angles in 4 evaluations, on a GPU one host read each). Front
 and back share that plane, so the declared front (+Z) picks the side: only turns within
 ±``MAX_DEG`` are found. The correction is applied only where it is clear: a turn of at least
 ``DEADBAND_DEG`` (the estimate on characters that face +Z exactly is within ±2.7° on the shared
@@ -45,6 +46,8 @@ MAX_SCORE = 0.5
 
 _SAMPLES = 500  # vertices used by the estimate (evenly spaced in the mesh's order)
 _GRID_DEG = 5.0
+_REFINE_SIDE = 3  # new angles each side of the best one per refinement (spacing ÷ 4 each time)
+_REFINE_STAGES = 3  # 5° → 1.25° → 0.31° → 0.08°: the estimate within ±0.08° of the bracketed minimum
 _CHUNK = 16384  # vertices per brute-force block on a GPU
 _BLOCK = 1 << 23  # float64 squared distances held at once by the brute force (64 MB)
 
@@ -113,28 +116,20 @@ def estimate_heading(vertices, device=None) -> tuple[float, float]:
     on_cpu = device is None or torch.device(device).type == "cpu"
     costs_of = _kdtree_cost(v, p) if on_cpu else _brute_cost(v, p, device)
 
-    def cost(deg: float) -> float:
-        return float(costs_of([deg])[0])
-
     grid = np.arange(-MAX_DEG, MAX_DEG + 1e-9, _GRID_DEG)
     costs = costs_of(grid)  # the grid's angles in one evaluation
     i = int(costs.argmin())
-    lo, hi = grid[max(i - 1, 0)], grid[min(i + 1, len(grid) - 1)]
-    g = 0.5 * (math.sqrt(5.0) - 1.0)  # golden-section search on the bracket, one new cost a step
-    a, b = hi - g * (hi - lo), lo + g * (hi - lo)
-    ca, cb = cost(a), cost(b)
-    for _ in range(14):  # the bracket shrinks to 0.618^14 of 10°: ~0.01°
-        if ca < cb:
-            hi, b, cb = b, a, ca
-            a = hi - g * (hi - lo)
-            ca = cost(a)
-        else:
-            lo, a, ca = a, b, cb
-            b = lo + g * (hi - lo)
-            cb = cost(b)
-    theta = 0.5 * (lo + hi)
+    theta, best, step = float(grid[i]), float(costs[i]), _GRID_DEG
+    for _ in range(_REFINE_STAGES):  # a finer comb about the best angle, in one evaluation each
+        step /= _REFINE_SIDE + 1
+        offsets = step * np.concatenate([np.arange(-_REFINE_SIDE, 0), np.arange(1, _REFINE_SIDE + 1)])
+        degs = theta + offsets[np.abs(theta + offsets) <= MAX_DEG + 1e-9]
+        c = costs_of(degs)
+        j = int(c.argmin())
+        if c[j] < best:  # ties keep the earlier (coarser) angle: deterministic
+            theta, best = float(degs[j]), float(c[j])
     median = float(np.median(costs))
-    return float(theta), (cost(theta) / median if median > 0 else float("inf"))
+    return theta, (best / median if median > 0 else float("inf"))
 
 
 @dataclass(frozen=True, eq=False)

@@ -70,6 +70,33 @@ def test_brute_force_distances_equal_the_kd_tree(device, monkeypatch):
     assert abs(est - 11.0) < 0.1
 
 
+def test_search_is_four_evaluations_and_finds_the_finest_minimum(monkeypatch):
+    """The search evaluates the cost 4 times (the grid, then three finer combs: on a GPU 4 host
+    reads), and lands within its last spacing (0.08°) of the minimum of a dense 0.01° scan of the
+    same cost over the grid's best bracket; the score is the cost there over the grid's median."""
+    import sfpt_warp.heading as heading
+
+    v, _ = _body()
+    v = v @ _rot_y(-13.3).T
+    calls = []
+    real = heading._kdtree_cost
+
+    def counting(v_, p_):
+        costs = real(v_, p_)
+        return lambda degs: calls.append(len(degs)) or costs(degs)
+
+    monkeypatch.setattr(heading, "_kdtree_cost", counting)
+    est, score = estimate_heading(v)
+    assert calls == [13, 6, 6, 6]
+    vc = v - v.mean(0)
+    costs = real(vc, vc[np.linspace(0, len(vc) - 1, 500).astype(np.int64)])
+    grid = np.arange(-MAX_DEG, MAX_DEG + 1e-9, 5.0)
+    dense = np.arange(-20.0, -5.0 + 1e-9, 0.01)  # the bracket about the grid's best, -15°
+    assert grid[costs(grid).argmin()] == -15.0
+    assert abs(est - dense[costs(dense).argmin()]) <= 0.08
+    assert score == pytest.approx(costs([est])[0] / np.median(costs(grid)), rel=1e-12)
+
+
 def test_dead_band_and_asymmetric_meshes_are_left_alone():
     v, _ = _body("target_child.ply")
     assert not heading_turn(v).active and not heading_turn(v @ _rot_y(0.6 * DEADBAND_DEG).T).active
