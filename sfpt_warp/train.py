@@ -18,7 +18,6 @@ as an uninterrupted one. Multi-GPU: launch with ``torchrun --nproc_per_node G -m
 
 from __future__ import annotations
 
-import argparse
 import dataclasses
 import json
 import math
@@ -551,7 +550,8 @@ def train(cfg: TrainConfig, sources: dict | None = None, val_sets: dict | None =
 
 def train_from_config(path: str, out_dir: str | None = None, max_minutes: float | None = None,
                       seed: int | None = None) -> TrainResult:
-    """CLI entry: load the JSON config, apply overrides (run folder, time limit, seed), train (or resume)."""
+    """``sfpt train``'s entry: load the JSON config, apply overrides (run folder, time limit, seed),
+    train (or resume); the process group of a ``torchrun`` launch is closed at the end either way."""
     cfg = TrainConfig.from_json(path)
     if out_dir:
         cfg.out_dir = out_dir
@@ -559,26 +559,14 @@ def train_from_config(path: str, out_dir: str | None = None, max_minutes: float 
         cfg.max_minutes = max_minutes
     if seed is not None:
         cfg.seed = seed
-    return train(cfg)
-
-
-def main(argv: list[str] | None = None) -> int:
-    ap = argparse.ArgumentParser(prog="python -m sfpt_warp.train", description="Train SFPT (torchrun-compatible).")
-    ap.add_argument("--config", required=True)
-    ap.add_argument("--out", default=None)
-    ap.add_argument("--max-minutes", type=float, default=None)
-    ap.add_argument("--seed", type=int, default=None, help="overrides the config's seed")
-    a = ap.parse_args(argv)
     try:
-        train_from_config(a.config, a.out, a.max_minutes, a.seed)
-    except InputError as e:
-        print(f"sfpt train: error: {e}", file=sys.stderr)
-        return 2
+        return train(cfg)
     finally:
         if dist.is_initialized():
             dist.destroy_process_group()
-    return 0
 
 
-if __name__ == "__main__":
-    sys.exit(main())
+if __name__ == "__main__":  # ``python -m sfpt_warp.train ARGS`` (what torchrun launches) is ``sfpt train ARGS``
+    from sfpt_warp.cli import main
+
+    sys.exit(main(["train", *sys.argv[1:]]))

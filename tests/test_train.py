@@ -160,6 +160,24 @@ def test_cli_seed_overrides_the_config(tmp_path):
     assert any(not torch.equal(v, runs[5][k]) for k, v in runs[None].items() if v.is_floating_point())  # another init
 
 
+def test_module_entry_is_the_cli_command(tmp_path):
+    """`python -m sfpt_warp.train` (what torchrun launches) is `sfpt train`: the same flags in its
+    help, and a missing config is the same one-line error and exit code 2, no traceback."""
+    import subprocess
+
+    def run(*args):
+        return subprocess.run([sys.executable, *args], capture_output=True, text=True, timeout=300)
+
+    mod, cli = run("-m", "sfpt_warp.train", "--help"), run("-m", "sfpt_warp.cli", "train", "--help")
+    assert mod.returncode == cli.returncode == 0 and mod.stdout == cli.stdout
+    assert all(flag in mod.stdout for flag in ("--config", "--out", "--max-minutes", "--seed"))
+    missing = str(tmp_path / "missing.json")
+    mod, cli = run("-m", "sfpt_warp.train", "--config", missing), run("-m", "sfpt_warp.cli", "train", "--config", missing)
+    assert mod.returncode == cli.returncode == 2
+    assert "missing.json" in mod.stderr and "not found" in mod.stderr and "Traceback" not in mod.stderr
+    assert mod.stderr.strip().splitlines()[-1] == cli.stderr.strip().splitlines()[-1]
+
+
 @pytest.mark.slow
 def test_ddp_gloo_two_processes_match_one(tmp_path):
     """torchrun, 2 CPU processes, gloo: same global batch → parameters identical across ranks and
