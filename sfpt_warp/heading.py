@@ -68,8 +68,8 @@ def _normal(deg: float) -> np.ndarray:
 def _kdtree_cost(v: np.ndarray, p: np.ndarray):
     """costs(θs degrees) -> (len(θs),) float64: for each angle, the mean distance of the samples
     ``p`` (S, 3) mirrored across the plane of normal ``_normal(θ)`` through the origin to their
-    nearest vertex of ``v`` (N, 3), with a KD-tree (CPU; the angles in one query, ~0.3 ms an angle
-    at S = 500)."""
+    nearest vertex of ``v`` (N, 3), with a KD-tree (CPU, every core; the angles in one query,
+    ~0.2 ms an angle at S = 500 on 2 cores)."""
     from scipy.spatial import cKDTree
 
     tree = cKDTree(v)
@@ -77,7 +77,7 @@ def _kdtree_cost(v: np.ndarray, p: np.ndarray):
     def costs(degs) -> np.ndarray:
         n = np.stack([_normal(d) for d in degs])  # (A, 3)
         q = p[None] - 2.0 * (p @ n.T).T[..., None] * n[:, None]  # (A, S, 3)
-        return tree.query(q.reshape(-1, 3))[0].reshape(len(degs), -1).mean(1)
+        return tree.query(q.reshape(-1, 3), workers=-1)[0].reshape(len(degs), -1).mean(1)  # all cores: the same distances
     return costs
 
 
