@@ -181,6 +181,8 @@ def build_parser() -> argparse.ArgumentParser:
         epilog=EPILOG_MAIN,
     )
     p.add_argument("--version", action="version", version=f"sfpt-warp {__import__('sfpt_warp').__version__}")
+    p.add_argument("--verbose", action="store_true",
+                   help="also print Warp's messages (its start-up banner and each kernel module it loads)")
     sub = p.add_subparsers(dest="command", metavar="COMMAND")
     _add_demo(sub)
     _add_transfer(sub)
@@ -189,8 +191,25 @@ def build_parser() -> argparse.ArgumentParser:
     return p
 
 
+def _quiet_warp() -> None:
+    """Warp's informational messages off for this process (its start-up banner and a line per kernel
+    module loaded): the command prints what it did itself. Warnings and errors stay on; so does the
+    note its native library prints where no CUDA driver is found. An application's choice: the
+    library itself leaves Warp's settings alone."""
+    import warp as wp
+
+    if hasattr(wp, "LOG_WARNING"):  # Warp >= 1.20
+        wp.config.log_level = max(wp.config.log_level, wp.LOG_WARNING)
+    else:
+        wp.config.quiet = True
+
+
 def main(argv: list[str] | None = None) -> int:
     argv = list(sys.argv[1:] if argv is None else argv)
+    if "--verbose" in argv[:1]:  # before the command: sfpt --verbose COMMAND ...
+        argv = argv[1:]
+    elif argv and argv[0] not in ("-h", "--help", "--version"):
+        _quiet_warp()
     if argv and argv[0] == "eval":
         try:
             from .evaluate.harness import main_eval

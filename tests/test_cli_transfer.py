@@ -271,6 +271,25 @@ def test_process_exit_code(files, tmp_path):
     assert r.stderr.strip().splitlines()[-1] == f"sfpt: error: {missing}: file not found"
 
 
+def test_process_prints_warps_messages_only_with_verbose(files, tmp_path):
+    """A transfer as a process prints its own lines; Warp's start-up banner and kernel-module lines
+    only after ``sfpt --verbose``. The output is the same either way."""
+    def run(*pre):
+        out = tmp_path / f"o{len(pre)}.obj"
+        r = subprocess.run([sys.executable, "-m", "sfpt_warp.cli", *pre, "transfer", "--source-rest", files["rest"],
+                            "--source-posed", files["pose"], "--target", files["target"], "--out", str(out),
+                            "--weights", files["weights"], "--device", "cpu"],
+                           capture_output=True, text=True, timeout=300)
+        assert r.returncode == 0, r.stderr
+        return r.stdout + r.stderr, out.read_bytes()
+
+    quiet, a = run()
+    verbose, b = run("--verbose")
+    assert "sfpt: wrote" in quiet and "sfpt: wrote" in verbose and a == b
+    assert "initialized" not in quiet and "Module " not in quiet
+    assert "Module " in verbose  # each kernel module loaded (from Warp's cache or compiled)
+
+
 def _two_clip_glb(path, sv, sf):
     """A GLB of the source body with two clips: "Bend" (4 frames at 12 fps, the upper half bending
     about +X) and "Twist" (3 frames at 10 fps, the upper half turning about +Y), written by the
