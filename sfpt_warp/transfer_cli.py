@@ -62,6 +62,11 @@ def _source_inputs(items: Sequence[str], clip=None, fps: float | None = None, so
         if source_rest is None:  # the file's own bind pose (load_mesh of it) is the clip's rest
             return str(paths[0]), frames, fps, what + ", its bind pose as the rest"
         return source_rest, frames, fps, what
+    if source_rest is None and len(paths) == 1 and paths[0].suffix.lower() in (".glb", ".gltf") \
+            and paths[0].is_file():
+        raise InputError("holds no animation, so as --source-posed it is one posed mesh and --source-rest "
+                         "is needed (the source at rest, with the same vertices); or give an animated glTF "
+                         "or a BVH clip, which bring their own rest", paths[0])
     if source_rest is None:
         raise InputError("--source-rest is needed: the source character at rest, with the vertices of "
                          "--source-posed (only a BVH clip or an animated glTF as --source-posed brings "

@@ -8,6 +8,7 @@ import warnings
 
 import numpy as np
 import pytest
+import trimesh
 
 from sfpt_warp.cli import main
 from sfpt_warp.demo import ASSETS_DIR
@@ -184,9 +185,13 @@ def test_cli_transfers_the_walk_and_refuses_what_does_not_fit(walk, anny, tmp_pa
     bad = tmp_path / "pelvis.bvh"
     bad.write_text("HIERARCHY\nROOT Pelvis\n{\nOFFSET 0 0 0\nCHANNELS 3 Xposition Yposition Zposition\n}\n"
                    "MOTION\nFrames: 1\nFrame Time: 0.1\n0 0 0\n")
+    static = tmp_path / "static.glb"  # a glTF without animation: one posed mesh, which needs its rest
+    m = load_mesh(ASSETS_DIR / "source_wave.ply")
+    trimesh.Trimesh(m.vertices, m.faces, process=False).export(static)
     base = ["transfer", "--target", str(ASSETS_DIR / "target_child.ply"), "--out", str(tmp_path / "o.obj"),
             "--device", "cpu"]
     for extra, msg in (
+            (["--source-posed", str(static)], f"{static}: holds no animation, so as --source-posed it is one posed mesh"),
             (["--source-posed", str(walk), "--source-rest", str(ASSETS_DIR / "source_rest.ply")], "drop --source-rest"),
             (["--source-posed", str(walk), "--clip", "Run"], "drop --clip"),
             (["--source-posed", str(ASSETS_DIR / "source_wave.ply")], "--source-rest is needed"),
