@@ -206,9 +206,9 @@ def _quiet_warp() -> None:
 
 def main(argv: list[str] | None = None) -> int:
     argv = list(sys.argv[1:] if argv is None else argv)
-    if "--verbose" in argv[:1]:  # before the command: sfpt --verbose COMMAND ...
+    if argv[:1] == ["--verbose"]:  # before the command: sfpt --verbose COMMAND ...
         argv = argv[1:]
-    elif argv and argv[0] not in ("-h", "--help", "--version"):
+    elif argv[:1] not in ([], ["-h"], ["--help"], ["--version"]):  # help needs no Warp
         _quiet_warp()
     if argv and argv[0] == "eval":
         try:
