@@ -17,7 +17,8 @@ examples:
   sfpt demo                                   # bundled characters and weights, offline, on CPU
   sfpt transfer --source-rest s_rest.obj --source-posed s_pose.obj --target t.glb --out t_posed.glb
   sfpt eval --datasets anny-test --out results/
-  sfpt train --config configs/train.json
+  sfpt train --config configs/train_gpu.json  # in a clone of the repository
+  sfpt --verbose demo                         # also Warp's own messages (start-up, kernel modules)
 
 exit codes: 0 ok, 1 internal error, 2 bad input or usage
 """
@@ -155,7 +156,9 @@ def _add_train(sub) -> None:
         "train",
         help="train the network from a config (checkpoints and resumes)",
         formatter_class=argparse.RawDescriptionHelpFormatter,
-        epilog="examples:\n  sfpt train --config configs/train.json --out runs/main\n"
+        epilog="examples (the configs/ folder of a clone of the repository):\n"
+               "  sfpt train --config configs/train_gpu.json --out runs/main\n"
+               "  sfpt train --config configs/train_free.json --out runs/free   # freely licensed data only\n"
                "  sfpt train --config configs/train_gpu_skinning.json --seed 43 --out runs/skinning_s43\n",
     )
     p.add_argument("--config", required=True, help="training config (JSON)")

@@ -28,3 +28,17 @@ def test_config_is_consistent(path):
     LossConfig(**cfg.loss)
     assert cfg.steps > 0 and cfg.batch_size > 0 and 0 < lr_at(cfg, 0) <= cfg.lr
     assert cfg.out_dir.startswith("runs/")
+
+
+def test_configs_named_in_the_cli_help_exist():
+    """The `sfpt --help` and `sfpt train --help` examples name configs of this repository."""
+    import re
+
+    from sfpt_warp.cli import build_parser
+
+    parser = build_parser()
+    train = next(a for a in parser._subparsers._group_actions if a.dest == "command").choices["train"]
+    named = set(re.findall(r"configs/[\w.]+\.json", parser.format_help() + train.format_help()))
+    assert len(named) >= 3, named
+    for rel in sorted(named):
+        assert (CONFIGS[0].parent.parent / rel).is_file(), rel
